@@ -1,0 +1,31 @@
+"""Exceptions of the identification package.
+
+Every exception raised on purpose by :mod:`identification` derives from
+:class:`IdentificationError`; the message says what the user can do about it.
+"""
+
+from __future__ import annotations
+
+
+class IdentificationError(Exception):
+    """Base of all identification errors (exit code 2: the data cannot support a result)."""
+
+
+class InvalidSignalError(IdentificationError):
+    """NaN/inf values, non-uniform time, mismatched lengths, constant or saturated signals."""
+
+
+class InsufficientDataError(IdentificationError):
+    """Too short a record, or too few samples, for the requested band or resolution."""
+
+
+class NoResonanceError(IdentificationError):
+    """No resonance with enough coherence in the searched band."""
+
+
+class ExcitationError(IdentificationError):
+    """An excitation request outside the Nyquist band or over a limit."""
+
+
+class DataFileError(IdentificationError):
+    """A recorded data file (e.g. CSV) is malformed."""

@@ -1,0 +1,64 @@
+"""The ``servotune`` command line: thin click commands that parse, call the
+library and print. Errors are mapped to exit codes in :mod:`tuner.errors`.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import traceback
+from collections.abc import Sequence
+from types import FrameType
+
+import click
+
+from tuner import __version__
+from tuner.errors import EXIT_INTERRUPTED, exit_code_for, one_line_message
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "--version", "-V", prog_name="servotune")
+@click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
+def cli(debug: bool) -> None:
+    """Commission servo drives with compliant mechanics over CANopen.
+
+    Identify the torsional resonance, apply an FIR or notch compensator and
+    verify the gain margin, on a CAN bus (--interface/--channel) or against
+    the virtual drive (--sim).
+    """
+
+
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    # SIGTERM ends a run like Ctrl-C: the drive link's context manager disables the drive.
+    raise KeyboardInterrupt
+
+
+def run(argv: Sequence[str] | None = None, group: click.Group = cli) -> int:
+    """Run the command line and return its exit code instead of exiting."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args or bool(os.environ.get("SERVOTUNE_DEBUG"))
+    try:
+        result = group.main(args=args, prog_name="servotune", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        return int(exc.exit_code)
+    except click.exceptions.Abort:  # click turns Ctrl-C at a prompt into Abort
+        click.echo("error: interrupted", err=True)
+        return EXIT_INTERRUPTED
+    except (Exception, KeyboardInterrupt) as exc:
+        if debug:
+            traceback.print_exc()
+        click.echo(one_line_message(exc), err=True)
+        return exit_code_for(exc)
+    return result if isinstance(result, int) else 0
+
+
+def main() -> None:
+    """Console-script entry point."""
+    if hasattr(signal, "SIGTERM"):
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+    sys.exit(run())
+
+
+if __name__ == "__main__":
+    main()
