@@ -29,3 +29,7 @@ class ExcitationError(IdentificationError):
 
 class DataFileError(IdentificationError):
     """A recorded data file (e.g. CSV) is malformed."""
+
+
+class NyquistLimitError(IdentificationError):
+    """A resonance (or requested band) too close to the Nyquist frequency to be trusted."""

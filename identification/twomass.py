@@ -3,15 +3,50 @@
 Formulas from Vukosavic & Stojic 1998 (see shared seed notes). This module
 holds the model type every other part agrees on; fitting it to a measured
 frequency response lives here too.
+
+API
+---
+``TwoMassParams(jm, jl, ks, kv)``: the shared model type (unchanged).
+``SpeedLoop(kp_nm_s_rad, ki_nm_rad, control_period_s=125e-6)``: the drive's PI.
+``ModalGuess(j_total, resonance_hz, zeta_p, resonance_ratio=sqrt 2)``: a start.
+``fit_two_mass_records(torque_nm, speed_rad_s, sample_period_s, *, initial,
+feedback="motor", injected_nm=None, speed_loop=None, band_hz=None,
+lag_pole_rad_s=None, resonance_ratio=sqrt 2) -> TwoMassFit``
+    Fit on the whole-record DFT with the transient term (leakage-free for
+    modes that ring longer than the record). With ``injected_nm`` and
+    ``speed_loop`` the closed loop is modelled at the control period and the
+    fit goes through the injected offset (no feedback bias).
+``fit_two_mass(frf, *, initial, feedback="motor", ...) -> TwoMassFit``
+    Weighted fit to a nonparametric :class:`~identification.frf.Frf`.
+``TwoMassFit``: ``params``, ``delay_s``, ``resonance_hz`` / ``resonance_ci_hz``,
+``antiresonance_hz`` / ``_ci_hz``, ``zeta_p`` / ``zeta_p_ci``, ``t_osc_s`` /
+``t_osc_ci_s``, ``resonance_ratio`` / ``_ci``, ``j_total`` / ``_ci``,
+``warnings``, ``response(freq_hz)``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy import optimize
+
+from identification._models import SpeedLoop, direct_response, lifted_response, plant_tf
+from identification._signals import as_signal, check_period, same_length
+from identification.errors import IdentificationError, InsufficientDataError, InvalidSignalError
+from identification.frf import Frf
+
+__all__ = [
+    "ModalGuess",
+    "SpeedLoop",
+    "TwoMassFit",
+    "TwoMassParams",
+    "fit_two_mass",
+    "fit_two_mass_records",
+]
 
 
 @dataclass(frozen=True)
@@ -128,3 +163,551 @@ class TwoMassParams:
         ks = omega_p**2 * jm * jl / j_total
         kv = 2.0 * zeta_p * math.sqrt(ks * jm * jl / j_total)
         return cls(jm=jm, jl=jl, ks=ks, kv=kv)
+
+
+# --- fitting ---------------------------------------------------------------
+
+_Z95 = 1.959963984540054
+#: Largest fitted delay, capture periods (the drive's lags are a few samples).
+_MAX_DELAY_SAMPLES = 6.0
+#: Record fits split longer data into blocks of this many samples (memory, speed).
+_BLOCK_SAMPLES = 16384
+
+Residual = Callable[[NDArray[np.float64]], NDArray[np.float64]]
+
+
+@dataclass(frozen=True)
+class ModalGuess:
+    """Starting point of a model fit.
+
+    Attributes
+    ----------
+    j_total : float
+        Total inertia, kg m^2.
+    resonance_hz : float
+        Resonance, Hz.
+    zeta_p : float
+        Pole damping ratio.
+    resonance_ratio : float
+        Rr = omega_p / omega_z (> 1).
+    """
+
+    j_total: float
+    resonance_hz: float
+    zeta_p: float
+    resonance_ratio: float = math.sqrt(2.0)
+
+
+@dataclass(frozen=True, eq=False)
+class TwoMassFit:
+    """A two-mass model fitted to measured data, with 95% intervals.
+
+    Attributes
+    ----------
+    params : TwoMassParams
+        Fitted physical parameters (with a load-side sensor Jm/Jl follow from
+        the assumed ``resonance_ratio``; see ``warnings``).
+    feedback : str
+        ``"motor"`` or ``"load"``: which speed the model describes.
+    delay_s : float
+        Effective delay on top of the model and the sample-and-hold, s.
+    delay_ci_s : tuple of float
+        95% interval of ``delay_s``, s.
+    lag_pole_rad_s : float or None
+        Known current-loop double pole included in the model, rad/s.
+    sample_period_s : float
+        Capture period the model was discretised at, s.
+    speed_loop : SpeedLoop or None
+        The controller modelled in a closed-loop fit.
+    resonance_hz, antiresonance_hz : float
+        omega_p / 2 pi and omega_z / 2 pi, Hz (antiresonance NaN for a load-side
+        sensor).
+    resonance_ci_hz, antiresonance_ci_hz : tuple of float
+        95% intervals, Hz.
+    zeta_p : float
+        Pole damping ratio.
+    zeta_p_ci : tuple of float
+        95% interval of ``zeta_p``.
+    t_osc_s : float
+        Oscillation period 2 pi / omega_p, s.
+    t_osc_ci_s : tuple of float
+        95% interval of ``t_osc_s``, s.
+    resonance_ratio : float
+        Rr = omega_p / omega_z.
+    resonance_ratio_ci : tuple of float
+        95% interval of Rr (NaN for a load-side sensor: not identifiable).
+    j_total : float
+        Jm + Jl, kg m^2.
+    j_total_ci : tuple of float
+        95% interval, kg m^2.
+    rms_residual : float
+        RMS of the fit residual relative to the RMS of the fitted data.
+    parameter_names : tuple of str
+        Names of the fitted (log-scaled) parameters, in ``covariance`` order.
+    covariance : ndarray, shape (p, p)
+        Covariance of the fitted parameters (from the Jacobian).
+    warnings : tuple of str
+        Where the data do not support a figure well.
+    """
+
+    params: TwoMassParams
+    feedback: str
+    delay_s: float
+    delay_ci_s: tuple[float, float]
+    lag_pole_rad_s: float | None
+    sample_period_s: float
+    speed_loop: SpeedLoop | None
+    resonance_hz: float
+    resonance_ci_hz: tuple[float, float]
+    antiresonance_hz: float
+    antiresonance_ci_hz: tuple[float, float]
+    zeta_p: float
+    zeta_p_ci: tuple[float, float]
+    t_osc_s: float
+    t_osc_ci_s: tuple[float, float]
+    resonance_ratio: float
+    resonance_ratio_ci: tuple[float, float]
+    j_total: float
+    j_total_ci: tuple[float, float]
+    rms_residual: float
+    parameter_names: tuple[str, ...]
+    covariance: NDArray[np.float64]
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def omega_p_rad_s(self) -> float:
+        """Resonance, rad/s."""
+        return 2.0 * math.pi * self.resonance_hz
+
+    @property
+    def omega_z_rad_s(self) -> float:
+        """Antiresonance, rad/s."""
+        return 2.0 * math.pi * self.antiresonance_hz
+
+    def response(self, freq_hz: ArrayLike) -> NDArray[np.complex128]:
+        """Plant response as the capture sees it (open loop), (rad/s)/(N m).
+
+        The zero-order-hold plant at ``sample_period_s`` with the lag and the
+        effective delay.
+
+        Parameters
+        ----------
+        freq_hz : array_like, shape (n,)
+            Frequencies, Hz.
+        """
+        p = self.params
+        num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, self.feedback, self.lag_pole_rad_s)
+        freq = np.asarray(freq_hz, dtype=np.float64)
+        return direct_response(num, den, freq, self.sample_period_s, self.delay_s)[0]
+
+
+class _Model:
+    """Parameter vector <-> two-mass model response, for one sensor position."""
+
+    def __init__(
+        self,
+        feedback: str,
+        sample_period_s: float,
+        lag: float | None,
+        ratio: float,
+        loop: SpeedLoop | None = None,
+    ) -> None:
+        if feedback not in ("motor", "load"):
+            raise InvalidSignalError(f"feedback must be 'motor' or 'load', got {feedback!r}")
+        if not ratio > 1.0:
+            raise InvalidSignalError(f"resonance_ratio must exceed 1, got {ratio!r}")
+        self.feedback = feedback
+        self.dt = sample_period_s
+        self.lag = lag
+        self.ratio = ratio
+        self.loop = loop
+        motor = ("ln_j_total", "ln_resonance_hz", "ln_jl_over_jm", "ln_zeta_p", "delay_samples")
+        self.names: tuple[str, ...] = motor if feedback == "motor" else motor[:2] + motor[3:]
+
+    def start(self, guess: ModalGuess, delay_samples: float) -> NDArray[np.float64]:
+        q = max(guess.resonance_ratio**2 - 1.0, 0.02)
+        if self.feedback == "motor":
+            values = [guess.j_total, guess.resonance_hz, q, guess.zeta_p]
+        else:
+            values = [guess.j_total, guess.resonance_hz, guess.zeta_p]
+        return np.array([*np.log(values), delay_samples])
+
+    def params(self, theta: NDArray[np.float64]) -> TwoMassParams:
+        j, f = math.exp(theta[0]), math.exp(theta[1])
+        if self.feedback == "motor":
+            q, zeta = math.exp(theta[2]), math.exp(theta[3])
+        else:
+            q, zeta = self.ratio**2 - 1.0, math.exp(theta[2])
+        return TwoMassParams.from_modal(j, f, math.sqrt(1.0 + q), zeta)
+
+    def delay_s(self, theta: NDArray[np.float64]) -> float:
+        return float(theta[-1]) * self.dt
+
+    def response(
+        self, theta: NDArray[np.float64], freq_hz: NDArray[np.float64]
+    ) -> tuple[NDArray[np.complex128], NDArray[np.float64]]:
+        """Response at ``freq_hz`` (per torque, or per injected offset in closed loop)."""
+        p = self.params(theta)
+        delay = self.delay_s(theta)
+        if self.loop is None:
+            num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, self.feedback, self.lag)
+            return direct_response(num, den, freq_hz, self.dt, delay)
+        # Inside the loop the delay is a first-order Pade section (a state, not a factor).
+        num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, self.feedback, self.lag, max(delay, 0.0))
+        t_dy, _, den_cl = lifted_response(num, den, self.loop, freq_hz, self.dt)
+        return t_dy, den_cl
+
+    def bounds(self, initial: ModalGuess) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Keep the search near the guess and below Nyquist: a lost search fails loudly."""
+        nyquist = 0.5 / self.dt
+        f_low, f_high = 0.5 * initial.resonance_hz, min(2.0 * initial.resonance_hz, nyquist)
+        low = [math.log(initial.j_total / 20.0), math.log(f_low)]
+        high = [math.log(initial.j_total * 20.0), math.log(f_high)]
+        if self.feedback == "motor":
+            low.append(math.log(1e-3))
+            high.append(math.log(100.0))
+        low += [math.log(1e-4), -1.0 if self.loop is None else 0.0]
+        high += [math.log(0.7), _MAX_DELAY_SAMPLES]
+        return np.array(low), np.array(high)
+
+
+def _ci_log(value_log: float, var: float) -> tuple[float, float]:
+    half = _Z95 * math.sqrt(max(var, 0.0))
+    return (math.exp(value_log - half), math.exp(value_log + half))
+
+
+def _summarise(
+    model: _Model, theta: NDArray[np.float64], cov: NDArray[np.float64], rms_rel: float
+) -> TwoMassFit:
+    params = model.params(theta)
+    idx = {name: i for i, name in enumerate(model.names)}
+    warnings: list[str] = []
+
+    def var(**grad: float) -> float:
+        g = np.zeros(len(model.names))
+        for name, value in grad.items():
+            g[idx[name]] = value
+        return float(g @ cov @ g)
+
+    ln_f = float(theta[idx["ln_resonance_hz"]])
+    f_ci = _ci_log(ln_f, var(ln_resonance_hz=1.0))
+    zeta_var = var(ln_zeta_p=1.0)
+    nan2 = (math.nan, math.nan)
+    if model.feedback == "motor":
+        q = params.jl / params.jm
+        d_ln_rr = 0.5 * q / (1.0 + q)
+        rr_ci = _ci_log(math.log(params.resonance_ratio), var(ln_jl_over_jm=d_ln_rr))
+        fz_ci = _ci_log(
+            math.log(params.antiresonance_hz), var(ln_resonance_hz=1.0, ln_jl_over_jm=-d_ln_rr)
+        )
+        fz = params.antiresonance_hz
+    else:
+        rr_ci, fz_ci, fz = nan2, nan2, math.nan
+        warnings.append(
+            f"Rr cannot be identified from a load-side sensor; Jm and Jl assume "
+            f"Rr = {model.ratio:.3g}"
+        )
+    zeta_ci = _ci_log(math.log(params.zeta_p), zeta_var)
+    if zeta_ci[1] > 1.5 * zeta_ci[0]:
+        warnings.append(
+            f"damping poorly determined: zeta_p = {params.zeta_p:.3g}, 95% interval "
+            f"{zeta_ci[0]:.3g} to {zeta_ci[1]:.3g}; excite longer or more strongly"
+        )
+    delay = model.delay_s(theta)
+    delay_half = _Z95 * math.sqrt(max(var(delay_samples=1.0), 0.0)) * model.dt
+    return TwoMassFit(
+        params=params,
+        feedback=model.feedback,
+        delay_s=delay,
+        delay_ci_s=(delay - delay_half, delay + delay_half),
+        lag_pole_rad_s=model.lag,
+        sample_period_s=model.dt,
+        speed_loop=model.loop,
+        resonance_hz=params.resonance_hz,
+        resonance_ci_hz=f_ci,
+        antiresonance_hz=fz,
+        antiresonance_ci_hz=fz_ci,
+        zeta_p=params.zeta_p,
+        zeta_p_ci=zeta_ci,
+        t_osc_s=params.t_osc_s,
+        t_osc_ci_s=(1.0 / f_ci[1], 1.0 / f_ci[0]),
+        resonance_ratio=params.resonance_ratio,
+        resonance_ratio_ci=rr_ci,
+        j_total=params.j_total,
+        j_total_ci=_ci_log(float(theta[0]), var(ln_j_total=1.0)),
+        rms_residual=rms_rel,
+        parameter_names=model.names,
+        covariance=cov,
+        warnings=tuple(warnings),
+    )
+
+
+def _covariance(result: optimize.OptimizeResult, dof: int) -> NDArray[np.float64]:
+    """s^2 (J^T J)^-1 over the free parameters; one held at a bound gets zero variance."""
+    jac = np.asarray(result.jac, dtype=np.float64)
+    free = np.asarray(result.active_mask) == 0
+    s2 = 2.0 * float(result.cost) / max(dof, 1)
+    cov = np.zeros((jac.shape[1], jac.shape[1]))
+    jf = jac[:, free]
+    cov[np.ix_(free, free)] = np.linalg.pinv(jf.T @ jf) * s2
+    return cov
+
+
+def _fit_band(band_hz: tuple[float, float] | None, sample_period_s: float) -> tuple[float, float]:
+    nyquist = 0.5 / sample_period_s
+    if band_hz is None:
+        return (0.0, 0.9 * nyquist)
+    low, high = float(band_hz[0]), float(band_hz[1])
+    if not 0.0 <= low < high:
+        raise InvalidSignalError(f"band must satisfy 0 <= f1 < f2, got ({low}, {high}) Hz")
+    return (low, min(high, nyquist))
+
+
+def _cost(fun: Residual, theta: NDArray[np.float64]) -> float:
+    try:
+        r = fun(theta)
+    except (ValueError, np.linalg.LinAlgError):
+        return math.inf
+    value = float(r @ r)
+    return value if math.isfinite(value) else math.inf
+
+
+def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[np.float64]]:
+    """The best few (resonance, damping, delay) grid points around the guess.
+
+    A weakly damped mode makes the cost surface narrow in frequency: local
+    search alone can lock onto a neighbouring bin.
+    """
+    span = max(0.01, 3.0 * initial.zeta_p)
+    ratios = [initial.resonance_ratio]
+    if model.feedback == "motor":
+        ratios += [1.15, 1.6, 2.5]
+    scored: list[tuple[float, NDArray[np.float64]]] = []
+    for f in initial.resonance_hz * (1.0 + np.linspace(-span, span, 13)):
+        for zeta in (0.003, 0.01, 0.03):
+            for ratio in ratios:
+                for delay in (0.0, 1.0):
+                    guess = ModalGuess(initial.j_total, float(f), zeta, ratio)
+                    theta = model.start(guess, delay)
+                    scored.append((_cost(fun, theta), theta))
+    scored.sort(key=lambda item: item[0])
+    return [theta for cost, theta in scored[:3] if math.isfinite(cost)]
+
+
+def _solve(fun: Residual, model: _Model, initial: ModalGuess) -> optimize.OptimizeResult:
+    best: optimize.OptimizeResult | None = None
+    low, high = model.bounds(initial)
+    for theta in _starts(fun, model, initial):
+        theta = np.clip(theta, low + 1e-9, high - 1e-9)
+        try:
+            result = optimize.least_squares(
+                fun, theta, bounds=(low, high), method="trf", x_scale="jac", max_nfev=100
+            )
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if best is None or result.cost < best.cost:
+            best = result
+    if best is None:
+        raise IdentificationError(
+            "the two-mass model fit failed from every start; check the data and the guess"
+        )
+    return best
+
+
+def fit_two_mass(
+    frf: Frf,
+    *,
+    initial: ModalGuess,
+    feedback: str = "motor",
+    band_hz: tuple[float, float] | None = None,
+    lag_pole_rad_s: float | None = None,
+    resonance_ratio: float = math.sqrt(2.0),
+    coherence_min: float = 0.5,
+) -> TwoMassFit:
+    """Weighted nonlinear least squares of the two-mass model on a measured FRF.
+
+    Bins are weighted by their standard deviation (``frf.relative_std``); bins
+    below ``coherence_min`` are left out. The model is the plant discretised
+    with a zero-order hold at ``frf.sample_period_s``, times the optional known
+    current-loop lag, times an effective delay. A Welch FRF smears a mode
+    narrower than its bins (its damping comes out high): prefer
+    :func:`fit_two_mass_records` on the raw records then.
+
+    Parameters
+    ----------
+    frf : Frf
+        Speed per torque, (rad/s)/(N m).
+    initial : ModalGuess
+        Starting point (e.g. from :func:`identification.resonance.find_resonances`).
+    feedback : {"motor", "load"}
+        Which speed was measured.
+    band_hz : tuple of float, optional
+        Fitted band, Hz (default: DC to 0.9 Nyquist).
+    lag_pole_rad_s : float, optional
+        Known double real pole of the current loop, rad/s.
+    resonance_ratio : float
+        Rr assumed with a load-side sensor (not identifiable there).
+    coherence_min : float
+        Bins below this coherence are not fitted.
+
+    Returns
+    -------
+    TwoMassFit
+
+    Raises
+    ------
+    InsufficientDataError
+        Too few coherent bins in the band.
+    """
+    low, high = _fit_band(band_hz, frf.sample_period_s)
+    keep = (frf.freq_hz >= low) & (frf.freq_hz <= high) & (frf.coherence >= coherence_min)
+    keep &= np.isfinite(frf.response)
+    model = _Model(feedback, frf.sample_period_s, lag_pole_rad_s, resonance_ratio)
+    if keep.sum() < 2 * len(model.names):
+        raise InsufficientDataError(
+            f"only {int(keep.sum())} bins with coherence >= {coherence_min} in "
+            f"{low:g}-{high:g} Hz; excite more strongly or longer"
+        )
+    freq, meas = frf.freq_hz[keep], frf.response[keep]
+    sigma = np.maximum(frf.relative_std[keep], 1e-3) * np.abs(meas)
+
+    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        err = (model.response(theta, freq)[0] - meas) / sigma
+        return np.concatenate([err.real, err.imag])
+
+    result = _solve(residual, model, initial)
+    dof = 2 * freq.size - len(model.names)
+    rms = math.sqrt(float(np.mean(np.abs(result.fun) ** 2)) * 2.0) / math.sqrt(
+        2.0 * float(np.mean(np.abs(meas / sigma) ** 2))
+    )
+    return _summarise(model, result.x, _covariance(result, dof), rms)
+
+
+def _blocks(signal: NDArray[np.float64], block: int) -> NDArray[np.float64]:
+    n_blocks = max(1, signal.size // block)
+    length = signal.size // n_blocks
+    return signal[: n_blocks * length].reshape(n_blocks, length)
+
+
+def fit_two_mass_records(
+    torque_nm: ArrayLike,
+    speed_rad_s: ArrayLike,
+    sample_period_s: float,
+    *,
+    initial: ModalGuess,
+    feedback: str = "motor",
+    injected_nm: ArrayLike | None = None,
+    speed_loop: SpeedLoop | None = None,
+    band_hz: tuple[float, float] | None = None,
+    lag_pole_rad_s: float | None = None,
+    resonance_ratio: float = math.sqrt(2.0),
+    block_samples: int = _BLOCK_SAMPLES,
+) -> TwoMassFit:
+    """Fit the two-mass model to a torque/speed record, transient included.
+
+    The DFT of a finite record obeys Y(k) = G(z_k) X(k) + I(z_k) / A(z_k)
+    exactly for a discrete system G = B / A: the second term is the transient
+    (initial minus final state) that no window removes from a mode ringing
+    longer than the record. It is fitted with the model (by linear
+    projection), so weakly damped modes are not smeared and any excitation
+    works. Long records are cut into blocks of ``block_samples``, fitted jointly.
+
+    Closed loop: with ``injected_nm`` and ``speed_loop`` the model is the whole
+    speed loop (PI at its control period acting inside each capture period,
+    which no sampled torque demand shows) from the injected offset to the
+    speed; the injected offset is independent of the sensor noise, so the
+    estimate is unbiased. Without them, closed-loop data are fitted directly
+    from the torque demand; the loop's action between samples then adds
+    apparent damping (a warning says so when ``injected_nm`` differs from the
+    torque).
+
+    Parameters
+    ----------
+    torque_nm : array_like, shape (n,)
+        Total torque demand u, N m.
+    speed_rad_s : array_like, shape (n,)
+        Measured speed y, rad/s (setpoint and drift need no removal).
+    sample_period_s : float
+        Capture period, s.
+    initial : ModalGuess
+        Starting point.
+    feedback : {"motor", "load"}
+        Which speed was measured (and, in closed loop, fed back).
+    injected_nm : array_like, shape (n,), optional
+        Injected torque offset d, N m.
+    speed_loop : SpeedLoop, optional
+        The drive's speed controller during the experiment.
+    band_hz : tuple of float, optional
+        Fitted band, Hz (default: DC to 0.9 Nyquist).
+    lag_pole_rad_s : float, optional
+        Known double real pole of the current loop, rad/s (else the effective
+        delay absorbs it, less well).
+    resonance_ratio : float
+        Rr assumed with a load-side sensor.
+    block_samples : int
+        Block length for long records, samples.
+
+    Returns
+    -------
+    TwoMassFit
+    """
+    dt = check_period(sample_period_s)
+    u = as_signal(torque_nm, "torque demand")
+    y = as_signal(speed_rad_s, "speed")
+    same_length(torque=u, speed=y)
+    notes: list[str] = []
+    x = u
+    loop = None
+    if injected_nm is not None:
+        d = as_signal(injected_nm, "injected torque")
+        same_length(torque=u, injected=d)
+        closed = not np.allclose(d, u, atol=1e-9 * float(np.max(np.abs(u))))
+        if closed and speed_loop is not None:
+            x, loop = d, speed_loop
+        elif closed:
+            notes.append(
+                "closed-loop data fitted without the speed-loop gains: the loop's action "
+                "between samples makes the damping look higher than it is"
+            )
+    low, high = _fit_band(band_hz, dt)
+    xb, yb = _blocks(x - x.mean(), block_samples), _blocks(y - y.mean(), block_samples)
+    n = xb.shape[1]
+    freq_all = np.fft.rfftfreq(n, dt)
+    keep = (freq_all > low) & (freq_all <= high)
+    model = _Model(feedback, dt, lag_pole_rad_s, resonance_ratio, loop)
+    if keep.sum() < 4 * len(model.names):
+        raise InsufficientDataError(
+            f"{n} samples give only {int(keep.sum())} bins in {low:g}-{high:g} Hz; record longer"
+        )
+    freq = freq_all[keep]
+    xf = np.fft.rfft(xb, axis=1)[:, keep].T  # (bins, blocks)
+    yf = np.fft.rfft(yb, axis=1)[:, keep].T
+    scale = float(np.sqrt(np.mean(np.abs(yf) ** 2)))
+    xf, yf = xf / scale, yf / scale
+    z_inv = np.exp(-2j * np.pi * freq * dt)
+
+    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        g, den = model.response(theta, freq)
+        err = yf - g[:, None] * xf
+        # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
+        a = np.polyval(den[::-1], z_inv)
+        basis = z_inv[:, None] ** np.arange(den.size) / a[:, None]
+        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]))
+        e = np.concatenate([err.real, err.imag])
+        return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
+
+    result = _solve(residual, model, initial)
+    n_res = result.fun.size
+    n_transient = model.response(result.x, freq[:1])[1].size * xb.shape[0]
+    dof = n_res - len(model.names) - n_transient
+    rms = math.sqrt(float(np.mean(result.fun**2)) * 2.0)  # data RMS is 1 after scaling
+    fit = _summarise(model, result.x, _covariance(result, dof), rms)
+    if notes:
+        fit = _with_warnings(fit, notes)
+    return fit
+
+
+def _with_warnings(fit: TwoMassFit, notes: list[str]) -> TwoMassFit:
+    from dataclasses import replace
+
+    return replace(fit, warnings=(*notes, *fit.warnings))

@@ -14,6 +14,10 @@ from types import FrameType
 import click
 
 from tuner import __version__
+from tuner.cmd_report import report
+from tuner.cmd_runs import runs
+from tuner.cmd_sim import sim
+from tuner.cmd_status import status
 from tuner.errors import EXIT_INTERRUPTED, exit_code_for, one_line_message
 
 
@@ -27,6 +31,14 @@ def cli(debug: bool) -> None:
     verify the gain margin, on a CAN bus (--interface/--channel) or against
     the virtual drive (--sim).
     """
+
+
+# Commands live one per module (tuner/cmd_*.py) and register here, once they work.
+# (registration block: one add_command line per command)
+cli.add_command(sim)
+cli.add_command(runs)
+cli.add_command(report)
+cli.add_command(status)
 
 
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:

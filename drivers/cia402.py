@@ -1,0 +1,829 @@
+"""The drive link: a CiA 402 drive seen through canopen.
+
+Public API (stable; tuner.session builds on it)
+------------------------------------------------
+``open_drive(*, interface=None, channel=None, bitrate=None, node=1, profile=None,
+sim=False, sim_plant=None, sim_state_file=None, listeners=(), timeout_s=2.0)``
+    Context manager yielding a connected :class:`Drive`. ``sim=True`` starts the
+    virtual drive on a private in-process ``virtual`` channel (lockstep timing);
+    otherwise the bus comes from :func:`drivers.bus.open_bus` (fixed-period timing).
+``connect_drive(bus, *, node=1, profile=None, listeners=(), timeout_s=2.0,
+lockstep=False, channel_label=None)``
+    The same on a bus the caller opened (tests, tools).
+``Drive``
+    ``identity`` (:class:`Identity`), ``profile`` (:class:`drivers.profile.Profile`),
+    ``read(name) -> float``, ``write(name, value)``, ``read_many(names) -> dict``,
+    ``write_many(mapping)``, ``has(name)``, ``store_parameters()``, ``nmt_state``,
+    ``statusword``, ``cia402_state``, ``mode``, ``faults`` (list of :class:`Fault`),
+    ``loop_structure`` (:class:`drivers.profile.LoopStructure`), ``rated_torque_nm``,
+    ``sample_period_s``, ``fault_reset()``, ``disable()``, ``quick_stop()``,
+    ``experiment(mode="velocity"|"torque", limits=SafetyLimits(...), max_lost_fraction=0.01)``
+    -> context manager yielding an :class:`drivers.experiment.Experiment` whose
+    ``run(target_velocity_rad_s=..., torque_offset_nm=..., target_torque_nm=...,
+    load_torque_nm=..., n_cycles=None, progress=None) -> Capture``. Leaving the
+    ``with`` block in any way ends in quick stop (on error) and disable.
+Errors: everything raised is a :class:`drivers.errors.DriveError` subclass
+(``ProfileError`` for bad names/values, ``SdoError`` with ``abort_code``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+from canopen.emcy import EmcyError
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from drivers.bus import open_bus, resolve_bus_config
+from drivers.codes import emcy_text, sdo_abort_text
+from drivers.errors import (
+    BusError,
+    DriveError,
+    DriveFaultError,
+    NodeNotFoundError,
+    NotADriveError,
+    SdoError,
+)
+from drivers.experiment import Experiment, SafetyLimits
+from drivers.od import build_object_dictionary
+from drivers.profile import DATA_TYPES, LoopStructure, Parameter, Profile, load_profile
+
+__all__ = [
+    "Drive",
+    "Fault",
+    "Identity",
+    "SafetyLimits",
+    "connect_drive",
+    "open_drive",
+    "state_from_statusword",
+]
+
+CIA402_PROFILE = 402
+HOST_HEARTBEAT_PERIOD_S = 0.1
+#: Heartbeat period asked of a drive that sends none (to know its NMT state), s.
+DRIVE_HEARTBEAT_PERIOD_S = 0.1
+#: The drive disables itself when the host's heartbeat is missing this long.
+CONSUMER_HEARTBEAT_TIME_S = 0.5
+MODES = {"velocity": 9, "torque": 10}
+MODE_NAMES = {9: "cyclic synchronous velocity", 10: "cyclic synchronous torque"}
+_STORE_SIGNATURE = 0x65766173  # "save"
+
+# CiA 402 statusword decoding: (mask, value, state), checked in order.
+_STATES: tuple[tuple[int, int, str], ...] = (
+    (0x4F, 0x00, "NOT READY TO SWITCH ON"),
+    (0x4F, 0x40, "SWITCH ON DISABLED"),
+    (0x6F, 0x21, "READY TO SWITCH ON"),
+    (0x6F, 0x23, "SWITCHED ON"),
+    (0x6F, 0x27, "OPERATION ENABLED"),
+    (0x6F, 0x07, "QUICK STOP ACTIVE"),
+    (0x4F, 0x0F, "FAULT REACTION ACTIVE"),
+    (0x4F, 0x08, "FAULT"),
+)
+CW_DISABLE_VOLTAGE = 0x0000
+CW_QUICK_STOP = 0x0002
+CW_SHUTDOWN = 0x0006
+CW_SWITCH_ON = 0x0007
+CW_ENABLE_OPERATION = 0x000F
+CW_FAULT_RESET = 0x0080
+
+
+def state_from_statusword(statusword: int) -> str:
+    """Name of the CiA 402 state a statusword reports (e.g. ``"OPERATION ENABLED"``)."""
+    for mask, value, name in _STATES:
+        if statusword & mask == value:
+            return name
+    return "UNKNOWN"
+
+
+@dataclass(frozen=True)
+class Identity:
+    """Who the drive is (0x1018 and 0x1000); ``None`` where the drive lacks a sub-index."""
+
+    vendor_id: int | None
+    product_code: int | None
+    revision: int | None
+    serial_number: int | None
+    device_type: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict for JSON."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One emergency message from the drive.
+
+    Attributes
+    ----------
+    code : int
+        EMCY error code (0 = fault cleared).
+    register : int
+        Error register (0x1001) sent with it.
+    text : str
+        ``0xXXXX (meaning)`` plus any text the drive put into the data bytes.
+    timestamp : float
+        Reception time, s (bus clock).
+    """
+
+    code: int
+    register: int
+    text: str
+    timestamp: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict for JSON."""
+        return asdict(self)
+
+
+class _HeartbeatProducer:
+    """The host's heartbeat (NMT operational), sent from a thread of this process.
+
+    Not ``send_periodic``: a periodic task may live outside the process (a
+    python-can-remote server, a SocketCAN BCM) and outlast a crashed host, and
+    the drive must notice exactly that.
+    """
+
+    def __init__(self, network: canopen.Network, host_id: int, period_s: float) -> None:
+        self._network = network
+        self._cob_id = 0x700 + host_id
+        self._period_s = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, name=f"servotune-heartbeat-{host_id}", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            with contextlib.suppress(Exception):  # a bus error shows up in the next SDO
+                self._network.send_message(self._cob_id, b"\x05")
+            self._stop.wait(self._period_s)
+
+    def stop(self) -> None:
+        """Stop sending (returns when the thread has ended)."""
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+
+def _emcy_to_fault(emcy: EmcyError) -> Fault:
+    text = emcy_text(emcy.code)
+    vendor = bytes(emcy.data).rstrip(b"\x00")
+    if vendor and all(32 <= b < 127 for b in vendor):
+        text += f": {vendor.decode('ascii')}"
+    elif vendor:
+        text += f" [data {vendor.hex()}]"
+    return Fault(emcy.code, emcy.register, text, float(emcy.timestamp or time.time()))
+
+
+class Drive:
+    """A connected CiA 402 drive. Create it with :func:`open_drive` or :func:`connect_drive`.
+
+    Attributes
+    ----------
+    network : canopen.Network
+        The canopen network (its bus, notifier and listeners).
+    node : canopen.RemoteNode
+        The drive as a canopen node (SDO client, NMT, EMCY consumer).
+    node_id : int
+        CANopen node id.
+    host_id : int
+        Node id the host's heartbeat uses.
+    profile : Profile
+        The drive profile in use.
+    identity : Identity
+        Identity and device type read on connect.
+    channel_label : str
+        Bus and channel, for messages.
+    lockstep : bool
+        True when experiments wait for every cycle's TPDOs before the next
+        SYNC (in-process virtual drive); False for a fixed SYNC period.
+    """
+
+    def __init__(
+        self,
+        network: canopen.Network,
+        node: canopen.RemoteNode,
+        profile: Profile,
+        *,
+        channel_label: str,
+        lockstep: bool,
+        timeout_s: float,
+        request_heartbeat: bool = True,
+    ) -> None:
+        self.network = network
+        self.node = node
+        self.node_id: int = node.id  # type: ignore[assignment]
+        self.host_id = 127 if node.id != 127 else 126
+        self.profile = profile
+        self.channel_label = channel_label
+        self.lockstep = lockstep
+        self.timeout_s = timeout_s
+        self._faults: list[Fault] = []
+        self._fault_listeners: list[Callable[[Fault], None]] = []
+        self._lock = threading.Lock()
+        self._heartbeat_task: _HeartbeatProducer | None = None
+        self._rated_torque_nm: float | None = None
+        self._producer_ms: int | None = None
+        self._request_heartbeat = request_heartbeat
+        self._nmt_commanded = False
+        self.identity = self._wait_and_identify()
+        # Read now so that range checks of torque parameters never need the bus.
+        with contextlib.suppress(DriveError):
+            self._rated_torque_nm = self.rated_torque_nm
+        node.emcy.add_callback(self._on_emcy)
+
+    # -- connection -------------------------------------------------------------------------
+
+    def _wait_and_identify(self) -> Identity:
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                device_type = int(self._upload(self.profile.parameter("device_type")))
+                break
+            except (SdoError, NodeNotFoundError) as exc:
+                if isinstance(exc, SdoError) and exc.abort_code is not None:
+                    raise
+                if time.monotonic() >= deadline:
+                    raise NodeNotFoundError(
+                        f"no response from node {self.node_id} on {self.channel_label} "
+                        f"within {self.timeout_s:g} s"
+                    ) from None
+                time.sleep(0.05)
+        if device_type & 0xFFFF != CIA402_PROFILE:
+            raise NotADriveError(
+                f"node {self.node_id} on {self.channel_label} is not a CiA 402 drive "
+                f"(device type 0x{device_type:08X}, profile {device_type & 0xFFFF})"
+            )
+        values: list[int | None] = []
+        for name in ("vendor_id", "product_code", "revision", "serial_number"):
+            try:
+                values.append(int(self._upload(self.profile.parameter(name))))
+            except SdoError:
+                values.append(None)
+        return Identity(values[0], values[1], values[2], values[3], device_type)
+
+    def start_heartbeat(self) -> None:
+        """Produce the host heartbeat and make the drive watch it (0x1016:1).
+
+        A drive that produces no heartbeat of its own (0x1017 = 0) is asked for
+        one, so that :attr:`nmt_state` is what the drive says; both settings
+        are undone on :meth:`close` and kept out of :meth:`store_parameters`.
+        """
+        if self._heartbeat_task is None:
+            self._heartbeat_task = _HeartbeatProducer(
+                self.network, self.host_id, HOST_HEARTBEAT_PERIOD_S
+            )
+        consumer = (self.host_id << 16) | round(CONSUMER_HEARTBEAT_TIME_S * 1000)
+        self._download(self.profile.parameter("consumer_heartbeat"), consumer)
+        producer = self.profile.parameter("producer_heartbeat_s")
+        if self._producer_ms is None:
+            self._producer_ms = int(self._upload(producer))
+        if self._producer_ms == 0 and self._request_heartbeat:
+            self._download(producer, round(DRIVE_HEARTBEAT_PERIOD_S * 1000))
+            with contextlib.suppress(Exception):  # the state is then known after one period
+                self.node.nmt.wait_for_heartbeat(2 * DRIVE_HEARTBEAT_PERIOD_S)
+
+    def _release_drive(self) -> None:
+        """Undo what :meth:`start_heartbeat` set in the drive."""
+        self._download(self.profile.parameter("consumer_heartbeat"), 0)
+        if self._producer_ms == 0 and self._request_heartbeat:
+            self._download(self.profile.parameter("producer_heartbeat_s"), 0)
+
+    def stop_heartbeat(self, *, release_drive: bool = True) -> None:
+        """Stop the host heartbeat; with ``release_drive`` first tell the drive not to watch it.
+
+        ``release_drive=False`` is what a crashed host looks like to the drive.
+        """
+        if release_drive:
+            with contextlib.suppress(DriveError):
+                self._release_drive()
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+            self._heartbeat_task = None
+
+    def close(self) -> None:
+        """Stop the heartbeat (releasing the drive's watch) and leave the bus to the caller."""
+        self.stop_heartbeat(release_drive=True)
+
+    # -- EMCY -------------------------------------------------------------------------------
+
+    def _on_emcy(self, emcy: EmcyError) -> None:
+        fault = _emcy_to_fault(emcy)
+        with self._lock:
+            self._faults.append(fault)
+            listeners = list(self._fault_listeners)
+        for listener in listeners:
+            listener(fault)
+
+    def add_fault_listener(self, callback: Callable[[Fault], None]) -> None:
+        """Call ``callback(fault)`` from the receive thread on every EMCY."""
+        with self._lock:
+            self._fault_listeners.append(callback)
+
+    def remove_fault_listener(self, callback: Callable[[Fault], None]) -> None:
+        """Undo :meth:`add_fault_listener`."""
+        with self._lock, contextlib.suppress(ValueError):
+            self._fault_listeners.remove(callback)
+
+    @property
+    def faults(self) -> list[Fault]:
+        """Every EMCY received since connecting, oldest first."""
+        with self._lock:
+            return list(self._faults)
+
+    # -- typed parameter access -------------------------------------------------------------
+
+    def has(self, name: str) -> bool:
+        """True when the profile maps the logical parameter ``name``."""
+        return self.profile.has(name)
+
+    def _sdo_error(self, action: str, param: Parameter, exc: Exception) -> DriveError:
+        if isinstance(exc, SdoAbortedError):
+            return SdoError(
+                f"{action} {param.name} ({param.address}) on node {self.node_id}: "
+                f"SDO abort {sdo_abort_text(exc.code)}",
+                abort_code=exc.code,
+            )
+        if isinstance(exc, SdoCommunicationError):
+            return NodeNotFoundError(
+                f"no response from node {self.node_id} on {self.channel_label} "
+                f"({action} {param.name} {param.address}): {exc}"
+            )
+        return BusError(f"{action} {param.name} on {self.channel_label} failed: {exc}")
+
+    def _upload(self, param: Parameter) -> float | int:
+        fmt = "<" + DATA_TYPES[param.type][0]
+        try:
+            data = self.node.sdo.upload(param.index, param.subindex)
+        except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as exc:
+            raise self._sdo_error("reading", param, exc) from None
+        size = struct.calcsize(fmt)
+        if len(data) < size:
+            raise SdoError(
+                f"reading {param.name} ({param.address}): {len(data)} bytes, expected {size}"
+            )
+        value: float | int = struct.unpack(fmt, bytes(data[:size]))[0]
+        return value
+
+    def _download(self, param: Parameter, raw: float | int) -> None:
+        fmt = "<" + DATA_TYPES[param.type][0]
+        data = struct.pack(fmt, raw)
+        try:
+            self.node.sdo.download(param.index, param.subindex, data)
+        except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as exc:
+            raise self._sdo_error("writing", param, exc) from None
+
+    @property
+    def rated_torque_nm(self) -> float:
+        """Motor rated torque from 0x6076, N m (read once)."""
+        if self._rated_torque_nm is None:
+            param = self.profile.parameter("rated_torque_nm")
+            value = param.from_raw(self._upload(param))
+            if value <= 0.0:
+                raise DriveError(f"node {self.node_id} reports a rated torque of {value} N m")
+            self._rated_torque_nm = value
+        return self._rated_torque_nm
+
+    def _rated_for(self, param: Parameter) -> float | None:
+        return self.rated_torque_nm if param.relative_to else None
+
+    def read(self, name: str) -> float:
+        """Read a logical parameter in SI units.
+
+        Raises
+        ------
+        ProfileError
+            The profile does not map ``name``.
+        SdoError
+            The drive refused (abort code and its CiA 301 meaning in the message).
+        """
+        param = self.profile.parameter(name)
+        return param.from_raw(self._upload(param), self._rated_for(param))
+
+    def read_raw(self, name: str) -> float | int:
+        """Read a logical parameter's raw object value (no scaling)."""
+        return self._upload(self.profile.parameter(name))
+
+    def write(self, name: str, value: float) -> None:
+        """Write a logical parameter in SI units, after checking range and type.
+
+        Raises
+        ------
+        ProfileError
+            Unknown name, read-only, or value outside the profile's range (nothing is sent).
+        SdoError
+            The drive refused it.
+        """
+        param = self.profile.parameter(name)
+        raw = param.to_raw(float(value), self._rated_for(param))
+        self._download(param, raw)
+
+    def read_many(self, names: Iterable[str]) -> dict[str, float]:
+        """Read several logical parameters; ``ProfileError`` names every one the profile lacks."""
+        wanted = list(names)
+        self.profile.require(wanted)
+        return {name: self.read(name) for name in wanted}
+
+    def write_many(self, values: Mapping[str, float]) -> None:
+        """Check every value first, then write them in order."""
+        params = self.profile.require(values)
+        raws = [p.to_raw(float(values[p.name]), self._rated_for(p)) for p in params]
+        for param, raw in zip(params, raws, strict=True):
+            self._download(param, raw)
+
+    def store_parameters(self) -> None:
+        """Make the drive keep its parameters over a restart (0x1010:1 "save").
+
+        The host's consumer heartbeat entry is a property of this session, not
+        of the drive, so it is cleared while storing and set again afterwards.
+        """
+        watching = self._heartbeat_task is not None
+        if watching:
+            self._release_drive()
+        try:
+            self._download(self.profile.parameter("store_all"), _STORE_SIGNATURE)
+        finally:
+            if watching:
+                self.start_heartbeat()
+
+    # -- state ------------------------------------------------------------------------------
+
+    @property
+    def nmt_state(self) -> str:
+        """NMT state from the drive's heartbeat, else as last commanded (``"OPERATIONAL"``...)."""
+        if getattr(self.node.nmt, "timestamp", None) is None and not self._nmt_commanded:
+            return "UNKNOWN (the drive sends no heartbeat)"
+        return str(self.node.nmt.state)
+
+    def set_nmt(self, state: str) -> None:
+        """Command an NMT state (``"OPERATIONAL"``, ``"PRE-OPERATIONAL"``, ...)."""
+        try:
+            self.node.nmt.state = state
+            self._nmt_commanded = True
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"sending NMT {state} on {self.channel_label} failed: {exc}") from None
+
+    @property
+    def statusword(self) -> int:
+        """CiA 402 statusword (0x6041), read now."""
+        return int(self.read_raw("statusword"))
+
+    @property
+    def cia402_state(self) -> str:
+        """CiA 402 state name, read now."""
+        return state_from_statusword(self.statusword)
+
+    @property
+    def mode(self) -> str:
+        """Mode of operation display (0x6061) as text."""
+        value = int(self.read_raw("modes_display"))
+        return MODE_NAMES.get(value, f"mode {value}")
+
+    @property
+    def sample_period_s(self) -> float:
+        """Communication cycle period (0x1006): the time one SYNC advances, s."""
+        return self.read("cycle_period_s")
+
+    @property
+    def loop_structure(self) -> LoopStructure:
+        """The drive's loop structure from the profile, reading objects it names."""
+        values: dict[str, float] = {}
+        for key in ("control_period_s", "current_loop_pole_rad_s", "computation_delay_samples"):
+            source = self.profile.loop.get(key)
+            if source is None:
+                raise DriveError(f"profile {self.profile.name!r} does not state [loop] {key}")
+            values[key] = self.read(source) if isinstance(source, str) else float(source)
+        return LoopStructure(
+            control_period_s=values["control_period_s"],
+            current_loop_pole_rad_s=values["current_loop_pole_rad_s"],
+            computation_delay_samples=round(values["computation_delay_samples"]),
+            fir_realisation=self.profile.fir_realisation,
+        )
+
+    def controlword(self, value: int) -> None:
+        """Write the controlword (0x6040) over SDO."""
+        self._download(self.profile.parameter("controlword"), value)
+
+    def wait_state(self, wanted: str | Sequence[str], timeout_s: float | None = None) -> str:
+        """Poll the statusword until the drive is in one of ``wanted``.
+
+        Raises
+        ------
+        DriveFaultError
+            The drive went to FAULT instead (message has the last EMCY).
+        DriveError
+            Timeout.
+        """
+        targets = (wanted,) if isinstance(wanted, str) else tuple(wanted)
+        deadline = time.monotonic() + (timeout_s if timeout_s is not None else self.timeout_s)
+        while True:
+            state = self.cia402_state
+            if state in targets:
+                return state
+            if state == "FAULT" and "FAULT" not in targets:
+                raise DriveFaultError(f"node {self.node_id} is in FAULT: {self.fault_text()}")
+            if time.monotonic() > deadline:
+                raise DriveError(
+                    f"node {self.node_id} stayed in {state}, expected {' or '.join(targets)}"
+                )
+            time.sleep(0.002)
+
+    def fault_text(self) -> str:
+        """The last EMCY text, or the error code 0x603F if no EMCY was seen."""
+        faults = [f for f in self.faults if f.code != 0]
+        if faults:
+            return faults[-1].text
+        try:
+            return emcy_text(int(self.read_raw("error_code")))
+        except DriveError:
+            return "no error code available"
+
+    def fault_reset(self) -> None:
+        """Clear a fault (controlword bit 7 rising edge) and wait for SWITCH ON DISABLED."""
+        self.controlword(CW_DISABLE_VOLTAGE)
+        self.controlword(CW_FAULT_RESET)
+        self.wait_state("SWITCH ON DISABLED")
+        self.controlword(CW_DISABLE_VOLTAGE)
+
+    def enable(self, mode: str) -> None:
+        """Select ``mode`` and walk the state machine to OPERATION ENABLED."""
+        if mode not in MODES:
+            raise DriveError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
+        state = self.cia402_state
+        if state == "FAULT":
+            raise DriveFaultError(
+                f"node {self.node_id} is in FAULT ({self.fault_text()}); reset the fault first"
+            )
+        self._download(self.profile.parameter("modes_of_operation"), MODES[mode])
+        if state != "OPERATION ENABLED":
+            self.controlword(CW_SHUTDOWN)
+            self.wait_state("READY TO SWITCH ON")
+            self.controlword(CW_SWITCH_ON)
+            self.wait_state("SWITCHED ON")
+            self.controlword(CW_ENABLE_OPERATION)
+            self.wait_state("OPERATION ENABLED")
+
+    def disable(self) -> None:
+        """Disable voltage: the drive goes to SWITCH ON DISABLED (no torque)."""
+        self.controlword(CW_DISABLE_VOLTAGE)
+
+    def quick_stop(self) -> None:
+        """Quick stop command, then disable voltage."""
+        try:
+            self.controlword(CW_QUICK_STOP)
+        finally:
+            self.controlword(CW_DISABLE_VOLTAGE)
+
+    # -- experiments ------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def experiment(
+        self,
+        mode: str = "velocity",
+        limits: SafetyLimits | None = None,
+        *,
+        max_lost_fraction: float = 0.01,
+        lockstep: bool | None = None,
+        reset_fault: bool = False,
+    ) -> Iterator[Experiment]:
+        """Enable the drive for an experiment; the only way to move the axis.
+
+        Parameters
+        ----------
+        mode : {"velocity", "torque"}
+            Cyclic synchronous velocity or torque mode.
+        limits : SafetyLimits, optional
+            Torque clamp and speed/travel windows (defaults: see SafetyLimits).
+        max_lost_fraction : float
+            Fail when more than this fraction of cycles is lost.
+        lockstep : bool, optional
+            Override the drive link's timing (default: :attr:`lockstep`).
+        reset_fault : bool
+            Clear a pending fault before enabling.
+
+        Yields
+        ------
+        Experiment
+            Call :meth:`Experiment.run` (more than once if wanted).
+
+        Notes
+        -----
+        On any exit the drive is stopped: a clean exit sends zero setpoints and
+        disables; an exception, KeyboardInterrupt, EMCY or safety abort
+        first sends a quick stop. The exception is re-raised.
+        """
+        if reset_fault and self.cia402_state == "FAULT":
+            self.fault_reset()
+        exp = Experiment(
+            self,
+            mode,
+            limits or SafetyLimits(),
+            max_lost_fraction=max_lost_fraction,
+            lockstep=self.lockstep if lockstep is None else lockstep,
+        )
+        try:
+            exp.prepare()
+            self.enable(mode)
+            yield exp
+        except BaseException:
+            exp.shutdown(quick=True)
+            raise
+        exp.shutdown(quick=False)
+
+
+def _build_network(bus: can.BusABC, listeners: Sequence[can.Listener]) -> canopen.Network:
+    network = canopen.Network(bus)
+    # The notifier's receive timeout bounds how long disconnecting takes (default 1 s).
+    network.NOTIFIER_CYCLE = 0.05
+    if listeners:
+        network.listeners.extend(listeners)  # type: ignore[arg-type]
+        _tap_sent_frames(bus, listeners)
+    return network
+
+
+def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None:
+    """Hand every frame the host sends to ``listeners`` too (buses do not echo own frames)."""
+    original_send = bus.send
+
+    def send(msg: can.Message, timeout: float | None = None) -> None:
+        original_send(msg, timeout)
+        sent = can.Message(
+            timestamp=time.time(),
+            arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id,
+            is_remote_frame=msg.is_remote_frame,
+            dlc=msg.dlc,
+            data=msg.data,
+            is_rx=False,
+            channel=msg.channel,
+        )
+        for listener in listeners:
+            listener.on_message_received(sent)
+
+    # Instance attribute: canopen and python-can's thread-based periodic tasks call bus.send.
+    bus.send = send  # type: ignore[method-assign]
+
+
+@contextlib.contextmanager
+def connect_drive(
+    bus: can.BusABC,
+    *,
+    node: int = 1,
+    profile: Profile | str | Path | None = None,
+    listeners: Sequence[can.Listener] = (),
+    timeout_s: float = 2.0,
+    lockstep: bool = False,
+    channel_label: str | None = None,
+    request_heartbeat: bool = True,
+) -> Iterator[Drive]:
+    """Connect to the drive ``node`` on an open bus and yield a :class:`Drive`.
+
+    The bus is not shut down on exit (the caller opened it). See :func:`open_drive`;
+    ``request_heartbeat=False`` leaves a drive that sends no heartbeat (0x1017 = 0) so.
+    """
+    prof = profile if isinstance(profile, Profile) else load_profile(profile)
+    label = channel_label or f"{bus.channel_info}"
+    network = _build_network(bus, listeners)
+    network.connect()
+    drive: Drive | None = None
+    try:
+        remote = canopen.RemoteNode(node, build_object_dictionary(prof))
+        network.add_node(remote)
+        drive = Drive(
+            network,
+            remote,
+            prof,
+            channel_label=label,
+            lockstep=lockstep,
+            timeout_s=timeout_s,
+            request_heartbeat=request_heartbeat,
+        )
+        drive.start_heartbeat()
+        yield drive
+    finally:
+        if drive is not None:
+            drive.close()
+        network.bus = None  # the caller owns the bus: keep disconnect() from shutting it down
+        with contextlib.suppress(Exception):
+            network.disconnect()
+
+
+@contextlib.contextmanager
+def open_drive(
+    *,
+    interface: str | None = None,
+    channel: str | None = None,
+    bitrate: int | None = None,
+    node: int = 1,
+    profile: Profile | str | Path | None = None,
+    sim: bool = False,
+    sim_plant: str | Path | None = None,
+    sim_state_file: str | Path | None = None,
+    listeners: Sequence[can.Listener] = (),
+    timeout_s: float = 2.0,
+) -> Iterator[Drive]:
+    """Open the bus, connect to the drive and yield a :class:`Drive`.
+
+    Parameters
+    ----------
+    interface, channel, bitrate
+        python-can bus (``None`` defers to python-can's configuration).
+    node : int
+        Node id of the drive.
+    profile : Profile, str, pathlib.Path or None
+        Profile object, shipped name or TOML path; default ``virtual`` with
+        ``sim``, else ``generic-cia402``.
+    sim : bool
+        Start the virtual drive in this process on a private virtual channel.
+    sim_plant : path, optional
+        Plant TOML of the virtual drive (default plant otherwise).
+    sim_state_file : path, optional
+        Where the virtual drive keeps stored parameters (default: a temporary
+        directory removed on exit).
+    listeners : sequence of can.Listener
+        Receive every frame sent and received (for the archive).
+    timeout_s : float
+        How long to wait for the node to answer, s.
+
+    Raises
+    ------
+    BusError, NodeNotFoundError, NotADriveError, ProfileError
+    """
+    if sim:
+        with (
+            _sim_drive(node, sim_plant, sim_state_file) as bus,
+            connect_drive(
+                bus,
+                node=node,
+                profile=profile if profile is not None else "virtual",
+                listeners=listeners,
+                timeout_s=timeout_s,
+                lockstep=True,
+                channel_label="the in-process virtual bus",
+            ) as drive,
+        ):
+            yield drive
+        return
+    config = resolve_bus_config(interface, channel, bitrate)
+    bus = open_bus(interface, channel, bitrate)
+    label = f"{config['interface']} channel {config.get('channel')}"
+    try:
+        with connect_drive(
+            bus,
+            node=node,
+            profile=profile,
+            listeners=listeners,
+            timeout_s=timeout_s,
+            lockstep=False,
+            channel_label=label,
+            # python-can-remote 0.3.0 breaks a node's heartbeat producer when its
+            # data changes (CyclicSendTask.modify_data calls super(self)), so over
+            # a remote bus the drive is not asked for a heartbeat.
+            request_heartbeat=config["interface"] != "remote",
+        ) as drive:
+            yield drive
+    finally:
+        with contextlib.suppress(Exception):
+            bus.shutdown()
+
+
+def _stop_virtual(virtual: Any) -> None:
+    # VirtualDrive.stop() raises KeyError from canopen's remove_network() (it
+    # unsubscribed NMT itself): the node is stopped by then, so ignore it.
+    with contextlib.suppress(KeyError):
+        virtual.stop()
+
+
+@contextlib.contextmanager
+def _sim_drive(
+    node: int, plant_path: str | Path | None, state_file: str | Path | None
+) -> Iterator[can.BusABC]:
+    """Start the virtual drive on a private channel; yield the host's bus on it."""
+    from drivers.virtual.node import VirtualDrive  # imported late: only --sim needs it
+    from drivers.virtual.plant import default_plant, load_plant
+
+    channel = f"servotune-sim-{uuid.uuid4().hex}"
+    plant = load_plant(plant_path) if plant_path is not None else default_plant()
+    with contextlib.ExitStack() as stack:
+        if state_file is None:
+            tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="servotune-sim-"))
+            state_file = Path(tmp) / "virtual-drive-state.json"
+        node_bus = can.Bus(interface="virtual", channel=channel)
+        stack.callback(node_bus.shutdown)
+        virtual = VirtualDrive(node_bus, node_id=node, plant=plant, state_file=Path(state_file))
+        virtual.start()
+        stack.callback(_stop_virtual, virtual)
+        host_bus = can.Bus(interface="virtual", channel=channel)
+        stack.callback(host_bus.shutdown)
+        yield host_bus

@@ -1,0 +1,607 @@
+"""Experiments: setpoints out in RPDOs, samples in from TPDOs, one pair per SYNC cycle.
+
+Use it only through :meth:`drivers.cia402.Drive.experiment`, which enables the
+drive and guarantees quick stop and disable on every way out.
+
+Two timings. *Lockstep* (in-process virtual drive): the host sends the
+cycle's RPDOs, one SYNC, and waits for all of the cycle's TPDOs before the
+next; nothing is lost unless a frame is. *Fixed period* (real or remote bus):
+SYNC runs from ``send_periodic`` at the drive's cycle period; on each
+cycle's first TPDO the host sends the next setpoints, and since it cannot
+know which SYNC latched them the drive echoes the setpoints it applied in its
+TPDOs and those become the capture's inputs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import queue
+import struct
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from drivers.capture import Capture
+from drivers.errors import DriveError, DriveFaultError, ExperimentError, SafetyAbortError
+from drivers.profile import Parameter
+
+if TYPE_CHECKING:
+    from drivers.cia402 import Drive, Fault
+
+#: Statusword bits.
+SW_FAULT = 0x0008
+SW_OPERATION_ENABLED_MASK, SW_OPERATION_ENABLED = 0x6F, 0x27
+PDO_BITS = 64
+N_PDOS = 4
+LOCKSTEP_TIMEOUT_S = 0.1
+#: How long a quick stop may take before the drive is disabled anyway, s.
+QUICK_STOP_WAIT_S = 1.5
+CW_QUICK_STOP = 0x0002
+CW_DISABLE_VOLTAGE = 0x0000
+#: Fixed period: no cycle at all for this long means the bus or the drive is gone.
+STALL_TIMEOUT_S = 0.5
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Windows an experiment must stay inside; leaving one ends it with a quick stop.
+
+    Attributes
+    ----------
+    torque_nm : float or None
+        Torque offset and target torque are clamped to +-this, N m
+        (``None``: 10% of the drive's rated torque).
+    speed_rad_s : float
+        Largest measured speed magnitude allowed, rad/s (default 60 rad/s,
+        about 570 r/min).
+    travel_rad : float or None
+        Largest distance from the start position, rad (default 10 turns;
+        ``None`` for no travel limit).
+    """
+
+    torque_nm: float | None = None
+    speed_rad_s: float = 60.0
+    travel_rad: float | None = 20.0 * math.pi
+
+
+@dataclass
+class _Pdo:
+    """One PDO's layout: which signals at which position."""
+
+    number: int
+    cob_id: int
+    signals: list[tuple[str, Parameter]]
+    fmt: struct.Struct
+    factors: tuple[float, ...]
+
+
+def _pack(items: list[tuple[str, Parameter]], base_cob: int, node_id: int) -> list[_Pdo]:
+    """First-fit packing of signals into up to four 8-byte PDOs."""
+    groups: list[list[tuple[str, Parameter]]] = []
+    sizes: list[int] = []
+    for item in items:
+        bits = item[1].size_bits
+        for i, used in enumerate(sizes):
+            if used + bits <= PDO_BITS:
+                groups[i].append(item)
+                sizes[i] += bits
+                break
+        else:
+            groups.append([item])
+            sizes.append(bits)
+    if len(groups) > N_PDOS:
+        names = ", ".join(name for name, _ in items)
+        raise ExperimentError(f"the signals {names} do not fit into {N_PDOS} PDOs")
+    from drivers.profile import DATA_TYPES
+
+    pdos = []
+    for n, group in enumerate(groups):
+        fmt = struct.Struct("<" + "".join(DATA_TYPES[p.type][0] for _, p in group))
+        pdos.append(_Pdo(n + 1, base_cob + 0x100 * n + node_id, group, fmt, ()))
+    return pdos
+
+
+def _as_array(value: ArrayLike | None, n: int, name: str) -> NDArray[np.float64]:
+    arr = np.zeros(n) if value is None else np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        return np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ExperimentError(f"{name} has {arr.size} samples, the experiment has {n} cycles")
+    if not np.all(np.isfinite(arr)):
+        raise ExperimentError(f"{name} contains NaN or infinite values")
+    return arr
+
+
+class Experiment:
+    """An enabled drive ready to run setpoint sequences (see module docstring)."""
+
+    def __init__(
+        self,
+        drive: Drive,
+        mode: str,
+        limits: SafetyLimits,
+        *,
+        max_lost_fraction: float,
+        lockstep: bool,
+    ) -> None:
+        if mode not in ("velocity", "torque"):
+            raise ExperimentError(f"unknown mode {mode!r}; use 'velocity' or 'torque'")
+        self.drive = drive
+        self.mode = mode
+        self.limits = limits
+        self.max_lost_fraction = max_lost_fraction
+        self.lockstep = lockstep
+        self.torque_limit_nm = 0.0
+        self.sample_period_s = 0.0
+        self._rx: list[_Pdo] = []
+        self._tx: list[_Pdo] = []
+        self._faults: list[Fault] = []
+        self._sync_running = False
+        self._subscribed: list[tuple[int, Callable[..., None]]] = []
+
+    # -- set-up -----------------------------------------------------------------------------
+
+    def _signals(self) -> tuple[list[tuple[str, Parameter]], list[tuple[str, Parameter]]]:
+        prof = self.drive.profile
+        sig = prof.signals
+        rx_names = ["target_velocity_rad_s", "torque_offset_nm", "target_torque_nm"]
+        if "load_torque" in sig:
+            rx_names.append(sig["load_torque"])
+        rx = [(n if n in rx_names[:3] else "load_torque_nm", prof.parameter(n)) for n in rx_names]
+        tx = [
+            ("statusword", prof.parameter("statusword")),
+            ("speed_rad_s", prof.parameter(sig["speed"])),
+            ("torque_demand_nm", prof.parameter(sig["torque_demand"])),
+        ]
+        if "load_speed" in sig:
+            tx.append(("load_speed_rad_s", prof.parameter(sig["load_speed"])))
+        if not self.lockstep:
+            tx += [(f"echo:{name}", param) for name, param in rx]
+        if "position" in sig:
+            tx.append(("position_rad", prof.parameter(sig["position"])))
+        return rx, tx
+
+    def prepare(self) -> None:
+        """Configure the PDO mapping over SDO and zero the setpoints (drive still disabled)."""
+        drive = self.drive
+        rated = drive.rated_torque_nm
+        limit = self.limits.torque_nm if self.limits.torque_nm is not None else 0.1 * rated
+        if limit < 0:
+            raise ExperimentError(f"torque limit {limit} N m is negative")
+        self.torque_limit_nm = limit
+        self.sample_period_s = drive.sample_period_s
+        if self.sample_period_s <= 0:
+            raise ExperimentError(f"node {drive.node_id} reports a cycle period of 0 (0x1006)")
+        rx, tx = self._signals()
+        self._rx = _pack(rx, 0x200, drive.node_id)
+        self._tx = _pack(tx, 0x180, drive.node_id)
+        for pdo in (*self._rx, *self._tx):
+            pdo.factors = tuple(p.factor(rated if p.relative_to else None) for _, p in pdo.signals)
+        for name in ("target_velocity_rad_s", "torque_offset_nm", "target_torque_nm"):
+            drive.write(name, 0.0)
+        drive.set_nmt("PRE-OPERATIONAL")
+        self._map(drive.node.rpdo, self._rx)
+        self._map(drive.node.tpdo, self._tx)
+        drive.set_nmt("OPERATIONAL")
+        self._send_setpoints((0.0,) * len(rx))
+
+    def _map(self, maps: Any, layout: list[_Pdo]) -> None:
+        from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+        try:
+            for number in range(1, N_PDOS + 1):
+                pdo_map = maps[number]
+                pdo_map.clear()
+                mine = next((p for p in layout if p.number == number), None)
+                pdo_map.cob_id = (0x200 if maps is self.drive.node.rpdo else 0x180) + (
+                    0x100 * (number - 1) + self.drive.node_id
+                )
+                pdo_map.trans_type = 1
+                pdo_map.enabled = mine is not None
+                if mine is not None:
+                    for _, param in mine.signals:
+                        pdo_map.add_variable(param.index, param.subindex)
+                pdo_map.save()
+                if mine is not None:
+                    # canopen subscribed its own decoder; ours is faster and we need only one.
+                    self.drive.network.unsubscribe(pdo_map.cob_id, pdo_map.on_message)
+        except SdoAbortedError as exc:
+            from drivers.codes import sdo_abort_text
+            from drivers.errors import SdoError
+
+            raise SdoError(
+                f"node {self.drive.node_id} refused the PDO mapping: SDO abort "
+                f"{sdo_abort_text(exc.code)}",
+                abort_code=exc.code,
+            ) from None
+        except SdoCommunicationError as exc:
+            raise DriveError(f"PDO mapping on node {self.drive.node_id}: {exc}") from None
+
+    def _send_setpoints(self, values: tuple[float, ...]) -> None:
+        pos = 0
+        for pdo in self._rx:
+            k = len(pdo.signals)
+            raws = []
+            for (_, param), factor, v in zip(
+                pdo.signals, pdo.factors, values[pos : pos + k], strict=True
+            ):
+                raw = v / factor
+                raws.append(float(raw) if param.type == "REAL32" else round(raw))
+            pos += k
+            self.drive.network.send_message(pdo.cob_id, pdo.fmt.pack(*raws))
+
+    def _on_fault(self, fault: Fault) -> None:
+        if fault.code != 0:
+            self._faults.append(fault)
+
+    # -- running ----------------------------------------------------------------------------
+
+    def run(
+        self,
+        *,
+        target_velocity_rad_s: ArrayLike = 0.0,
+        torque_offset_nm: ArrayLike | None = None,
+        target_torque_nm: ArrayLike | None = None,
+        load_torque_nm: ArrayLike | None = None,
+        n_cycles: int | None = None,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> Capture:
+        """Run one setpoint sequence, one sample per SYNC cycle.
+
+        Parameters
+        ----------
+        target_velocity_rad_s : float or array_like, shape (n,)
+            Target velocity per cycle, rad/s (velocity mode).
+        torque_offset_nm : float or array_like, shape (n,), optional
+            Torque injected after the compensator, N m; clamped to the torque limit.
+        target_torque_nm : float or array_like, shape (n,), optional
+            Target torque (torque mode), N m; clamped to the torque limit.
+        load_torque_nm : float or array_like, shape (n,), optional
+            Load torque (needs a profile with a ``load_torque`` signal), N m.
+        n_cycles : int, optional
+            Number of cycles when every setpoint is a scalar.
+        progress : callable, optional
+            ``progress(done_cycles, total_cycles)``, called about 100 times.
+
+        Returns
+        -------
+        Capture
+
+        Raises
+        ------
+        SafetyAbortError
+            Speed or travel window left, or a setpoint outside the speed window.
+        DriveFaultError
+            EMCY or fault bit from the drive (message has the EMCY text).
+        ExperimentError
+            Too many lost cycles, or inconsistent setpoint arrays.
+        """
+        lengths = [
+            np.size(a)
+            for a in (target_velocity_rad_s, torque_offset_nm, target_torque_nm, load_torque_nm)
+            if a is not None and np.ndim(a) > 0
+        ]
+        n = n_cycles if n_cycles is not None else (max(lengths) if lengths else 0)
+        if n <= 0:
+            raise ExperimentError("an experiment needs at least one cycle (give n_cycles)")
+        if load_torque_nm is not None and not any(
+            name == "load_torque_nm" for pdo in self._rx for name, _ in pdo.signals
+        ):
+            raise ExperimentError(
+                f"profile {self.drive.profile.name!r} has no load torque object for load_torque_nm"
+            )
+        lim = self.torque_limit_nm
+        tv = _as_array(target_velocity_rad_s, n, "target_velocity_rad_s")
+        to = np.clip(_as_array(torque_offset_nm, n, "torque_offset_nm"), -lim, lim)
+        tt = np.clip(_as_array(target_torque_nm, n, "target_torque_nm"), -lim, lim)
+        lt = _as_array(load_torque_nm, n, "load_torque_nm")
+        if np.max(np.abs(tv)) > self.limits.speed_rad_s:
+            raise SafetyAbortError(
+                f"target velocity up to {np.max(np.abs(tv)):g} rad/s exceeds the speed window "
+                f"of {self.limits.speed_rad_s:g} rad/s; nothing was sent"
+            )
+        setpoints = np.column_stack([tv, to, tt, lt])
+        n_rx = sum(len(p.signals) for p in self._rx)
+        setpoints = setpoints[:, :n_rx]
+        self._faults.clear()
+        self.drive.add_fault_listener(self._on_fault)
+        try:
+            if self.lockstep:
+                rows, lost = self._run_lockstep(setpoints, progress)
+            else:
+                rows, lost = self._run_fixed(setpoints, progress)
+        finally:
+            self.drive.remove_fault_listener(self._on_fault)
+            self._unsubscribe()
+        return self._capture(rows, lost, setpoints)
+
+    def _tx_names(self) -> list[str]:
+        return [name for pdo in self._tx for name, _ in pdo.signals]
+
+    def _decode(self, frames: dict[int, bytes]) -> list[float] | None:
+        """SI values of one cycle's TPDOs; ``None`` if a frame is missing or short."""
+        out: list[float] = []
+        for pdo in self._tx:
+            data = frames.get(pdo.cob_id)
+            if data is None or len(data) < pdo.fmt.size:
+                return None
+            raws = pdo.fmt.unpack_from(data)
+            out.extend(r * f for r, f in zip(raws, pdo.factors, strict=True))
+        return out
+
+    def _subscribe(self, callback: Callable[[int, bytearray, float], None]) -> None:
+        for pdo in self._tx:
+            self.drive.network.subscribe(pdo.cob_id, callback)
+            self._subscribed.append((pdo.cob_id, callback))
+
+    def _unsubscribe(self) -> None:
+        for cob_id, callback in self._subscribed:
+            with contextlib.suppress(KeyError, ValueError):
+                self.drive.network.unsubscribe(cob_id, callback)
+        self._subscribed.clear()
+
+    def _check(
+        self, k: int, values: list[float], names: list[str], start: dict[str, float]
+    ) -> None:
+        """Safety checks on one received cycle (main thread)."""
+        if self._faults:
+            raise DriveFaultError(
+                f"drive node {self.drive.node_id} reported a fault at cycle {k}: "
+                f"{self._faults[-1].text}; quick stop"
+            )
+        sample = dict(zip(names, values, strict=False))
+        sw = int(sample["statusword"])
+        if sw & SW_FAULT:
+            raise DriveFaultError(
+                f"drive node {self.drive.node_id} went to FAULT at cycle {k}: "
+                f"{self.drive.fault_text()}"
+            )
+        if sw & SW_OPERATION_ENABLED_MASK != SW_OPERATION_ENABLED:
+            from drivers.cia402 import state_from_statusword
+
+            raise DriveError(
+                f"drive node {self.drive.node_id} left OPERATION ENABLED at cycle {k} "
+                f"(now {state_from_statusword(sw)})"
+            )
+        speed = sample["speed_rad_s"]
+        if abs(speed) > self.limits.speed_rad_s:
+            raise SafetyAbortError(
+                f"speed {speed:.1f} rad/s left the window of +-{self.limits.speed_rad_s:g} rad/s "
+                f"at cycle {k}; quick stop"
+            )
+        travel = self.limits.travel_rad
+        if travel is not None:
+            if "position_rad" in sample:
+                moved = sample["position_rad"] - start.setdefault("pos", sample["position_rad"])
+            else:
+                start["pos"] = start.get("pos", 0.0) + speed * self.sample_period_s
+                moved = start["pos"]
+            if abs(moved) > travel:
+                raise SafetyAbortError(
+                    f"the axis moved {moved:.1f} rad, outside the travel window of "
+                    f"+-{travel:g} rad, at cycle {k}; quick stop"
+                )
+
+    def _run_lockstep(
+        self, setpoints: NDArray[np.float64], progress: Callable[[int, int], None] | None
+    ) -> tuple[list[list[float] | None], NDArray[np.bool_]]:
+        n = len(setpoints)
+        n_tx = len(self._tx)
+        frames: dict[int, bytes] = {}
+        done = threading.Event()
+
+        def on_tpdo(can_id: int, data: bytearray, timestamp: float) -> None:
+            frames[can_id] = bytes(data)
+            if len(frames) == n_tx:
+                done.set()
+
+        self._subscribe(on_tpdo)
+        names = self._tx_names()
+        rows: list[list[float] | None] = [None] * n
+        lost = np.zeros(n, dtype=bool)
+        start: dict[str, float] = {}
+        sync = self.drive.network.sync
+        step = max(1, n // 100)
+        for k in range(n):
+            self._send_setpoints(tuple(setpoints[k]))
+            frames = {}
+            done.clear()
+            sync.transmit()
+            values = self._decode(frames) if done.wait(LOCKSTEP_TIMEOUT_S) else None
+            if values is None:
+                lost[k] = True
+                if self._faults:
+                    self._check(k, [0.0], ["statusword"], start)
+            else:
+                rows[k] = values
+                self._check(k, values, names, start)
+            if progress is not None and (k % step == 0 or k == n - 1):
+                progress(k + 1, n)
+        self._check_lost(lost)
+        return rows, lost
+
+    def _run_fixed(
+        self, setpoints: NDArray[np.float64], progress: Callable[[int, int], None] | None
+    ) -> tuple[list[list[float] | None], NDArray[np.bool_]]:
+        n = len(setpoints)
+        first_cob = self._tx[0].cob_id
+        tx_cobs = {p.cob_id for p in self._tx}
+        completed: queue.Queue[tuple[float, dict[int, bytes]]] = queue.Queue()
+        state: dict[str, Any] = {"cycle": None, "next": 1}
+        setpoint_rows = [tuple(row) for row in setpoints]
+
+        def on_tpdo(can_id: int, data: bytearray, timestamp: float) -> None:
+            cycle = state["cycle"]
+            # A cycle starts with its first TPDO, or with any TPDO the current cycle
+            # already has (the first one of the new cycle was lost).
+            if can_id == first_cob or cycle is None or can_id in cycle[1]:
+                if cycle is not None:
+                    completed.put(cycle)
+                state["cycle"] = (timestamp, {can_id: bytes(data)})
+                # Send the next setpoints now: the sooner, the likelier the next SYNC latches them.
+                j = min(state["next"], n - 1)
+                state["next"] += 1
+                self._send_setpoints(setpoint_rows[j])
+            else:
+                cycle[1][can_id] = bytes(data)
+
+        self._send_setpoints(setpoint_rows[0])
+        self._subscribe(on_tpdo)
+        names = self._tx_names()
+        rows: list[list[float] | None] = [None] * n
+        lost = np.zeros(n, dtype=bool)
+        start: dict[str, float] = {}
+        period = self.sample_period_s
+        step = max(1, n // 100)
+        k = -1
+        last_ts: float | None = None
+        self.drive.network.sync.start(period)
+        self._sync_running = True
+        # On an exception SYNC keeps running: the quick stop in shutdown() needs it.
+        while k < n - 1:
+            try:
+                ts, frames = completed.get(timeout=STALL_TIMEOUT_S + 10 * period)
+            except queue.Empty:
+                if self._faults:
+                    self._check(max(k, 0), [0.0], ["statusword"], start)
+                raise ExperimentError(
+                    f"no TPDO from node {self.drive.node_id} on {self.drive.channel_label} "
+                    f"for {STALL_TIMEOUT_S:g} s after cycle {k + 1} of {n}: drive or bus lost"
+                ) from None
+            gap = 1 if last_ts is None else max(1, round((ts - last_ts) / period))
+            last_ts = ts
+            for missing in range(k + 1, min(k + gap, n)):
+                lost[missing] = True
+            k += gap
+            if k >= n:
+                break
+            values = self._decode(frames) if set(frames) == tx_cobs else None
+            if values is None:
+                lost[k] = True
+            else:
+                rows[k] = values
+                self._check(k, values, names, start)
+            if progress is not None and k % step == 0:
+                progress(k + 1, n)
+        self._stop_sync()
+        if progress is not None:
+            progress(n, n)
+        self._check_lost(lost)
+        return rows, lost
+
+    def _stop_sync(self) -> None:
+        if self._sync_running:
+            self._sync_running = False
+            with contextlib.suppress(Exception):
+                self.drive.network.sync.stop()
+
+    def _check_lost(self, lost: NDArray[np.bool_]) -> None:
+        count = int(np.count_nonzero(lost))
+        if count > self.max_lost_fraction * len(lost):
+            raise ExperimentError(
+                f"{count} of {len(lost)} cycles lost ({100.0 * count / len(lost):.2f}%, limit "
+                f"{100.0 * self.max_lost_fraction:g}%) on {self.drive.channel_label}"
+            )
+
+    def _capture(
+        self,
+        rows: list[list[float] | None],
+        lost: NDArray[np.bool_],
+        setpoints: NDArray[np.float64],
+    ) -> Capture:
+        n = len(rows)
+        names = self._tx_names()
+        table = np.full((n, len(names)), np.nan)
+        for k, row in enumerate(rows):
+            if row is not None:
+                table[k] = row
+        col = {name: table[:, i] for i, name in enumerate(names)}
+        sent = {
+            name: setpoints[:, i]
+            for i, name in enumerate(
+                ["target_velocity_rad_s", "torque_offset_nm", "target_torque_nm", "load_torque_nm"][
+                    : setpoints.shape[1]
+                ]
+            )
+        }
+
+        def applied(name: str) -> NDArray[np.float64] | None:
+            if not self.lockstep and f"echo:{name}" in col:
+                return col[f"echo:{name}"]
+            return sent.get(name)
+
+        status = np.nan_to_num(col["statusword"], nan=0.0).astype(np.uint16)
+        zeros = np.zeros(n)
+        return Capture(
+            sample_period_s=self.sample_period_s,
+            mode=self.mode,
+            t_s=np.arange(n, dtype=np.float64) * self.sample_period_s,
+            torque_offset_nm=_or(applied("torque_offset_nm"), zeros),
+            target_velocity_rad_s=_or(applied("target_velocity_rad_s"), zeros),
+            target_torque_nm=_or(applied("target_torque_nm"), zeros),
+            torque_demand_nm=col["torque_demand_nm"],
+            speed_rad_s=col["speed_rad_s"],
+            statusword=status,
+            lost=lost,
+            load_speed_rad_s=col.get("load_speed_rad_s"),
+            position_rad=col.get("position_rad"),
+            load_torque_nm=applied("load_torque_nm"),
+            inputs_echoed=not self.lockstep,
+        )
+
+    # -- the way out ------------------------------------------------------------------------
+
+    def shutdown(self, *, quick: bool) -> None:
+        """Quick stop, wait for the axis to stop, zero the setpoints and disable.
+
+        Runs on every way out of :meth:`drivers.cia402.Drive.experiment`. SYNC
+        keeps running during the quick stop (the virtual drive's time advances
+        only on SYNC). With ``quick`` (an error is already on its way) nothing
+        is raised here; otherwise the first failure is.
+        """
+        self._unsubscribe()
+        drive = self.drive
+        errors: list[DriveError] = []
+
+        def attempt(action: Callable[[], None]) -> None:
+            try:
+                action()
+            except DriveError as exc:
+                errors.append(exc)
+
+        if not self.lockstep and not self._sync_running and self.sample_period_s > 0:
+            with contextlib.suppress(Exception):
+                drive.network.sync.start(self.sample_period_s)
+                self._sync_running = True
+        attempt(lambda: drive.controlword(CW_QUICK_STOP))
+        if not errors:
+            attempt(self._wait_quick_stop)
+        self._stop_sync()
+        for name in ("target_velocity_rad_s", "torque_offset_nm", "target_torque_nm"):
+            attempt(lambda name=name: drive.write(name, 0.0))  # type: ignore[misc]
+        attempt(lambda: drive.controlword(CW_DISABLE_VOLTAGE))
+        if errors and not quick:
+            raise errors[0]
+
+    def _wait_quick_stop(self) -> None:
+        """Poll until the drive has left QUICK STOP ACTIVE (it brakes, then disables)."""
+        deadline = time.monotonic() + QUICK_STOP_WAIT_S
+        sync = self.drive.network.sync
+        while time.monotonic() < deadline:
+            if self.lockstep:
+                for _ in range(20):
+                    sync.transmit()
+            else:
+                time.sleep(0.005)
+            if self.drive.statusword & 0x6F != 0x07:
+                return
+
+
+def _or(value: NDArray[np.float64] | None, default: NDArray[np.float64]) -> NDArray[np.float64]:
+    return default if value is None else value

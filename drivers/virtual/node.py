@@ -1,0 +1,640 @@
+"""The virtual two-mass drive as a CANopen CiA 402 node on a python-can bus.
+
+Usage (in-process, lockstep with the host)::
+
+    import can
+    from drivers.virtual.node import VirtualDrive, default_plant, load_plant
+
+    bus = can.Bus(interface="virtual", channel="sim-1")   # the node's connection
+    with VirtualDrive(bus, node_id=1, plant=load_plant("belt.toml"),
+                      state_file=Path("drive.json")):
+        host = can.Bus(interface="virtual", channel="sim-1")  # a second connection
+        ...  # canopen Network(host) + RemoteNode(1, EDS_PATH): SDO, PDOs, SYNC
+
+``VirtualDrive(bus, node_id=1, plant=None, state_file=None)`` takes a
+python-can bus object that the caller created and still owns (``stop()``
+does not shut it down); ``plant=None`` is :func:`default_plant` (paper.toml).
+``start()`` sends the boot-up message and enters NMT pre-operational;
+``stop()`` ends it; both are called by the context manager. The object
+dictionary is :data:`EDS_PATH` (documented in OBJECTS.md).
+
+Time advances only on SYNC, by the communication cycle period (0x1006), in
+the notifier thread that receives the SYNC: the synchronous TPDOs of sample
+k are on the bus before the SYNC callback returns. The mechanics are never
+readable over the bus.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import threading
+import time
+from collections.abc import Callable
+from importlib import resources
+from pathlib import Path
+from types import TracebackType
+
+import can
+import canopen
+from canopen.objectdictionary import ODVariable
+from canopen.sdo import SdoAbortedError
+
+from drivers.errors import BusError, DriveError
+from drivers.virtual import od as odmod
+from drivers.virtual.firmware import ERR_HEARTBEAT, MODE_CST, MODE_CSV, Firmware
+from drivers.virtual.plant import PlantConfig, default_plant, load_plant
+from drivers.virtual.state import Cia402StateMachine, State
+
+__all__ = ["EDS_PATH", "VirtualDrive", "default_plant", "load_plant"]
+
+EDS_PATH = Path(str(resources.files("drivers.virtual").joinpath("servotune-virtual.eds")))
+
+SAVE_SIGNATURE = 0x65766173  # "save"
+LOAD_SIGNATURE = 0x64616F6C  # "load"
+STORED_INDICES = (
+    0x1006,
+    0x1016,
+    0x1017,
+    0x6072,
+    0x6080,
+    0x2000,
+    0x2100,
+    0x2101,
+    0x2102,
+    0x2103,
+    0x2200,
+)
+NMT_PRE_OPERATIONAL = 127
+NMT_OPERATIONAL = 5
+NMT_STOPPED = 4
+EMCY_PDO_LENGTH = 0x8210
+QUICK_STOP_SPEED_RAD_S = 0.5
+QUICK_STOP_STANDSTILL_S = 0.05
+QUICK_STOP_MAX_S = 1.0
+WATCHDOG_PERIOD_S = 0.005
+NOTIFIER_CYCLE_S = 0.05  # how long stop() may wait for the receive thread
+
+_Getter = Callable[[], bytes]
+
+
+class _Pdo:
+    """One PDO's decoded communication and mapping parameters."""
+
+    def __init__(self, cob_id: int, valid: bool, trans_type: int) -> None:
+        self.cob_id = cob_id
+        self.valid = valid
+        self.trans_type = trans_type
+        self.entries: list[tuple[int, int, int]] = []  # index, subindex, bits
+        self.getters: list[_Getter] = []
+        self.length = 0
+        self.sync_count = 0
+
+
+class VirtualDrive:
+    """A CiA 402 servo drive with a two-mass plant behind it.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The node's own bus connection (owned by the caller).
+    node_id : int
+        CANopen node id, 1..127.
+    plant : PlantConfig, optional
+        The mechanics; default :func:`default_plant`.
+    state_file : pathlib.Path, optional
+        Where "store parameters" (0x1010) writes and where start-up reads the
+        stored objects. Without it, stored values live only in this object.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node_id: int = 1,
+        plant: PlantConfig | None = None,
+        state_file: Path | None = None,
+    ) -> None:
+        if not 1 <= node_id <= 127:
+            raise DriveError(f"node id must be 1..127, got {node_id}")
+        self.bus = bus
+        self.node_id = node_id
+        self.plant = plant if plant is not None else default_plant()
+        self.state_file = Path(state_file) if state_file is not None else None
+        self._stored_memory: dict[str, str] = {}
+        self._lock = threading.RLock()
+        self._network: canopen.Network | None = None
+        self._watchdog: threading.Thread | None = None
+        self._stop_event = threading.Event()
+        self.sync_count = 0
+        self._build()
+
+    # -- construction and reset ------------------------------------------------------------------
+    def _build(self) -> None:
+        self.fw = Firmware(self.plant)
+        self.cia402 = Cia402StateMachine()
+        self.local = canopen.LocalNode(self.node_id, canopen.import_od(str(EDS_PATH), self.node_id))
+        self.od = self.local.object_dictionary
+        self.local.add_read_callback(self._on_read)
+        self.local.add_write_callback(self._on_write)
+        self._error_code = 0
+        self._quick_stop_s = self._standstill_s = 0.0
+        self._pending: dict[int, bytes] = {}
+        self._live = self._live_getters()
+        self._hb_last: float | None = None
+        self._hb_time_s = 0.0
+        self._hb_cob_id = -1
+        self._sync_cob_id = 0x80
+        self._cycle_periods = 8
+        self._rpdos: list[_Pdo] = []
+        self._tpdos: list[_Pdo] = []
+        self._rpdo_by_cob: dict[int, _Pdo] = {}
+        self._pdo_dirty = False
+        self._apply_defaults(communication=True, application=True)
+
+    def _apply_defaults(self, communication: bool, application: bool) -> None:
+        """Set objects to EDS defaults, the plant's values, then the stored values.
+
+        ``communication`` covers 0x1000-0x1FFF, ``application`` the rest (CiA 301
+        reset communication / reset node).
+        """
+
+        def in_scope(index: int) -> bool:
+            return communication if index < 0x2000 else application
+
+        store = self.local.data_store
+        for index in [i for i in store if in_scope(i)]:
+            del store[index]
+        cfg = self.plant
+        if application:
+            self._put(
+                0x6072, 0, odmod.clamp_int(cfg.torque_limit_nm / cfg.rated_torque_nm * 1e3, 6)
+            )
+            self._put(0x2200, 0, 1 if cfg.feedback == "load" else 0)
+            for (index, sub), spec in odmod.FIRMWARE_PARAMS.items():
+                var = self._var(index, sub)
+                spec.apply(self.fw, odmod.decode(var.data_type, self.local.get_data(index, sub)))
+            self.fw.mode = MODE_CSV
+        for key, hexdata in self._load_stored().items():
+            index, sub = (int(part, 16) for part in key.split(":"))
+            if not in_scope(index):
+                continue
+            try:
+                var = self._var(index, sub)
+                raw = bytes.fromhex(hexdata)
+                if not var.writable or 8 * len(raw) != len(var):
+                    continue
+                self._write(index, sub, var, raw)
+            except (KeyError, ValueError, SdoAbortedError):
+                continue  # a stored value this firmware no longer accepts: keep the default
+            store.setdefault(index, {})[sub] = raw
+        self._apply_communication()
+        self._rebuild_pdos()
+
+    def _apply_communication(self) -> None:
+        self._sync_cob_id = self._u32(0x1005, 0) & 0x7FF
+        self._cycle_periods = self._periods_of(self._u32(0x1006, 0))
+        self._set_consumer(self._u32(0x1016, 1))
+
+    def _var(self, index: int, sub: int) -> ODVariable:
+        obj = self.od[index]
+        var = obj if isinstance(obj, ODVariable) else obj[sub]
+        assert isinstance(var, ODVariable) and var.data_type is not None
+        return var
+
+    def _put(self, index: int, sub: int, value: int | float) -> None:
+        var = self._var(index, sub)
+        self.local.data_store.setdefault(index, {})[sub] = var.encode_raw(value)
+
+    def _u32(self, index: int, sub: int) -> int:
+        return int(struct.unpack("<I", self.local.get_data(index, sub))[0])
+
+    def _periods_of(self, cycle_us: int) -> int:
+        return round(cycle_us * 1e-6 / self.plant.control_period_s)
+
+    # -- start / stop ----------------------------------------------------------------------------
+    def start(self) -> VirtualDrive:
+        """Join the bus: boot-up message, NMT pre-operational, heartbeat producer."""
+        if self._network is not None:
+            return self
+        network = canopen.Network(self.bus)
+        network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+        network.listeners.insert(0, _Listener(self))  # type: ignore[arg-type]
+        network.add_node(self.local)
+        # NMT is handled here (reset node / reset communication need the node's own reset).
+        network.unsubscribe(0, self.local.nmt.on_command)
+        try:
+            network.connect()
+        except can.CanError as exc:
+            raise BusError(f"cannot listen on the bus: {exc}") from exc
+        self._network = network
+        self._boot()
+        self._stop_event.clear()
+        self._watchdog = threading.Thread(
+            target=self._watch, name=f"virtual-drive-{self.node_id}-heartbeat", daemon=True
+        )
+        self._watchdog.start()
+        return self
+
+    def _boot(self) -> None:
+        assert self._network is not None
+        self._network.send_message(0x700 + self.node_id, b"\x00")
+        nmt = self.local.nmt
+        nmt._state = NMT_PRE_OPERATIONAL
+        nmt.start_heartbeat(struct.unpack("<H", self.local.get_data(0x1017, 0))[0])
+
+    def stop(self) -> None:
+        """Leave the bus (the bus itself stays open)."""
+        network, self._network = self._network, None
+        if network is None:
+            return
+        self._stop_event.set()
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=1.0)
+            self._watchdog = None
+        self.local.nmt.stop_heartbeat()
+        if network.notifier is not None:
+            network.notifier.stop(1.0)
+        network.subscribe(0, self.local.nmt.on_command)  # remove_network() expects it
+        self.local.remove_network()
+
+    def __enter__(self) -> VirtualDrive:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    # -- status for the CLI and tests ------------------------------------------------------------
+    @property
+    def nmt_state(self) -> str:
+        """NMT state name (``PRE-OPERATIONAL``, ``OPERATIONAL``, ...)."""
+        return self.local.nmt.state
+
+    @property
+    def state(self) -> State:
+        """CiA 402 state."""
+        return self.cia402.state
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since start, s."""
+        return self.fw.time_s
+
+    # -- message dispatch (notifier thread) ------------------------------------------------------
+    def on_message(self, msg: can.Message) -> None:
+        """Handle SYNC, RPDO, NMT and heartbeat frames (SDO goes through canopen)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        can_id = msg.arbitration_id
+        if self._pdo_dirty:
+            with self._lock:
+                self._rebuild_pdos()
+        if can_id == self._sync_cob_id:
+            self._on_sync()
+        elif can_id == 0:
+            self._on_nmt(bytes(msg.data))
+        elif can_id == self._hb_cob_id:
+            self._hb_last = time.monotonic()
+        elif can_id in self._rpdo_by_cob:
+            self._on_rpdo(can_id, bytes(msg.data))
+
+    def _on_nmt(self, data: bytes) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        command = data[0]
+        with self._lock:
+            nmt = self.local.nmt
+            if command == 1:
+                nmt._state = NMT_OPERATIONAL
+            elif command == 2:
+                nmt._state = NMT_STOPPED
+            elif command == 0x80:
+                nmt._state = NMT_PRE_OPERATIONAL
+            elif command in (0x81, 0x82):
+                self._reset(application=command == 0x81)
+                return
+            else:
+                return
+            if nmt._state != NMT_OPERATIONAL:
+                self._pending.clear()
+            nmt.update_heartbeat()
+
+    def _reset(self, application: bool) -> None:
+        self.local.nmt.stop_heartbeat()
+        if application:
+            self.cia402 = Cia402StateMachine()
+            self.fw.set_operation(0)
+            self.fw.reset_setpoints()
+            self.fw.trip_code = None
+        self._pending.clear()
+        self._apply_defaults(communication=True, application=application)
+        self._boot()
+
+    def _on_rpdo(self, cob_id: int, data: bytes) -> None:
+        with self._lock:
+            if self.local.nmt._state != NMT_OPERATIONAL:
+                return
+            pdo = self._rpdo_by_cob.get(cob_id)
+            if pdo is None:
+                return
+            if len(data) < pdo.length:
+                self._emcy(EMCY_PDO_LENGTH)
+                return
+            if pdo.trans_type >= 254:
+                self._write_pdo(pdo, data)
+            else:
+                self._pending[cob_id] = data
+
+    def _on_sync(self) -> None:
+        with self._lock:
+            if self._pending:
+                for pdo in self._rpdos:
+                    data = self._pending.pop(pdo.cob_id, None)
+                    if data is not None:
+                        self._write_pdo(pdo, data)
+            fw = self.fw
+            fw.begin_cycle()
+            if fw.trip_code is not None:
+                self._fault(fw.trip_code)
+            self.sync_count += 1
+            if self.local.nmt._state == NMT_OPERATIONAL and self._network is not None:
+                send = self._network.send_message
+                for pdo in self._tpdos:
+                    pdo.sync_count += 1
+                    if pdo.sync_count >= pdo.trans_type:
+                        pdo.sync_count = 0
+                        send(pdo.cob_id, b"".join([g() for g in pdo.getters]))
+            fw.finish_cycle(self._cycle_periods)
+            if fw.trip_code is not None:
+                self._fault(fw.trip_code)
+            elif self.cia402.state is State.QUICK_STOP_ACTIVE:
+                cycle_s = self._cycle_periods * fw.period_s
+                self._quick_stop_s += cycle_s
+                if abs(fw.speed_meas_rad_s) < QUICK_STOP_SPEED_RAD_S:
+                    self._standstill_s += cycle_s
+                else:
+                    self._standstill_s = 0.0
+                if (
+                    self._standstill_s >= QUICK_STOP_STANDSTILL_S
+                    or self._quick_stop_s > QUICK_STOP_MAX_S
+                ):
+                    self.cia402.quick_stop_done()
+                    self._sync_operation()
+
+    # -- heartbeat consumer ----------------------------------------------------------------------
+    def _set_consumer(self, value: int) -> None:
+        host = (value >> 16) & 0xFF
+        self._hb_time_s = (value & 0xFFFF) / 1000.0
+        self._hb_cob_id = 0x700 + host if self._hb_time_s > 0 and 1 <= host <= 127 else -1
+        self._hb_last = None
+
+    def _watch(self) -> None:
+        while not self._stop_event.wait(WATCHDOG_PERIOD_S):
+            last = self._hb_last
+            if last is None or self._hb_cob_id < 0:
+                continue
+            if time.monotonic() - last > self._hb_time_s:
+                with self._lock:
+                    if self._hb_last == last:  # no heartbeat arrived meanwhile
+                        self._hb_last = None  # monitoring restarts with the next heartbeat
+                        self._fault(ERR_HEARTBEAT)
+
+    # -- faults ----------------------------------------------------------------------------------
+    def _fault(self, code: int) -> None:
+        self.fw.trip_code = None
+        self.fw.set_operation(0)
+        self.cia402.fault()
+        self._error_code = code
+        self._emcy(code)
+
+    def _emcy(self, code: int) -> None:
+        if self._network is not None:
+            self.local.emcy.send(code, self._error_register())
+
+    def _error_register(self) -> int:
+        return 0x01 if self.cia402.state is State.FAULT else 0x00
+
+    def _sync_operation(self) -> None:
+        s = self.cia402.state
+        if s is State.OPERATION_ENABLED:
+            self.fw.set_operation(1)
+        elif s is State.QUICK_STOP_ACTIVE:
+            if self.fw.operation != 2:
+                self._quick_stop_s = self._standstill_s = 0.0
+            self.fw.set_operation(2)
+        else:
+            self.fw.set_operation(0)
+
+    def _controlword(self, word: int) -> None:
+        before = self.cia402.state
+        after = self.cia402.on_controlword(word)
+        if before is State.FAULT and after is not State.FAULT and self._network is not None:
+            self.local.emcy.reset(0)
+        self._sync_operation()
+
+    # -- object dictionary callbacks -------------------------------------------------------------
+    def _on_read(self, index: int, subindex: int, od: ODVariable) -> int | float | None:
+        getter = self._live.get(index)
+        return getter() if getter is not None else None
+
+    def _live_getters(self) -> dict[int, Callable[[], int | float]]:
+        fw, cfg = self.fw, self.plant
+        return {
+            0x1001: self._error_register,
+            0x1010: lambda: 1,
+            0x1011: lambda: 1,
+            0x603F: lambda: self._error_code,
+            0x6041: lambda: self.cia402.statusword(fw.limit_active),
+            0x6061: lambda: fw.mode,
+            0x6064: lambda: _wrap_i32(fw.position_rad * 1e3),
+            0x606C: lambda: odmod.clamp_int(fw.speed_meas_rad_s * 1e3, 4),
+            0x6074: lambda: odmod.clamp_int(fw.demand_nm / cfg.rated_torque_nm * 1e3, 3),
+            0x6076: lambda: odmod.clamp_int(cfg.rated_torque_nm * 1e3, 7),
+            0x2001: lambda: odmod.clamp_int(cfg.control_period_s * 1e9, 7),
+            0x2002: lambda: cfg.current_loop_pole_rad_s,
+            0x2003: lambda: cfg.computation_delay_samples,
+            0x2004: lambda: odmod.clamp_int(fw.demand_nm * 1e6, 4),
+            0x2201: lambda: odmod.clamp_int(fw.load_speed_meas_rad_s * 1e3, 4),
+            0x2203: lambda: odmod.clamp_int(fw.motor_speed_meas_rad_s * 1e3, 4),
+        }
+
+    def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes) -> None:
+        with self._lock:
+            self._write(index, subindex, od, bytes(data))
+
+    def _write(self, index: int, sub: int, var: ODVariable, data: bytes) -> None:
+        """Check and apply one write (SDO or PDO); raise SdoAbortedError to refuse it."""
+        spec = odmod.FIRMWARE_PARAMS.get((index, sub))
+        if spec is not None:
+            value = odmod.decode(var.data_type, data)
+            code = spec.check(self.fw, value)
+            if code is not None:
+                raise SdoAbortedError(code)
+            spec.apply(self.fw, value)
+            return
+        if var.data_type is None or var.data_type not in odmod.TYPE_FORMATS:
+            return
+        value_i = int(odmod.decode(var.data_type, data))
+        if index == 0x6040:
+            self._controlword(value_i)
+        elif index == 0x6060:
+            if value_i not in (MODE_CSV, MODE_CST):
+                raise SdoAbortedError(odmod.ABORT_VALUE_RANGE)
+            if value_i != self.fw.mode:
+                self.fw.mode = value_i
+                if self.fw.operation:
+                    self.fw.set_operation(0)
+                    self._sync_operation()
+        elif index == 0x1005:
+            self._sync_cob_id = value_i & 0x7FF
+        elif index == 0x1006:
+            self._check_cycle(value_i)
+            self._cycle_periods = self._periods_of(value_i)
+        elif index == 0x1016:
+            self._set_consumer(value_i)
+        elif index == 0x1010:
+            if value_i != SAVE_SIGNATURE:
+                raise SdoAbortedError(odmod.ABORT_CANNOT_STORE)
+            self._store()
+        elif index == 0x1011:
+            if value_i != LOAD_SIGNATURE:
+                raise SdoAbortedError(odmod.ABORT_CANNOT_STORE)
+            self._clear_store()
+        elif 0x1400 <= index <= 0x1BFF:
+            if index & 0x0200 and sub == 0:  # a mapping object: its number of entries
+                self._check_mapping(index, value_i)
+            self._pdo_dirty = True
+
+    def _check_cycle(self, cycle_us: int) -> None:
+        period_us = self.plant.control_period_s * 1e6
+        if cycle_us < period_us - 1e-9:
+            raise SdoAbortedError(odmod.ABORT_VALUE_TOO_LOW)
+        if cycle_us > 100_000:
+            raise SdoAbortedError(odmod.ABORT_VALUE_TOO_HIGH)
+        n = cycle_us / period_us
+        if abs(n - round(n)) > 1e-6:
+            raise SdoAbortedError(odmod.ABORT_VALUE_RANGE)
+
+    def _check_mapping(self, map_index: int, count: int) -> None:
+        if count > 8:
+            raise SdoAbortedError(odmod.ABORT_VALUE_TOO_HIGH)
+        receive = map_index < 0x1A00
+        bits = 0
+        for sub in range(1, count + 1):
+            entry = self._u32(map_index, sub)
+            index, subindex, length = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+            try:
+                var = self._var(index, subindex)
+            except KeyError:
+                raise SdoAbortedError(odmod.ABORT_NOT_MAPPABLE) from None
+            usable = var.writable if receive else var.readable
+            if not (var.pdo_mappable and usable and len(var) == length):
+                raise SdoAbortedError(odmod.ABORT_NOT_MAPPABLE)
+            bits += length
+        if bits > 64:
+            raise SdoAbortedError(odmod.ABORT_PDO_TOO_LONG)
+
+    # -- PDOs ------------------------------------------------------------------------------------
+    def _rebuild_pdos(self) -> None:
+        self._rpdos = [p for p in (self._read_pdo(0x1400 + n, True) for n in range(4)) if p]
+        self._tpdos = [p for p in (self._read_pdo(0x1800 + n, False) for n in range(4)) if p]
+        self._rpdo_by_cob = {p.cob_id: p for p in self._rpdos}
+        self._pdo_dirty = False
+
+    def _read_pdo(self, com_index: int, receive: bool) -> _Pdo | None:
+        cob = self._u32(com_index, 1)
+        trans = self.local.get_data(com_index, 2)[0]
+        pdo = _Pdo(cob & 0x7FF, not cob & 0x80000000, trans)
+        if not pdo.valid or (not receive and not 1 <= trans <= 240):
+            return None
+        map_index = com_index + 0x200
+        for sub in range(1, self.local.get_data(map_index, 0)[0] + 1):
+            entry = self._u32(map_index, sub)
+            index, subindex, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+            pdo.entries.append((index, subindex, bits))
+            pdo.length += bits // 8
+            if not receive:
+                pdo.getters.append(self._getter(index, subindex))
+        return pdo
+
+    def _getter(self, index: int, subindex: int) -> _Getter:
+        data_type = self._var(index, subindex).data_type
+        live = self._live.get(index)
+        if live is None or data_type is None:
+            return lambda: self.local.get_data(index, subindex)
+        fmt = struct.Struct(odmod.TYPE_FORMATS[data_type])
+        pack = fmt.pack
+        return lambda: pack(live())
+
+    def _write_pdo(self, pdo: _Pdo, data: bytes) -> None:
+        offset = 0
+        store = self.local.data_store
+        for index, sub, bits in pdo.entries:
+            n = bits // 8
+            raw = data[offset : offset + n]
+            offset += n
+            try:
+                self._write(index, sub, self._var(index, sub), raw)
+            except SdoAbortedError:
+                continue  # out of range: a PDO cannot be refused, the value is ignored
+            store.setdefault(index, {})[sub] = raw
+
+    # -- store / restore -------------------------------------------------------------------------
+    def _store(self) -> None:
+        values: dict[str, str] = {}
+        for index in STORED_INDICES:
+            obj = self.od[index]
+            subs = [obj] if isinstance(obj, ODVariable) else list(obj.values())
+            for var in subs:
+                if isinstance(var, ODVariable) and var.writable:
+                    values[f"{index:04X}:{var.subindex:02X}"] = self.local.get_data(
+                        index, var.subindex
+                    ).hex()
+        self._stored_memory = values
+        if self.state_file is not None:
+            try:
+                self.state_file.write_text(json.dumps(values, indent=1), encoding="utf-8")
+            except OSError as exc:
+                raise SdoAbortedError(odmod.ABORT_CANNOT_STORE) from exc
+
+    def _clear_store(self) -> None:
+        self._stored_memory = {}
+        if self.state_file is not None and self.state_file.exists():
+            try:
+                self.state_file.unlink()
+            except OSError as exc:
+                raise SdoAbortedError(odmod.ABORT_CANNOT_STORE) from exc
+
+    def _load_stored(self) -> dict[str, str]:
+        if self.state_file is None or not self.state_file.exists():
+            return dict(self._stored_memory)
+        try:
+            data = json.loads(self.state_file.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise DriveError(f"state file {self.state_file} is unreadable: {exc}") from exc
+        if not isinstance(data, dict):
+            raise DriveError(f"state file {self.state_file} is not a JSON object")
+        return {str(k): str(v) for k, v in data.items()}
+
+
+def _wrap_i32(value: float) -> int:
+    n = math.floor(value + 0.5)
+    return (n + 2**31) % 2**32 - 2**31
+
+
+class _Listener(can.Listener):
+    """Feeds every received frame to the drive before canopen sees it."""
+
+    def __init__(self, drive: VirtualDrive) -> None:
+        self._drive = drive
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._drive.on_message(msg)
+
+    def stop(self) -> None:
+        """Nothing to release."""

@@ -1,0 +1,141 @@
+"""Sampled-data responses of the two-mass model as a capture sees them (private).
+
+Two views of the same plant:
+
+* direct: speed per torque demand, the plant (with the optional current-loop
+  lag) discretised with a zero-order hold at the capture period, times an
+  effective delay. Right for open-loop data.
+* lifted: speed per injected torque offset of the closed speed loop, with the
+  incremental PI running at the drive's control period inside each capture
+  period (the loop acts between samples, which no sampled torque demand shows).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import signal as sps
+from scipy.linalg import expm
+
+FloatArray = NDArray[np.float64]
+ComplexArray = NDArray[np.complex128]
+
+
+@dataclass(frozen=True)
+class SpeedLoop:
+    """The drive's PI speed controller during a closed-loop experiment.
+
+    Incremental form at the control period T: dM = Kp d(error) + Ki T error.
+
+    Attributes
+    ----------
+    kp_nm_s_rad : float
+        Proportional gain Kp, N m s/rad.
+    ki_nm_rad : float
+        Integral gain Ki, N m/rad.
+    control_period_s : float
+        Period the controller runs at inside the drive, s.
+    """
+
+    kp_nm_s_rad: float
+    ki_nm_rad: float
+    control_period_s: float = 125e-6
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.kp_nm_s_rad) and self.kp_nm_s_rad >= 0.0):
+            raise ValueError(f"kp must be non-negative, got {self.kp_nm_s_rad!r}")
+        if not (math.isfinite(self.ki_nm_rad) and self.ki_nm_rad >= 0.0):
+            raise ValueError(f"ki must be non-negative, got {self.ki_nm_rad!r}")
+        if not (math.isfinite(self.control_period_s) and self.control_period_s > 0.0):
+            raise ValueError(f"control period must be positive, got {self.control_period_s!r}")
+
+
+def plant_tf(
+    jm: float,
+    jl: float,
+    ks: float,
+    kv: float,
+    feedback: str,
+    lag_pole_rad_s: float | None,
+    pade_delay_s: float = 0.0,
+) -> tuple[FloatArray, FloatArray]:
+    """Continuous speed-per-torque transfer function, monic denominator."""
+    j = jm + jl
+    num = np.array([jl, kv, ks]) if feedback == "motor" else np.array([kv, ks])
+    den = np.array([jm * jl, kv * j, ks * j, 0.0])
+    if lag_pole_rad_s is not None:
+        wc = lag_pole_rad_s
+        num = num * wc**2
+        den = np.polymul(den, [1.0, 2.0 * wc, wc**2])
+    if pade_delay_s > 0.0:
+        num = np.polymul(num, [-pade_delay_s / 2.0, 1.0])
+        den = np.polymul(den, [pade_delay_s / 2.0, 1.0])
+    return num / den[0], den / den[0]
+
+
+def direct_response(
+    num: FloatArray, den: FloatArray, freq_hz: FloatArray, sample_period_s: float, delay_s: float
+) -> tuple[ComplexArray, FloatArray]:
+    """ZOH-discretised response at ``freq_hz`` and its discrete denominator (in z)."""
+    numd, dend, _ = sps.cont2discrete((num, den), sample_period_s, method="zoh")
+    numd = np.ravel(numd)
+    omega = 2.0 * math.pi * freq_hz
+    z = np.exp(1j * omega * sample_period_s)
+    h = np.polyval(numd, z) / np.polyval(dend, z) * np.exp(-1j * omega * delay_s)
+    return np.asarray(h, dtype=np.complex128), np.asarray(dend, dtype=np.float64)
+
+
+def lifted_response(
+    num: FloatArray,
+    den: FloatArray,
+    loop: SpeedLoop,
+    freq_hz: FloatArray,
+    sample_period_s: float,
+) -> tuple[ComplexArray, ComplexArray, FloatArray]:
+    """Closed-loop responses per injected offset: speed T_dy and torque demand T_du.
+
+    Returns
+    -------
+    t_dy, t_du : ndarray of complex, shape (n,)
+        (rad/s)/(N m) and (N m)/(N m) at ``freq_hz``.
+    den : ndarray of float
+        Discrete closed-loop denominator (in z), for the transient term.
+    """
+    a, b, c, _ = sps.tf2ss(num, den)
+    n = a.shape[0]
+    h = loop.control_period_s
+    sub = max(1, round(sample_period_s / h))
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n], aug[:n, n] = a * h, b[:, 0] * h
+    e = expm(aug)
+    ad, bd = e[:n, :n], e[:n, n]
+    c = c[0]
+    kp, ki_t = loop.kp_nm_s_rad, loop.ki_nm_rad * h
+    # State [x, s]: s is the integral sum of the incremental PI; err = -c x.
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = ad - np.outer(bd, (kp + ki_t) * c)
+    m[:n, n] = bd
+    m[n, :n] = -ki_t * c
+    m[n, n] = 1.0
+    nd = np.concatenate([bd, [0.0]])
+    phi = np.eye(n + 1)
+    gamma = np.zeros(n + 1)
+    for _ in range(sub):
+        gamma = m @ gamma + nd
+        phi = m @ phi
+    c_y = np.concatenate([c, [0.0]])
+    c_u = np.concatenate([-(kp + ki_t) * c, [1.0]])
+    lam, vec = np.linalg.eig(phi)
+    w = np.linalg.solve(vec, gamma.astype(complex))
+    z = np.exp(2j * math.pi * freq_hz * sample_period_s)
+    inv = 1.0 / (z[:, None] - lam[None, :])
+    t_dy = inv @ ((c_y @ vec) * w)
+    t_du = inv @ ((c_u @ vec) * w) + 1.0
+    return (
+        np.asarray(t_dy, dtype=np.complex128),
+        np.asarray(t_du, dtype=np.complex128),
+        np.asarray(np.real(np.poly(lam)), dtype=np.float64),
+    )

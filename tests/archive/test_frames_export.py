@@ -1,0 +1,127 @@
+"""CAN frames recorded from a python-can virtual bus pair; exports to CSV and CAN logs."""
+
+from __future__ import annotations
+
+import csv
+import threading
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from tuner.archive import RunWriter, read_run
+from tuner.archive_export import export_frames, export_samples_csv
+from tuner.errors import InputError
+
+
+def _sent_frames() -> list[can.Message]:
+    return [
+        can.Message(arbitration_id=0x80, data=b"", is_extended_id=False),  # SYNC
+        can.Message(arbitration_id=0x201, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x181, data=b"\xde\xad\xbe\xef", is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDEF, data=b"\x07", is_extended_id=True),
+        can.Message(arbitration_id=0x601, dlc=8, data=bytes(8), is_extended_id=False),
+    ] * 40
+
+
+class _Counter(can.Listener):
+    """Sets ``done`` once ``expected`` frames went by (the run got them before it)."""
+
+    def __init__(self, expected: int) -> None:
+        self.count = 0
+        self.expected = expected
+        self.done = threading.Event()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.count += 1
+        if self.count >= self.expected:
+            self.done.set()
+
+
+def record_from_virtual_bus(archive: Path) -> tuple[Path, list[can.Message]]:
+    """One bus sends, the other is the drive side's bus; its notifier feeds the run."""
+    # Ends in digits beyond BLF's 16-bit channel field: the export must cope.
+    channel = f"archive-test-{uuid.uuid4().hex}-{10**6}"
+    sent = _sent_frames()
+    counter = _Counter(len(sent))
+    with (
+        can.Bus(interface="virtual", channel=channel) as host,
+        can.Bus(interface="virtual", channel=channel) as drive,
+        RunWriter.create(archive, "identify", 1, []) as run,
+    ):
+        notifier = can.Notifier(drive, [run.frame_listener(), counter], timeout=0.05)
+        try:
+            for msg in sent:
+                host.send(msg)
+                run.add_frame(msg, "tx")  # what the sender logs of its own frames
+            assert counter.done.wait(5.0), f"only {counter.count} of {len(sent)} frames arrived"
+        finally:
+            notifier.stop()
+    return run.path, sent
+
+
+@pytest.fixture
+def recorded(archive: Path) -> tuple[Path, list[can.Message]]:
+    return record_from_virtual_bus(archive)
+
+
+def _key(msg: can.Message) -> tuple[int, bool, bytes]:
+    return (msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+
+
+def test_listener_records_received_frames(recorded: tuple[Path, list[can.Message]]) -> None:
+    path, sent = recorded
+    frames = read_run(path, frames=True).frames
+    rx = [f for f in frames if f.is_rx]
+    tx = [f for f in frames if not f.is_rx]
+    assert [_key(f) for f in rx] == [_key(m) for m in sent]
+    assert [_key(f) for f in tx] == [_key(m) for m in sent]
+    assert all(f.timestamp > 1e9 for f in rx)  # the bus's timestamps are kept
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_frame_exports_read_back_with_python_can(
+    recorded: tuple[Path, list[can.Message]], tmp_path: Path, suffix: str
+) -> None:
+    path, _sent = recorded
+    stored = read_run(path, frames=True).frames
+    out = tmp_path / f"frames{suffix}"
+    assert export_frames(path, out) == len(stored)
+    back = list(can.LogReader(out))
+    assert [_key(m) for m in back] == [_key(m) for m in stored]
+    for original, copy in zip(stored, back, strict=True):
+        assert copy.timestamp == pytest.approx(original.timestamp, abs=1e-3)
+    if suffix != ".log":  # candump logs do not carry the direction
+        assert [m.is_rx for m in back] == [m.is_rx for m in stored]
+    with pytest.raises(InputError, match="exists"):
+        export_frames(path, out)
+
+
+def test_frame_export_refuses_unknown_format(
+    recorded: tuple[Path, list[can.Message]], tmp_path: Path
+) -> None:
+    with pytest.raises(InputError, match=r"\.log \(candump\), \.asc or \.blf"):
+        export_frames(recorded[0], tmp_path / "frames.trc")
+
+
+def test_samples_csv_reads_back_exactly(archive: Path, tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    t = np.arange(700) * 125e-6
+    speed = rng.standard_normal(700)
+    with RunWriter.create(archive, "identify", 1, []) as run:
+        run.write_capture("identify", {"t_s": t, "speed_rad_s": speed}, 125e-6)
+        run.write_capture("step", {"t_s": t[:10], "speed_rad_s": speed[:10]}, 125e-6)
+    with pytest.raises(InputError, match="several captures"):
+        export_samples_csv(run.path, tmp_path / "a.csv")
+    out = tmp_path / "identify.csv"
+    assert export_samples_csv(run.path, out, "identify") == ("identify", 700)
+    with open(out, newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["t_s", "speed_rad_s"]
+    values = np.array(rows[1:], dtype=float)
+    np.testing.assert_array_equal(values[:, 0], t)
+    np.testing.assert_array_equal(values[:, 1], speed)
+    with pytest.raises(InputError, match="no capture 'ramp'"):
+        export_samples_csv(run.path, tmp_path / "b.csv", "ramp")

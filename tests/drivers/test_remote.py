@@ -1,0 +1,215 @@
+"""Host and virtual drive in two processes over python-can-remote on 127.0.0.1.
+
+The node runs in ``servotune sim``; the host is this test (and, for the
+interrupt tests, a subprocess). Timing is real: a fixed 1 ms SYNC period.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from drivers.cia402 import connect_drive, open_drive
+from drivers.errors import ExperimentError
+
+from .conftest import drop_frames
+
+NODE = 2
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_port(port: int, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), 0.2).close()
+            return
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError(f"can_remote did not listen on 127.0.0.1:{port}")
+
+
+@pytest.fixture(scope="module")
+def remote_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A can_remote server and ``servotune sim`` on it; yields the channel URL."""
+    port = _free_port()
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "--interface",
+            "virtual",
+            "--channel",
+            "0",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    node = None
+    try:
+        _wait_port(port)
+        url = f"ws://127.0.0.1:{port}/"
+        state = tmp_path_factory.mktemp("remote") / "drive.json"
+        node = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tuner",
+                "sim",
+                "-i",
+                "remote",
+                "-c",
+                url,
+                "-n",
+                str(NODE),
+                "--state-file",
+                str(state),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        assert node.stdout is not None
+        assert "servotune sim: node" in node.stdout.readline()
+        yield url
+    finally:
+        for proc in (node, server):
+            if proc is not None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
+def test_connect_and_parameter_access(remote_url: str) -> None:
+    with open_drive(interface="remote", channel=remote_url, node=NODE, profile="virtual") as drive:
+        assert drive.identity.device_type & 0xFFFF == 402
+        assert drive.cia402_state in ("SWITCH ON DISABLED", "FAULT")
+        before = drive.read("speed_ki")
+        drive.write("speed_ki", 7.5)
+        assert drive.read("speed_ki") == pytest.approx(7.5)
+        drive.write("speed_ki", before)
+        assert drive.channel_label == f"remote channel {remote_url}"
+
+
+def test_fixed_period_experiment_reports_lost_cycles(remote_url: str) -> None:
+    dropped: list[int] = []
+    statusword_cob = 0x180 + NODE
+
+    def keep(msg: can.Message) -> bool:
+        # Every 100th cycle's first TPDO is lost on the host side.
+        if msg.arbitration_id == statusword_cob:
+            dropped.append(1)
+            return len(dropped) % 100 != 50
+        return True
+
+    bus = can.Bus(interface="remote", channel=remote_url)
+    drop_frames(bus, keep)
+    offset = np.random.default_rng(3).normal(0.0, 0.2, 1000)
+    try:
+        with connect_drive(bus, node=NODE, profile="virtual", request_heartbeat=False) as drive:
+            if drive.cia402_state == "FAULT":
+                drive.fault_reset()
+            with drive.experiment("velocity", max_lost_fraction=0.2) as ex:
+                cap = ex.run(target_velocity_rad_s=3.0, torque_offset_nm=offset)
+            with (
+                pytest.raises(ExperimentError, match=r"\d+ of 300 cycles lost .*limit 0.1%"),
+                drive.experiment("velocity", max_lost_fraction=0.001) as ex,
+            ):
+                ex.run(target_velocity_rad_s=3.0, n_cycles=300)
+            assert drive.cia402_state == "SWITCH ON DISABLED"
+    finally:
+        bus.shutdown()
+    assert len(cap) == 1000 and cap.inputs_echoed
+    assert 10 <= cap.lost_count < 200
+    assert np.all(np.isnan(cap.speed_rad_s[cap.lost]))
+    ok = ~cap.lost
+    assert not np.any(np.isnan(cap.speed_rad_s[ok]))
+    # The applied offsets are the drive's echo: what the host sent, clamped to the default
+    # 10% of rated torque and quantised to 1 per mille.
+    quantum = 5.7e-3
+    sent = np.round(np.clip(offset, -0.57, 0.57) / quantum) * quantum
+    applied = cap.torque_offset_nm[ok]
+    assert np.all(np.min(np.abs(applied[:, None] - sent[None, :]), axis=1) < 1e-6)
+    assert np.mean(cap.speed_rad_s[ok][500:]) == pytest.approx(3.0, abs=0.3)
+
+
+HOST_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    from drivers.cia402 import open_drive
+
+    shown = []
+    def progress(done, total):
+        if done > 200 and not shown:
+            shown.append(done)
+            print("running", flush=True)
+
+    with open_drive(interface="remote", channel=sys.argv[1], node=int(sys.argv[2]),
+                    profile="virtual") as drive:
+        if drive.cia402_state == "FAULT":
+            drive.fault_reset()
+        with drive.experiment("velocity") as ex:
+            ex.run(target_velocity_rad_s=5.0, n_cycles=60000, progress=progress)
+    """
+)
+
+
+def _start_host(url: str, tmp_path: Path) -> subprocess.Popen[str]:
+    script = tmp_path / "host.py"
+    script.write_text(HOST_SCRIPT)
+    host = subprocess.Popen(
+        [sys.executable, str(script), url, str(NODE)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert host.stdout is not None
+    assert host.stdout.readline().strip() == "running", host.stderr.read() if host.stderr else ""
+    return host
+
+
+def test_sigint_to_the_host_mid_experiment_leaves_the_drive_disabled(
+    remote_url: str, tmp_path: Path
+) -> None:
+    host = _start_host(remote_url, tmp_path)
+    host.send_signal(signal.SIGINT)
+    _, err = host.communicate(timeout=10)
+    assert "KeyboardInterrupt" in err
+    with open_drive(interface="remote", channel=remote_url, node=NODE, profile="virtual") as drive:
+        assert drive.cia402_state == "SWITCH ON DISABLED"
+        assert abs(drive.read("speed_rad_s")) < 2.5  # quick stop braked from 5 rad/s
+
+
+def test_a_killed_host_makes_the_drive_disable_itself(remote_url: str, tmp_path: Path) -> None:
+    host = _start_host(remote_url, tmp_path)
+    host.kill()  # no clean-up at all: only the drive's heartbeat consumer can act
+    host.wait(5)
+    time.sleep(1.0)
+    with open_drive(interface="remote", channel=remote_url, node=NODE, profile="virtual") as drive:
+        assert drive.cia402_state == "FAULT"
+        assert drive.fault_text().startswith("0x8130")
+        drive.fault_reset()

@@ -1,0 +1,115 @@
+"""The firmware at the control period: PI, compensators, offset, delay."""
+
+from __future__ import annotations
+
+import cmath
+import dataclasses
+import math
+
+import pytest
+
+from drivers.virtual.firmware import (
+    COMP_FIR,
+    COMP_NOTCH_FREQ,
+    COMP_NOTCH_K,
+    MODE_CST,
+    Firmware,
+    notch_coefficients,
+)
+from drivers.virtual.plant import PlantConfig, default_plant
+
+
+def ideal() -> PlantConfig:
+    return dataclasses.replace(default_plant(), quantum_rad_s=0.0, noise_rad_s=0.0)
+
+
+def demands(fw: Firmware, inputs: list[float], attr: str = "target_torque_nm") -> list[float]:
+    """Torque demand per control period (one period per cycle)."""
+    out = []
+    for value in inputs:
+        setattr(fw, attr, value)
+        fw.begin_cycle()
+        out.append(fw.demand_nm)
+        fw.finish_cycle(1)
+    return out
+
+
+def test_notch_coefficients_have_dc_gain_one_and_the_designed_depth() -> None:
+    period_s = 125e-6
+    freq_hz, zeta_z, zeta_p = 157.6, 0.0057, 0.5
+    k1, k2, k3, k4, k5 = notch_coefficients(freq_hz, zeta_z, zeta_p, period_s)
+
+    def gain(omega: float) -> float:
+        z = cmath.exp(1j * omega * period_s)
+        return abs((k3 * z * z - k4 * z + k5) / (z * z - k1 * z + k2))
+
+    assert (k3 - k4 + k5) / (1.0 - k1 + k2) == pytest.approx(1.0, abs=1e-12)
+    assert math.sqrt(k2) == pytest.approx(math.exp(-zeta_p * 2 * math.pi * freq_hz * period_s))
+    assert gain(2 * math.pi * freq_hz) == pytest.approx(zeta_z / zeta_p, rel=0.05)
+    assert gain(2 * math.pi * freq_hz * 10) == pytest.approx(1.0, abs=0.05)
+
+
+def test_fir_fractional_delay_interpolates_linearly() -> None:
+    fw = Firmware(ideal())
+    fw.mode = MODE_CST
+    fw.comp_type, fw.fir_w0, fw.fir_w1 = COMP_FIR, 0.5, 0.5
+    fw.fir_delay_s = 2.25 * fw.period_s
+    fw.compensator_changed()
+    fw.set_operation(1)
+    out = demands(fw, [1.0] * 5)
+    # x[k - 2.25] = 0.75 x[k-2] + 0.25 x[k-3]: at k = 2 the step is three quarters in.
+    assert out == pytest.approx([0.5, 0.5, 0.5 + 0.5 * 0.75, 1.0, 1.0])
+
+
+def test_torque_offset_is_added_after_the_compensator() -> None:
+    fw = Firmware(ideal())
+    fw.mode = MODE_CST
+    fw.comp_type, fw.fir_delay_s = COMP_FIR, 10 * 125e-6
+    fw.compensator_changed()
+    fw.set_operation(1)
+    fw.torque_offset_nm = 0.2
+    assert demands(fw, [1.0])[0] == pytest.approx(0.5 + 0.2)
+
+
+def test_notch_by_k_coefficients_equals_notch_by_frequency() -> None:
+    runs = []
+    for kind in (COMP_NOTCH_K, COMP_NOTCH_FREQ):
+        fw = Firmware(ideal())
+        fw.mode = MODE_CST
+        fw.notch_frequency_hz, fw.notch_zeta_z, fw.notch_zeta_p = 120.0, 0.01, 0.4
+        fw.notch_k = notch_coefficients(120.0, 0.01, 0.4, fw.period_s)
+        fw.comp_type = kind
+        fw.compensator_changed()
+        fw.set_operation(1)
+        runs.append(demands(fw, [1.0] * 40))
+    assert runs[0] == runs[1]
+    assert runs[0][0] != runs[0][-1]  # the filter did shape the step
+
+
+def test_incremental_pi_on_a_stalled_axis() -> None:
+    heavy = dataclasses.replace(ideal(), jm=1e3, jl=1e3)
+    fw = Firmware(heavy)
+    fw.kp, fw.ki = 0.2, 40.0
+    fw.set_operation(1)
+    error = 2.0
+    out = demands(fw, [error] * 50, attr="target_velocity_rad_s")
+    for n, value in enumerate(out):
+        expected = fw.kp * error + fw.ki * fw.period_s * error * (n + 1)
+        assert value == pytest.approx(expected, rel=1e-3)
+
+
+def test_computation_delay_shifts_the_response_by_whole_periods() -> None:
+    speeds = []
+    for delay in (0, 3):
+        fw = Firmware(dataclasses.replace(ideal(), computation_delay_samples=delay))
+        fw.mode = MODE_CST
+        fw.set_operation(1)
+        trace = []
+        for _ in range(30):
+            fw.target_torque_nm = 1.0
+            fw.begin_cycle()
+            fw.finish_cycle(1)
+            trace.append(fw.plant.x[2])
+        speeds.append(trace)
+    assert speeds[1][3:] == pytest.approx(speeds[0][:-3], rel=1e-12)
+    assert speeds[1][:3] == [0.0, 0.0, 0.0]

@@ -1,0 +1,108 @@
+"""Exports of a run file: samples to CSV, CAN frames to candump .log / .asc / .blf.
+
+The CSV has one header row of signal names (with units, e.g. ``t_s``,
+``speed_rad_s``) and one row per sample; floats are written with ``repr`` so
+they read back exactly. Frames go through python-can's own writers, chosen
+by the file extension, so every CAN tool that reads those formats reads them.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+import can
+from can.util import channel2int
+
+from tuner.archive_read import RunCapture, iter_frames, read_run
+from tuner.errors import InputError
+
+FRAME_WRITERS: dict[str, type[can.io.generic.MessageWriter]] = {
+    ".log": can.CanutilsLogWriter,
+    ".asc": can.ASCWriter,
+    ".blf": can.BLFWriter,
+}
+
+
+# BLF stores the channel as an unsigned 16-bit number, ASC as a small one: python-can
+# takes the trailing digits of a channel name ("can0" -> 0), which can be out of range.
+_MAX_CHANNEL = 255
+
+
+def _loggable(msg: can.Message) -> can.Message:
+    number = channel2int(msg.channel)
+    if msg.channel is not None and (number is None or not 0 <= number <= _MAX_CHANNEL):
+        msg.channel = None  # the writer's default channel
+    return msg
+
+
+def _refuse_existing(out: Path) -> None:
+    if out.exists():
+        raise InputError(f"{out} exists; not overwriting it (choose another file name)")
+
+
+def choose_capture(captures: dict[str, RunCapture], name: str | None, run: str) -> RunCapture:
+    """The capture called ``name``, or the only one when ``name`` is ``None``."""
+    if not captures:
+        raise InputError(f"run {run} holds no captured samples")
+    if name is None:
+        if len(captures) == 1:
+            return next(iter(captures.values()))
+        raise InputError(
+            f"run {run} holds several captures ({', '.join(captures)}): pick one with --capture"
+        )
+    if name not in captures:
+        raise InputError(f"run {run} has no capture {name!r} (it has {', '.join(captures)})")
+    return captures[name]
+
+
+def export_samples_csv(
+    run_path: str | os.PathLike[str], out: str | os.PathLike[str], capture: str | None = None
+) -> tuple[str, int]:
+    """Write one capture of a run to a CSV file.
+
+    Returns
+    -------
+    (str, int)
+        The capture's name and the number of rows written.
+    """
+    out = Path(out)
+    _refuse_existing(out)
+    run = read_run(run_path)
+    chosen = choose_capture(run.captures, capture, run.name)
+    names = list(chosen.signals)
+    columns = [chosen.signals[n].tolist() for n in names]
+    with open(out, "x", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f)
+        writer.writerow(names)
+        writer.writerows(zip(*columns, strict=True))
+    return chosen.name, chosen.n_samples
+
+
+def export_frames(run_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> int:
+    """Write the CAN frames of a run with python-can's writer for ``out``'s extension.
+
+    Returns
+    -------
+    int
+        The number of frames written.
+    """
+    out = Path(out)
+    writer_cls = FRAME_WRITERS.get(out.suffix.lower())
+    if writer_cls is None:
+        raise InputError(
+            f"cannot export frames to {out.name}: use a .log (candump), .asc or .blf file"
+        )
+    _refuse_existing(out)
+    frames = iter_frames(run_path)  # checks the run before the output file is made
+    first = next(frames, None)
+    count = 0
+    with writer_cls(out) as writer:
+        if first is not None:
+            writer.on_message_received(_loggable(first))
+            count = 1
+            for msg in frames:
+                writer.on_message_received(_loggable(msg))
+                count += 1
+    return count

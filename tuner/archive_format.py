@@ -1,0 +1,227 @@
+"""The on-disk format of a servotune run file: topics, JSON schemas, names, encoding.
+
+Shared by the writer (:mod:`tuner.archive`), the reader (:mod:`tuner.archive_read`)
+and the exports (:mod:`tuner.archive_export`). Every message is JSON
+(``message_encoding="json"``) with a JSON schema (``encoding="jsonschema"``),
+so Foxglove opens and plots the file as it is.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from collections.abc import Mapping
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+SUFFIX = ".mcap"
+DEFAULT_ARCHIVE_DIR = "servotune-runs"
+ARCHIVE_ENVVAR = "SERVOTUNE_ARCHIVE"
+
+TOPIC_META = "/run/meta"
+TOPIC_END = "/run/end"
+TOPIC_IDENTITY = "/drive/identity"
+TOPIC_PARAMETERS = "/drive/parameters"
+TOPIC_FRAMES = "/can/frames"
+CAPTURE_PREFIX = "/capture/"
+RESULT_PREFIX = "/result/"
+PREVIEW_SUFFIX = "/preview"
+
+STATUS_OK = "ok"
+STATUS_FAILED = "failed"
+STATUS_INTERRUPTED = "interrupted"
+STATUS_RECOVERED = "recovered"
+# Not written by anybody: what a reader calls a file without a /run/end message.
+STATUS_UNFINISHED = "unfinished"
+STATUS_TRUNCATED = "truncated"
+
+_NAME_PART = re.compile(r"[^A-Za-z0-9_.]+")
+
+_NUMBER_ARRAY = {"type": "array", "items": {"type": ["number", "boolean", "null"]}}
+_ANY_OBJECT: dict[str, Any] = {"type": "object", "additionalProperties": True}
+
+SCHEMA_META: dict[str, Any] = {
+    "title": "servotune.RunMeta",
+    "type": "object",
+    "properties": {
+        "run": {"type": "string", "description": "run name (file stem)"},
+        "command": {"type": "string"},
+        "node": {"type": ["integer", "null"]},
+        "argv": {"type": "array", "items": {"type": "string"}},
+        "command_line": {"type": "string"},
+        "tool_version": {"type": "string"},
+        "started": {"type": "string", "description": "ISO 8601, UTC"},
+        "started_ns": {"type": "integer", "description": "ns since the Unix epoch"},
+        "host": {"type": "string"},
+        "python": {"type": "string"},
+        "extra": _ANY_OBJECT,
+    },
+    "required": ["run", "command", "argv", "tool_version", "started", "started_ns"],
+}
+
+SCHEMA_END: dict[str, Any] = {
+    "title": "servotune.RunEnd",
+    "type": "object",
+    "properties": {
+        "status": {"type": "string", "enum": ["ok", "failed", "interrupted", "recovered"]},
+        "exit_code": {"type": ["integer", "null"]},
+        "finished": {"type": "string", "description": "ISO 8601, UTC"},
+        "error": {"type": ["string", "null"]},
+        "original_end": {"type": ["object", "null"]},
+    },
+    "required": ["status", "exit_code", "finished"],
+}
+
+SCHEMA_IDENTITY: dict[str, Any] = {
+    "title": "servotune.DriveIdentity",
+    "type": "object",
+    "properties": {"identity": _ANY_OBJECT},
+    "required": ["identity"],
+}
+
+SCHEMA_PARAMETERS: dict[str, Any] = {
+    "title": "servotune.DriveParameters",
+    "type": "object",
+    "properties": {
+        "tag": {"type": "string", "description": "before, after, backup, ..."},
+        "parameters": _ANY_OBJECT,
+    },
+    "required": ["tag", "parameters"],
+}
+
+SCHEMA_FRAMES: dict[str, Any] = {
+    "title": "servotune.CanFrameBatch",
+    "type": "object",
+    "properties": {
+        "count": {"type": "integer"},
+        "frames": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "timestamp": {"type": "number", "description": "s, python-can timestamp"},
+                    "arbitration_id": {"type": "integer"},
+                    "is_extended_id": {"type": "boolean"},
+                    "dlc": {"type": "integer"},
+                    "data": {"type": "string", "description": "payload, hex"},
+                    "direction": {"type": "string", "enum": ["rx", "tx"]},
+                    "is_error_frame": {"type": "boolean"},
+                    "is_remote_frame": {"type": "boolean"},
+                    "is_fd": {"type": "boolean"},
+                    "bitrate_switch": {"type": "boolean"},
+                    "error_state_indicator": {"type": "boolean"},
+                    "channel": {"type": ["string", "integer", "null"]},
+                },
+                "required": ["timestamp", "arbitration_id", "dlc", "data", "direction"],
+            },
+        },
+    },
+    "required": ["count", "frames"],
+}
+
+SCHEMA_RESULT: dict[str, Any] = {
+    "title": "servotune.Result",
+    "type": "object",
+    "additionalProperties": True,
+}
+
+
+def capture_schema(name: str, signals: list[str]) -> dict[str, Any]:
+    """JSON schema of one capture block: one array per signal plus the block position."""
+    properties: dict[str, Any] = {
+        "block": {"type": "integer", "description": "block number, from 0"},
+        "first_index": {"type": "integer", "description": "sample index of the first entry"},
+        "count": {"type": "integer", "description": "samples in this block"},
+        "sample_period_s": {"type": "number"},
+    }
+    for signal in signals:
+        properties[signal] = _NUMBER_ARRAY
+    return {
+        "title": f"servotune.Capture.{name}",
+        "type": "object",
+        "properties": properties,
+        "required": ["block", "first_index", "count", "sample_period_s", *signals],
+    }
+
+
+def preview_capture_schema(name: str, signals: list[str]) -> dict[str, Any]:
+    """JSON schema of the decimated scalar preview of a capture (one sample per message)."""
+    properties: dict[str, Any] = {"index": {"type": "integer", "description": "sample index"}}
+    for signal in signals:
+        properties[signal] = {"type": ["number", "boolean", "null"]}
+    return {
+        "title": f"servotune.CapturePreview.{name}",
+        "type": "object",
+        "properties": properties,
+        "required": ["index", *signals],
+    }
+
+
+def schema_bytes(schema: Mapping[str, Any]) -> bytes:
+    """The schema as the bytes stored in the MCAP schema record."""
+    return json.dumps(schema, separators=(",", ":")).encode()
+
+
+def clean_name(text: str) -> str:
+    """Make ``text`` safe as a topic part or a file-name part (no slashes, no spaces)."""
+    cleaned = _NAME_PART.sub("_", text).strip("_")
+    return cleaned or "unnamed"
+
+
+def run_file_stem(command: str, node: int | None, when: datetime) -> str:
+    """``YYYYmmddTHHMMSSZ-<command>-node<N>``, the stem of a new run file (UTC)."""
+    stamp = when.astimezone(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    node_part = f"-node{node}" if node is not None else ""
+    return f"{stamp}-{clean_name(command)}{node_part}"
+
+
+def iso_utc(time_ns: int) -> str:
+    """ISO 8601 UTC text with milliseconds for a time in ns since the epoch."""
+    when = datetime.fromtimestamp(time_ns / 1e9, tz=timezone.utc)
+    return when.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def to_jsonable(value: Any) -> Any:
+    """Turn numpy values, dataclasses, paths and non-finite floats into plain JSON.
+
+    NaN and infinities become ``null`` (strict JSON has no NaN, and Foxglove
+    rejects it).
+    """
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (str, int, bool)) or value is None:
+        return value
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return to_jsonable(value.item())
+    if isinstance(value, complex):
+        return {"re": to_jsonable(value.real), "im": to_jsonable(value.imag)}
+    if isinstance(value, Mapping):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return [to_jsonable(v) for v in value]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return to_jsonable(dataclasses.asdict(value))
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot store a {type(value).__name__} in a run file")
+
+
+def array_to_json(values: np.ndarray) -> list[Any]:
+    """A 1-D array as a JSON list; the fast path skips the walk when all is finite."""
+    if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
+        return [float(v) if math.isfinite(v) else None for v in values.tolist()]
+    result: list[Any] = values.tolist()
+    return result
+
+
+def encode(obj: Any) -> bytes:
+    """Compact strict JSON bytes of an already JSON-able object."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()

@@ -1,0 +1,42 @@
+"""``servotune report RUN --out FILE.html [--png-dir DIR]``: plots of one run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from tuner.archive import archive_option, read_run, resolve_run
+from tuner.report import require_matplotlib, write_report
+
+
+@click.command("report")
+@click.argument("run")
+@click.option(
+    "--out",
+    "-o",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    metavar="FILE.html",
+    help="The HTML report to write (self-contained).",
+)
+@click.option(
+    "--png-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    metavar="DIR",
+    help="Also write each plot as a PNG into DIR.",
+)
+@archive_option
+def report(run: str, out: Path, png_dir: Path | None, archive: Path) -> int:
+    """Bode plots (FRF, model, compensator, loop with margins) and step responses of RUN.
+
+    RUN is a file path, a run name, a unique prefix of one, or `latest`.
+    Needs matplotlib (pip install 'servotune[plot]').
+    """
+    require_matplotlib()  # before reading a long run
+    data = read_run(resolve_run(archive, run))
+    written = write_report(data, out, png_dir)
+    click.echo(
+        f"wrote {written[0]}" + (f" and {len(written) - 1} PNGs" if len(written) > 1 else "")
+    )
+    return 0

@@ -1,0 +1,83 @@
+"""``servotune sim``: run the virtual two-mass drive as a CAN node until stopped.
+
+The node reacts to the host's SYNC (each SYNC advances its simulated time by
+the communication cycle period), so the same node runs in real time on a bus
+driven by a real-time host. Ends on Ctrl-C or SIGTERM with exit code 0.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+from types import FrameType
+
+import click
+
+from drivers.bus import open_bus
+from drivers.virtual.node import VirtualDrive
+from drivers.virtual.plant import default_plant, load_plant
+
+POLL_S = 0.1
+
+
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt
+
+
+@click.command("sim")
+@click.option("--interface", "-i", metavar="NAME", help="python-can interface (remote, ...).")
+@click.option("--channel", "-c", metavar="CHANNEL", help="python-can channel.")
+@click.option("--bitrate", "-b", type=click.IntRange(min=1), metavar="BIT/S", help="Bit rate.")
+@click.option(
+    "--node", "-n", type=click.IntRange(1, 127), default=1, show_default=True, help="Node id."
+)
+@click.option(
+    "--plant",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    metavar="FILE",
+    help="Plant TOML file (default: the paper's test bench).",
+)
+@click.option(
+    "--state-file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    metavar="FILE",
+    help="Where stored parameters (0x1010) are kept across restarts.",
+)
+def sim(
+    interface: str | None,
+    channel: str | None,
+    bitrate: int | None,
+    node: int,
+    plant: Path | None,
+    state_file: Path | None,
+) -> int:
+    """Run the virtual two-mass CiA 402 drive on a CAN bus until Ctrl-C.
+
+    The drive advances its simulation by one communication cycle per SYNC
+    from the host. Stored parameters survive a restart with --state-file.
+    """
+    config = load_plant(plant) if plant is not None else default_plant()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+    bus = open_bus(interface, channel, bitrate)
+    try:
+        with VirtualDrive(bus, node_id=node, plant=config, state_file=state_file) as drive:
+            click.echo(
+                f"servotune sim: node {node} on {bus.channel_info} "
+                f"(plant {plant.name if plant else 'paper.toml'}); Ctrl-C to stop",
+            )
+            shown = ""
+            try:
+                while True:
+                    status = f"NMT {drive.nmt_state}, CiA 402 {drive.state.name}"
+                    if status != shown:
+                        click.echo(f"node {node}: {status}")
+                        shown = status
+                    time.sleep(POLL_S)
+            except KeyboardInterrupt:
+                click.echo(f"node {node}: stopped after {drive.time_s:.3f} s simulated")
+    finally:
+        bus.shutdown()
+    return 0

@@ -1,0 +1,147 @@
+"""``servotune status``: what the drive is doing and what it is set to."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import click
+
+from drivers.cia402 import Drive, open_drive
+from drivers.codes import emcy_text
+from drivers.errors import DriveError
+from drivers.profile import COMPENSATOR_PARAMETERS
+from tuner.options import BusOptions, bus_options, json_option
+from tuner.output import emit_json, emit_table, fmt
+
+_COMPENSATORS = {0: "none", 1: "FIR", 2: "notch (K1..K5)", 3: "notch (frequency/damping)"}
+_SETTINGS = ("speed_kp", "speed_ki", "feedback_side", "max_torque_nm", "max_speed_rad_s")
+
+
+def _optional(drive: Drive, names: tuple[str, ...]) -> dict[str, float | None]:
+    """Read what the profile has; ``None`` where a read is refused."""
+    out: dict[str, float | None] = {}
+    for name in names:
+        if drive.has(name):
+            try:
+                out[name] = drive.read(name)
+            except DriveError:
+                out[name] = None
+    return out
+
+
+def collect_status(drive: Drive) -> dict[str, Any]:
+    """Everything ``status`` shows, as one JSON-ready dict."""
+    error_code = int(drive.read_raw("error_code"))
+    loop = drive.loop_structure
+    return {
+        "node": drive.node_id,
+        "channel": drive.channel_label,
+        "profile": drive.profile.name,
+        "identity": drive.identity.to_dict(),
+        "nmt_state": drive.nmt_state,
+        "cia402_state": drive.cia402_state,
+        "statusword": drive.statusword,
+        "mode": drive.mode,
+        "rated_torque_nm": drive.rated_torque_nm,
+        "sample_period_s": drive.sample_period_s,
+        "loop": {
+            "control_period_s": loop.control_period_s,
+            "current_loop_pole_rad_s": loop.current_loop_pole_rad_s,
+            "computation_delay_samples": loop.computation_delay_samples,
+            "fir_realisation": loop.fir_realisation,
+        },
+        "settings": _optional(drive, _SETTINGS),
+        "compensator": _optional(drive, COMPENSATOR_PARAMETERS),
+        "error_code": error_code,
+        "error": emcy_text(error_code) if error_code else None,
+        "faults": [f.to_dict() for f in drive.faults],
+    }
+
+
+def _print(status: dict[str, Any]) -> None:
+    ident = status["identity"]
+
+    def hex_or_dash(value: int | None) -> str:
+        return "-" if value is None else f"0x{value:08X}"
+
+    emit_table(
+        [
+            ("node", f"{status['node']} on {status['channel']} (profile {status['profile']})"),
+            (
+                "vendor / product",
+                f"{hex_or_dash(ident['vendor_id'])} / {hex_or_dash(ident['product_code'])}",
+            ),
+            (
+                "revision / serial",
+                f"{hex_or_dash(ident['revision'])} / "
+                f"{ident['serial_number'] if ident['serial_number'] is not None else '-'}",
+            ),
+            ("device type", hex_or_dash(ident["device_type"])),
+            ("NMT state", status["nmt_state"]),
+            (
+                "CiA 402 state",
+                f"{status['cia402_state']} (statusword 0x{status['statusword']:04X})",
+            ),
+            ("mode", status["mode"]),
+            ("rated torque", fmt(status["rated_torque_nm"], ".3g", "N m")),
+            ("SYNC period", fmt(status["sample_period_s"] * 1e3, ".4g", "ms")),
+        ],
+        title="drive",
+    )
+    loop = status["loop"]
+    emit_table(
+        [
+            ("control period", fmt(loop["control_period_s"] * 1e6, ".4g", "us")),
+            ("current-loop pole", fmt(loop["current_loop_pole_rad_s"], ".4g", "rad/s")),
+            ("computation delay", f"{loop['computation_delay_samples']} samples"),
+            ("FIR realisation", loop["fir_realisation"]),
+        ],
+        title="loop structure",
+    )
+    units = {
+        "speed_kp": "N m s/rad",
+        "speed_ki": "N m/rad",
+        "max_torque_nm": "N m",
+        "max_speed_rad_s": "rad/s",
+        "fir_delay_s": "s",
+        "notch_frequency_hz": "Hz",
+    }
+    settings = status["settings"]
+    if settings:
+        emit_table(
+            [(k, fmt(v, ".5g", units.get(k, ""))) for k, v in settings.items()], title="settings"
+        )
+    comp = dict(status["compensator"])
+    if comp:
+        kind = comp.pop("compensator_type", None)
+        rows = [("type", "-" if kind is None else _COMPENSATORS.get(int(kind), str(kind)))]
+        rows += [(k, fmt(v, ".6g", units.get(k, ""))) for k, v in comp.items()]
+        emit_table(rows, title="compensator")
+    else:
+        click.echo(f"compensator\n  (profile {status['profile']} has no compensator objects)")
+    faults = status["faults"]
+    rows = [("error code", status["error"] or "none")]
+    rows += [("EMCY", f["text"]) for f in faults]
+    emit_table(rows, title="faults")
+
+
+@click.command("status")
+@bus_options
+@json_option
+def status(bus: BusOptions, as_json: bool) -> int:
+    """Show the drive: identity, NMT and CiA 402 state, mode, gains, compensator, faults."""
+    with open_drive(
+        interface=bus.interface,
+        channel=bus.channel,
+        bitrate=bus.bitrate,
+        node=bus.node,
+        profile=bus.profile,
+        sim=bus.sim,
+        sim_plant=bus.sim_plant,
+    ) as drive:
+        result = collect_status(drive)
+    if as_json:
+        emit_json(result)
+    else:
+        _print(result)
+    return 0

@@ -1,0 +1,624 @@
+"""Series compensators on the speed controller's output: types and design.
+
+Public API (stable, used by :mod:`tuner.session`):
+
+* :class:`NoCompensator`
+* :class:`FirCompensator` ``(delay_s, delay_samples, sample_period_s, w0=0.5, w1=0.5,
+  realisation)`` - ``y = w0 x[k] + w1 x[k - d]``; the drive writes ``delay_s``,
+  realises ``delay_samples`` (fractional: linear interpolation between samples).
+* :class:`NotchCompensator` ``(k1..k5, frequency_hz, zeta_z, zeta_p, sample_period_s)`` -
+  ``y[k] = K1 y[k-1] - K2 y[k-2] + K3 x[k] - K4 x[k-1] + K5 x[k-2]``.
+* ``design_fir(model_or_t_osc_s, loop, resonance_ci_hz=None, gains=None) -> FirDesign``
+* ``design_notch(model, loop, zeta_p=0.5, fixed_point=None) -> NotchCompensator``
+* ``choose_compensator(mode, model, loop, gains, resonance_ci_hz) -> Choice``
+
+Every compensator has ``frequency_response(freq_hz, sample_period_s)`` and
+``state_space(sample_period_s)`` (:class:`tuner.loop.Compensator`).
+
+Notch coefficients (matched pole-zero mapping, T the control period, w the
+identified resonance omega_p, zeta_z its damping, zeta_p the new pole damping)::
+
+    K1 = 2 exp(-zeta_p w T) cos(w T sqrt(1 - zeta_p^2)),   K2 = exp(-2 zeta_p w T)
+    a1 = 2 exp(-zeta_z w T) cos(w T sqrt(1 - zeta_z^2)),   a2 = exp(-2 zeta_z w T)
+    K3 = (1 - K1 + K2) / (1 - a1 + a2),   K4 = K3 a1,   K5 = K3 a2
+
+so that ``W(1) = K3 (1 - a1 + a2) / (1 - K1 + K2) = 1`` exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from identification.twomass import TwoMassParams
+from tuner.errors import DesignError
+from tuner.loop import (
+    Compensator,
+    ComplexArray,
+    FirRealisation,
+    LoopStructure,
+    SpeedGains,
+    StateSpace,
+    fir_state_space,
+    gain_state_space,
+)
+from tuner.margins import (
+    Margins,
+    ci_shifts,
+    detuning_table,
+    margins,
+)
+
+Mode = Literal["auto", "fir", "notch", "none"]
+
+
+def _z(freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
+    f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
+    return np.asarray(np.exp(2j * np.pi * f * sample_period_s), dtype=np.complex128)
+
+
+@dataclass(frozen=True)
+class NoCompensator:
+    """No series compensator: W = 1."""
+
+    @property
+    def kind(self) -> str:
+        """``"none"``."""
+        return "none"
+
+    def frequency_response(self, freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
+        """Ones, shape of ``freq_hz``."""
+        return np.ones(np.atleast_1d(np.asarray(freq_hz)).shape, dtype=np.complex128)
+
+    def state_space(self, sample_period_s: float) -> StateSpace:
+        """A unit gain without states."""
+        return gain_state_space(1.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FirCompensator:
+    """The FIR ``y = w0 x[k] + w1 x[k - d]`` of Vukosavic & Stojic.
+
+    Attributes
+    ----------
+    delay_s : float
+        The delay to write into the drive, s.
+    delay_samples : float
+        The delay the drive realises, control periods (fractional: linear
+        interpolation between the neighbouring samples).
+    sample_period_s : float
+        Control period the design is for, s.
+    w0, w1 : float
+        Weights of the present and the delayed input (0.5 each: DC gain 1).
+    realisation : {"interpolated", "round", "truncate"}
+        How the drive realises ``delay_s``.
+    """
+
+    delay_s: float
+    delay_samples: float
+    sample_period_s: float
+    w0: float = 0.5
+    w1: float = 0.5
+    realisation: FirRealisation = "interpolated"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.delay_samples) and self.delay_samples >= 0.0):
+            raise DesignError(f"FIR delay must be >= 0 samples, got {self.delay_samples!r}")
+
+    @property
+    def kind(self) -> str:
+        """``"fir"``."""
+        return "fir"
+
+    def taps(self) -> np.ndarray:
+        """Impulse response as the drive runs it, shape (ceil(delay_samples) + 1,)."""
+        m = math.floor(self.delay_samples)
+        frac = self.delay_samples - m
+        h = np.zeros(m + 2)
+        h[0] += self.w0
+        h[m] += self.w1 * (1.0 - frac)
+        h[m + 1] += self.w1 * frac
+        return h if frac > 0.0 else h[:-1]
+
+    def frequency_response(self, freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
+        """``w0 + w1 ((1 - f) z^-m + f z^-(m+1))`` with ``delay_samples = m + f``."""
+        z = _z(freq_hz, sample_period_s)
+        h = self.taps()
+        return np.asarray(np.polyval(h[::-1], 1.0 / z), dtype=np.complex128)
+
+    def state_space(self, sample_period_s: float) -> StateSpace:
+        """Shift register of the taps."""
+        return fir_state_space(self.taps())
+
+    def attenuation_db_at(self, freq_hz: float) -> float:
+        """Attenuation ``-20 log10 |W|`` at ``freq_hz``, dB (positive = attenuated)."""
+        w = abs(self.frequency_response([freq_hz], self.sample_period_s)[0])
+        return math.inf if w == 0.0 else -20.0 * math.log10(w)
+
+    def phase_lag_deg_at(self, freq_hz: float) -> float:
+        """Phase lag ``-angle(W)`` at ``freq_hz``, deg."""
+        return -math.degrees(np.angle(self.frequency_response([freq_hz], self.sample_period_s)[0]))
+
+
+@dataclass(frozen=True)
+class FixedPointFormat:
+    """A signed fixed-point coefficient format (e.g. Q2.14 in 16 bits).
+
+    Attributes
+    ----------
+    word_bits : int
+        Total bits including the sign.
+    frac_bits : int
+        Fractional bits.
+    """
+
+    word_bits: int = 16
+    frac_bits: int = 14
+
+    def quantise(self, value: float) -> float:
+        """Round ``value`` to the format; raise DesignError if it does not fit."""
+        scale = 2.0**self.frac_bits
+        q = round(value * scale)
+        lim = 2 ** (self.word_bits - 1)
+        if not -lim <= q <= lim - 1:
+            raise DesignError(
+                f"notch coefficient {value:.6f} does not fit a {self.word_bits}-bit word with "
+                f"{self.frac_bits} fractional bits; use fewer fractional bits"
+            )
+        return q / scale
+
+
+@dataclass(frozen=True)
+class FixedPointCheck:
+    """Result of quantising notch coefficients.
+
+    Attributes
+    ----------
+    coefficients : tuple of float
+        Quantised K1..K5.
+    pole_radius : float
+        Largest pole radius of the quantised filter (must be < 1).
+    depth_db : float
+        Depth of the exact filter at the notch frequency, dB (negative).
+    quantised_depth_db : float
+        Depth of the quantised filter at the notch frequency, dB.
+    dc_gain : float
+        DC gain of the quantised filter.
+    """
+
+    coefficients: tuple[float, float, float, float, float]
+    pole_radius: float
+    depth_db: float
+    quantised_depth_db: float
+    dc_gain: float
+
+    @property
+    def ok(self) -> bool:
+        """Poles inside the unit circle and depth within 1 dB of the exact filter."""
+        return self.pole_radius < 1.0 and abs(self.quantised_depth_db - self.depth_db) <= 1.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class NotchCompensator:
+    """Second-order notch ``W(z) = (K3 z^2 - K4 z + K5) / (z^2 - K1 z + K2)``.
+
+    Attributes
+    ----------
+    k1, k2, k3, k4, k5 : float
+        Coefficients of the difference equation (module docstring).
+    frequency_hz : float
+        Notch frequency (zeros and poles), Hz.
+    zeta_z : float
+        Damping of the zeros (the plant's resonance damping).
+    zeta_p : float
+        Damping of the poles.
+    sample_period_s : float
+        Control period the coefficients are for, s.
+    fixed_point_check : FixedPointCheck or None
+        The check of a fixed-point representation, if the drive has one.
+    """
+
+    k1: float
+    k2: float
+    k3: float
+    k4: float
+    k5: float
+    frequency_hz: float
+    zeta_z: float
+    zeta_p: float
+    sample_period_s: float
+    fixed_point_check: FixedPointCheck | None = field(default=None, compare=False)
+
+    @property
+    def kind(self) -> str:
+        """``"notch"``."""
+        return "notch"
+
+    @property
+    def coefficients(self) -> tuple[float, float, float, float, float]:
+        """(K1, K2, K3, K4, K5)."""
+        return (self.k1, self.k2, self.k3, self.k4, self.k5)
+
+    def frequency_response(self, freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
+        """W at ``freq_hz`` evaluated with ``z = exp(j 2 pi f sample_period_s)``."""
+        z = _z(freq_hz, sample_period_s)
+        num = self.k3 * z**2 - self.k4 * z + self.k5
+        den = z**2 - self.k1 * z + self.k2
+        return np.asarray(num / den, dtype=np.complex128)
+
+    def state_space(self, sample_period_s: float) -> StateSpace:
+        """Controllable canonical form."""
+        k1, k2, k3, k4, k5 = self.coefficients
+        return (
+            np.array([[k1, -k2], [1.0, 0.0]]),
+            np.array([[1.0], [0.0]]),
+            np.array([[k3 * k1 - k4, k5 - k3 * k2]]),
+            np.array([[k3]]),
+        )
+
+    def depth_db(self) -> float:
+        """|W| at the notch frequency, dB (negative)."""
+        w = abs(self.frequency_response([self.frequency_hz], self.sample_period_s)[0])
+        return 20.0 * math.log10(w)
+
+    def dc_gain(self) -> float:
+        """W(1)."""
+        return (self.k3 - self.k4 + self.k5) / (1.0 - self.k1 + self.k2)
+
+
+def matched_pair(omega_rad_s: float, zeta: float, sample_period_s: float) -> tuple[float, float]:
+    """``(c1, c2)`` of ``z^2 - c1 z + c2``: roots exp(s T), s roots of s^2 + 2 zeta w s + w^2."""
+    if not 0.0 <= zeta < 1.0:
+        raise DesignError(f"notch damping must be in [0, 1), got {zeta!r}")
+    wt = omega_rad_s * sample_period_s
+    r = math.exp(-zeta * wt)
+    return 2.0 * r * math.cos(wt * math.sqrt(1.0 - zeta**2)), r * r
+
+
+def notch_coefficients(
+    frequency_hz: float, zeta_z: float, zeta_p: float, sample_period_s: float
+) -> tuple[float, float, float, float, float]:
+    """K1..K5 by matched pole-zero mapping with DC gain exactly 1 (module docstring)."""
+    w = 2.0 * math.pi * frequency_hz
+    if not 0.0 < w * sample_period_s < math.pi:
+        raise DesignError(
+            f"notch at {frequency_hz:.1f} Hz is above the Nyquist frequency "
+            f"{0.5 / sample_period_s:.1f} Hz of the control period"
+        )
+    k1, k2 = matched_pair(w, zeta_p, sample_period_s)
+    a1, a2 = matched_pair(w, zeta_z, sample_period_s)
+    k3 = (1.0 - k1 + k2) / (1.0 - a1 + a2)
+    return k1, k2, k3, k3 * a1, k3 * a2
+
+
+def check_fixed_point(notch: NotchCompensator, fmt: FixedPointFormat) -> FixedPointCheck:
+    """Quantise K1..K5 to ``fmt`` and compare poles and depth with the exact filter."""
+    q = tuple(fmt.quantise(k) for k in notch.coefficients)
+    qn = NotchCompensator(
+        k1=q[0], k2=q[1], k3=q[2], k4=q[3], k5=q[4],
+        frequency_hz=notch.frequency_hz, zeta_z=notch.zeta_z, zeta_p=notch.zeta_p,
+        sample_period_s=notch.sample_period_s,
+    )  # fmt: skip
+    radius = float(np.max(np.abs(np.roots([1.0, -q[0], q[1]]))))
+    return FixedPointCheck(
+        coefficients=(q[0], q[1], q[2], q[3], q[4]),
+        pole_radius=radius,
+        depth_db=notch.depth_db(),
+        quantised_depth_db=qn.depth_db(),
+        dc_gain=qn.dc_gain(),
+    )
+
+
+def design_notch(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    zeta_p: float = 0.5,
+    fixed_point: FixedPointFormat | None = None,
+) -> NotchCompensator:
+    """The paper's notch matched to the identified resonance.
+
+    Zeros at the identified omega_p with the identified damping zeta_p of the
+    plant (they cancel the resonant poles); poles at the same frequency with
+    damping ``zeta_p``. With ``fixed_point`` the returned coefficients are the
+    quantised ones the drive will run, and the check must pass.
+
+    Raises
+    ------
+    DesignError
+        The notch is above Nyquist, or the fixed-point filter has poles on or
+        outside the unit circle or a depth more than 1 dB off.
+    """
+    if loop.is_continuous:
+        raise DesignError("a notch needs a control period > 0")
+    T = loop.control_period_s
+    k = notch_coefficients(model.resonance_hz, model.zeta_p, zeta_p, T)
+    notch = NotchCompensator(
+        k1=k[0], k2=k[1], k3=k[2], k4=k[3], k5=k[4], frequency_hz=model.resonance_hz,
+        zeta_z=model.zeta_p, zeta_p=zeta_p, sample_period_s=T,
+    )  # fmt: skip
+    if fixed_point is None:
+        return notch
+    check = check_fixed_point(notch, fixed_point)
+    if check.pole_radius >= 1.0:
+        raise DesignError(
+            f"notch coefficients in {fixed_point.word_bits}-bit fixed point put a pole at radius "
+            f"{check.pole_radius:.6f} (unstable); use more fractional bits or a larger zeta_p"
+        )
+    if abs(check.quantised_depth_db - check.depth_db) > 1.0:
+        raise DesignError(
+            f"notch depth {check.quantised_depth_db:.1f} dB in {fixed_point.word_bits}-bit fixed "
+            f"point differs from the designed {check.depth_db:.1f} dB by more than 1 dB; "
+            "use more fractional bits"
+        )
+    q = check.coefficients
+    return NotchCompensator(
+        k1=q[0], k2=q[1], k3=q[2], k4=q[3], k5=q[4], frequency_hz=notch.frequency_hz,
+        zeta_z=notch.zeta_z, zeta_p=zeta_p, sample_period_s=T, fixed_point_check=check,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FirCandidate:
+    """One whole-sample FIR delay considered by :func:`design_fir`.
+
+    Attributes
+    ----------
+    delay_samples : float
+        Delay in control periods.
+    nominal_gain : float
+        Largest stable multiplier (relative gain G for a P controller) at the
+        identified resonance.
+    worst_case_gain : float
+        Its minimum over the resonance interval.
+    """
+
+    delay_samples: float
+    nominal_gain: float
+    worst_case_gain: float
+
+
+@dataclass(frozen=True)
+class FirDesign:
+    """Result of :func:`design_fir`.
+
+    Attributes
+    ----------
+    compensator : FirCompensator
+        The FIR to write into the drive.
+    exact_delay_s : float
+        T_osc / 2, s.
+    attenuation_db : float
+        Attenuation of the realised FIR at f_osc, dB.
+    crossover_hz : float or None
+        Crossover of the loop with ``gains`` and the FIR (None without gains).
+    phase_lag_deg_at_crossover : float or None
+        The FIR's phase lag there, deg.
+    candidates : tuple of FirCandidate
+        Whole-sample delays compared (empty for an interpolated delay or
+        without a model).
+    reason : str
+        Why this delay.
+    """
+
+    compensator: FirCompensator
+    exact_delay_s: float
+    attenuation_db: float
+    crossover_hz: float | None
+    phase_lag_deg_at_crossover: float | None
+    candidates: tuple[FirCandidate, ...]
+    reason: str
+
+
+def _fir(delay_samples: float, loop: LoopStructure) -> FirCompensator:
+    T = loop.control_period_s
+    # Half a sample of headroom for a truncating drive: it truncates the REAL32 delay.
+    headroom = 0.5 if loop.fir_realisation == "truncate" else 0.0
+    delay_s = (delay_samples + headroom) * T
+    return FirCompensator(
+        delay_s=delay_s,
+        delay_samples=delay_samples,
+        sample_period_s=T,
+        realisation=loop.fir_realisation,
+    )
+
+
+def design_fir(
+    model_or_t_osc_s: TwoMassParams | float,
+    loop: LoopStructure,
+    resonance_ci_hz: tuple[float, float] | None = None,
+    gains: SpeedGains | None = None,
+) -> FirDesign:
+    """FIR ``0.5 + 0.5 z^-n`` with ``n T`` as close to T_osc/2 as the drive realises.
+
+    Parameters
+    ----------
+    model_or_t_osc_s : TwoMassParams or float
+        The identified model, or just the oscillation period T_osc in s.
+    loop : LoopStructure
+        The drive's loop; ``fir_realisation`` decides interpolated or whole samples.
+    resonance_ci_hz : (float, float), optional
+        Interval of the identified resonance, Hz (default +-10 %).
+    gains : SpeedGains, optional
+        Present speed-loop gains: the comparison uses them (else a P
+        controller) and the phase lag is reported at their crossover.
+
+    Notes
+    -----
+    Whole samples: the stable-gain limit falls off a cliff on one side of the
+    exact delay (too short with motor feedback, too long with load feedback),
+    so with a model the candidates floor-1 .. ceil+1 of the exact delay are
+    compared by their worst-case largest stable gain over the interval and the
+    best is taken. Without a model: the longer of floor/ceil for motor
+    feedback, the shorter for load feedback.
+    """
+    if loop.is_continuous:
+        raise DesignError("an FIR needs a control period > 0")
+    model = model_or_t_osc_s if isinstance(model_or_t_osc_s, TwoMassParams) else None
+    if model is not None:
+        t_osc = model.t_osc_s
+    else:
+        assert not isinstance(model_or_t_osc_s, TwoMassParams)
+        t_osc = float(model_or_t_osc_s)
+    if not (math.isfinite(t_osc) and t_osc > 0.0):
+        raise DesignError(f"oscillation period must be positive, got {t_osc!r} s")
+    T = loop.control_period_s
+    exact = 0.5 * t_osc / T
+    if exact < 1.0:
+        raise DesignError(
+            f"T_osc/2 = {0.5 * t_osc * 1e6:.0f} us is shorter than one control period "
+            f"({T * 1e6:.0f} us): the FIR cannot be realised"
+        )
+    candidates: list[FirCandidate] = []
+    if loop.fir_realisation == "interpolated":
+        fir = _fir(exact, loop)
+        reason = f"delay T_osc/2 = {exact:.2f} samples, interpolated by the drive"
+    elif model is None:
+        n = math.ceil(exact) if loop.feedback == "motor" else math.floor(exact)
+        fir = _fir(float(n), loop)
+        reason = (
+            f"whole-sample delay {n} ({exact:.2f} exact): rounded "
+            f"{'up' if loop.feedback == 'motor' else 'down'} for {loop.feedback}-side feedback "
+            "(no model to compare candidates)"
+        )
+    else:
+        shifts = ci_shifts(model, resonance_ci_hz)
+        lo = max(1, math.floor(exact) - 1)
+        for n in range(lo, math.ceil(exact) + 2):
+            table = detuning_table(model, loop, gains, _fir(float(n), loop), shifts)
+            nominal = next(r for r in table.rows if abs(r.shift) < 1e-12)
+            candidates.append(
+                FirCandidate(
+                    float(n), nominal.max_gain_multiplier, table.worst().max_gain_multiplier
+                )
+            )
+        best = max(candidates, key=lambda c: (c.worst_case_gain, c.nominal_gain))
+        fir = _fir(best.delay_samples, loop)
+        reason = (
+            f"whole-sample delay {best.delay_samples:.0f} ({exact:.2f} exact): largest worst-case "
+            f"stable gain {best.worst_case_gain:.3g} over the resonance interval"
+        )
+    f_osc = 1.0 / t_osc
+    crossover = lag = None
+    if model is not None and gains is not None:
+        m: Margins = margins(model, loop, gains, fir)
+        if m.gain_crossings:
+            crossover = m.gain_crossings[0].freq_hz
+            lag = fir.phase_lag_deg_at(crossover)
+    return FirDesign(
+        compensator=fir,
+        exact_delay_s=0.5 * t_osc,
+        attenuation_db=fir.attenuation_db_at(f_osc),
+        crossover_hz=crossover,
+        phase_lag_deg_at_crossover=lag,
+        candidates=tuple(candidates),
+        reason=reason,
+    )
+
+
+@dataclass(frozen=True)
+class ChoiceRow:
+    """One compensator compared by :func:`choose_compensator`.
+
+    Attributes
+    ----------
+    kind : str
+        ``"none"``, ``"fir"`` or ``"notch"``.
+    nominal_gain : float
+        Largest stable multiplier on the gains at the identified resonance
+        (relative gain G for a P controller); ``nan`` if not designable.
+    worst_case_gain : float
+        Its minimum over the resonance interval.
+    worst_case_shift : float
+        The resonance shift of that worst case.
+    note : str
+        Design remark or the reason it could not be designed.
+    """
+
+    kind: str
+    nominal_gain: float
+    worst_case_gain: float
+    worst_case_shift: float
+    note: str
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The compensator chosen, why, and the comparison table."""
+
+    compensator: Compensator
+    reason: str
+    table: tuple[ChoiceRow, ...]
+
+
+def choose_compensator(
+    mode: Mode,
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains | None = None,
+    resonance_ci_hz: tuple[float, float] | None = None,
+    notch_zeta_p: float = 0.5,
+    fixed_point: FixedPointFormat | None = None,
+) -> Choice:
+    """Pick a compensator; ``"auto"`` takes the largest worst-case stable gain.
+
+    The worst case is over the resonance interval ``resonance_ci_hz``
+    (default +-10 % of the identified resonance). With ``gains`` the numbers
+    are multipliers on them; without, relative gains G of a P controller.
+    """
+    if mode not in ("auto", "fir", "notch", "none"):
+        raise DesignError(f"compensator must be auto, fir, notch or none, got {mode!r}")
+    shifts = ci_shifts(model, resonance_ci_hz)
+    designed: dict[str, tuple[Compensator, str]] = {}
+    errors: dict[str, str] = {}
+    if mode in ("auto", "none"):
+        designed["none"] = (NoCompensator(), "")
+    if mode in ("auto", "fir"):
+        try:
+            d = design_fir(model, loop, resonance_ci_hz, gains)
+            designed["fir"] = (d.compensator, f"{d.reason}; {d.attenuation_db:.0f} dB at f_osc")
+        except DesignError as exc:
+            errors["fir"] = str(exc)
+    if mode in ("auto", "notch"):
+        try:
+            n = design_notch(model, loop, notch_zeta_p, fixed_point)
+            designed["notch"] = (n, f"depth {n.depth_db():.1f} dB, pole damping {notch_zeta_p}")
+        except DesignError as exc:
+            errors["notch"] = str(exc)
+    if mode != "auto" and mode in errors:
+        raise DesignError(f"cannot design the {mode} compensator: {errors[mode]}")
+    rows = []
+    for kind, (comp, note) in designed.items():
+        table = detuning_table(model, loop, gains, comp, shifts)
+        nominal = next(r for r in table.rows if abs(r.shift) < 1e-12)
+        worst = table.worst()
+        rows.append(
+            ChoiceRow(
+                kind, nominal.max_gain_multiplier, worst.max_gain_multiplier, worst.shift, note
+            )
+        )
+    rows.extend(ChoiceRow(k, math.nan, math.nan, math.nan, e) for k, e in errors.items())
+    valid = [r for r in rows if not math.isnan(r.worst_case_gain)]
+    best = max(valid, key=lambda r: (r.worst_case_gain, r.nominal_gain))
+    unit = "x the present gains" if gains is not None else "relative gain G (P controller)"
+    interval = (
+        f"{resonance_ci_hz[0]:.1f}..{resonance_ci_hz[1]:.1f} Hz"
+        if resonance_ci_hz is not None
+        else "+-10 % of the identified resonance"
+    )
+    if mode == "auto":
+        others = ", ".join(
+            f"{r.kind} {r.worst_case_gain:.3g}" for r in valid if r.kind != best.kind
+        )
+        reason = (
+            f"{best.kind}: largest worst-case stable gain {best.worst_case_gain:.3g} "
+            f"({unit}) over {interval}" + (f"; {others}" if others else "")
+        )
+    else:
+        reason = (
+            f"{best.kind} as requested: worst-case stable gain {best.worst_case_gain:.3g} ({unit})"
+        )
+    return Choice(compensator=designed[best.kind][0], reason=reason, table=tuple(rows))

@@ -1,0 +1,105 @@
+"""Speed-loop gain tuning: the largest Kp that keeps the required margins.
+
+Public API (stable, used by :mod:`tuner.session`):
+
+* ``tune_gains(model, loop, compensator, min_gm_db=8, min_pm_deg=45,
+  ki_rule="pi_zero", pi_zero_factor=5) -> SpeedGains``
+* ``ki_for(model, kp, ki_rule, pi_zero_factor) -> float``
+
+The integral-gain rule ``"pi_zero"``: the PI zero Ki/Kp (rad/s) sits
+``pi_zero_factor`` below the rigid-body crossover Kp/(Jm + Jl), i.e.
+``Ki = Kp^2 / (pi_zero_factor (Jm + Jl))``. Its phase cost at crossover is
+``atan(1/pi_zero_factor)`` (11 deg at 5) whatever Kp is, so the search over
+Kp stays well behaved. ``"none"`` gives a P controller (Ki = 0).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from identification.twomass import TwoMassParams
+from tuner.errors import DesignError
+from tuner.loop import Compensator, LoopStructure, SpeedGains
+from tuner.margins import is_stable, margins
+
+KiRule = Literal["pi_zero", "none"]
+
+_G_MIN = 1e-3
+_G_MAX = 50.0
+_SCAN_PER_DECADE = 8
+_BISECTION_STEPS = 14
+
+
+def ki_for(
+    model: TwoMassParams, kp: float, ki_rule: KiRule = "pi_zero", pi_zero_factor: float = 5.0
+) -> float:
+    """Integral gain Ki (N m/rad) for ``kp`` (N m s/rad) by the rule of the module docstring."""
+    if ki_rule == "none":
+        return 0.0
+    if ki_rule != "pi_zero":
+        raise DesignError(f"ki_rule must be 'pi_zero' or 'none', got {ki_rule!r}")
+    if not pi_zero_factor > 0.0:
+        raise DesignError(f"pi_zero_factor must be positive, got {pi_zero_factor!r}")
+    return kp * kp / (pi_zero_factor * model.j_total)
+
+
+def tune_gains(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    compensator: Compensator | None = None,
+    min_gm_db: float = 8.0,
+    min_pm_deg: float = 45.0,
+    ki_rule: KiRule = "pi_zero",
+    pi_zero_factor: float = 5.0,
+) -> SpeedGains:
+    """The largest Kp (Ki by ``ki_rule``): stable, GM >= ``min_gm_db``, PM >= ``min_pm_deg``.
+
+    Kp is scanned upwards in relative gain G = Kp/((Jm+Jl) omega_p) from
+    1e-3; the first gain that fails (unstable or a margin short) ends the
+    scan and the boundary is refined by bisection, so the result lies in the
+    acceptable range connected to low gains.
+
+    Raises
+    ------
+    DesignError
+        Even G = 1e-3 does not meet the margins.
+    """
+
+    def gains_at(g: float) -> SpeedGains:
+        kp = g * model.j_total * model.omega_p_rad_s
+        return SpeedGains(kp=kp, ki=ki_for(model, kp, ki_rule, pi_zero_factor))
+
+    def acceptable(g: float) -> bool:
+        gains = gains_at(g)
+        if not is_stable(model, loop, gains, compensator):
+            return False
+        return margins(model, loop, gains, compensator).meets(min_gm_db, min_pm_deg)
+
+    grid = np.logspace(
+        math.log10(_G_MIN),
+        math.log10(_G_MAX),
+        int(math.log10(_G_MAX / _G_MIN) * _SCAN_PER_DECADE) + 1,
+    )
+    if not acceptable(float(grid[0])):
+        raise DesignError(
+            f"no speed-loop gain meets GM >= {min_gm_db:g} dB and PM >= {min_pm_deg:g} deg "
+            "for this model and compensator; relax the margins or change the compensator"
+        )
+    g_lo = float(grid[0])
+    g_hi: float | None = None
+    for g in grid[1:]:
+        if not acceptable(float(g)):
+            g_hi = float(g)
+            break
+        g_lo = float(g)
+    if g_hi is not None:
+        for _ in range(_BISECTION_STEPS):
+            mid = math.sqrt(g_lo * g_hi)
+            if acceptable(mid):
+                g_lo = mid
+            else:
+                g_hi = mid
+    return gains_at(g_lo)

@@ -1,0 +1,168 @@
+"""Numbers a commissioning engineer reads off a measured response.
+
+Step metrics (overshoot, settling, residual oscillation at the resonance) and
+the correction of a measured open loop for the host's setpoint hold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+ComplexArray = NDArray[np.complex128]
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """What a step response shows.
+
+    Attributes
+    ----------
+    step_size : float
+        Size of the commanded change (rad/s for a speed step, N m for a load step).
+    overshoot : float
+        Peak excursion past the final value, relative to ``step_size`` (0.12 = 12 %).
+    residual_oscillation : float
+        Amplitude of the component at ``resonance_hz`` after ``settle_s``,
+        relative to ``step_size``.
+    residual_amplitude : float
+        The same in the response's unit.
+    peak_deviation : float
+        Largest deviation from the initial value (load step: the speed dip), response unit.
+    resonance_hz : float
+        Frequency the residual oscillation was measured at, Hz.
+    """
+
+    step_size: float
+    overshoot: float
+    residual_oscillation: float
+    residual_amplitude: float
+    peak_deviation: float
+    resonance_hz: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {
+            "step_size": self.step_size,
+            "overshoot": self.overshoot,
+            "residual_oscillation": self.residual_oscillation,
+            "residual_amplitude": self.residual_amplitude,
+            "peak_deviation": self.peak_deviation,
+            "resonance_hz": self.resonance_hz,
+        }
+
+
+def tone_amplitude(
+    values: ArrayLike, sample_period_s: float, freq_hz: float
+) -> float:
+    """Amplitude of a sinusoid at ``freq_hz`` in ``values`` (least squares, linear trend removed).
+
+    Parameters
+    ----------
+    values : array_like, shape (n,)
+        Uniformly sampled signal.
+    sample_period_s : float
+        Sample period, s.
+    freq_hz : float
+        Frequency of the tone, Hz.
+    """
+    y = np.asarray(values, dtype=float)
+    y = y[np.isfinite(y)]
+    if y.size < 8:
+        return math.nan
+    t = np.arange(y.size) * sample_period_s
+    w = 2.0 * math.pi * freq_hz
+    basis = np.column_stack([np.ones_like(t), t, np.cos(w * t), np.sin(w * t)])
+    coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
+    return float(math.hypot(coef[2], coef[3]))
+
+
+def step_metrics(
+    response: ArrayLike,
+    sample_period_s: float,
+    step_index: int,
+    step_size: float,
+    resonance_hz: float,
+    settle_s: float = 0.02,
+    tail_s: float = 0.25,
+) -> StepMetrics:
+    """Metrics of a step response.
+
+    Parameters
+    ----------
+    response : array_like, shape (n,)
+        Measured response (e.g. speed, rad/s), one sample per period.
+    sample_period_s : float
+        Sample period, s.
+    step_index : int
+        Sample at which the step was commanded.
+    step_size : float
+        Size of the commanded change (for a load step: the torque step, and
+        the residual is then per N m).
+    resonance_hz : float
+        Where to look for a residual oscillation, Hz.
+    settle_s : float
+        Time after the step before the residual oscillation is measured, s.
+    tail_s : float
+        Length of the window the residual is measured in, s.
+    """
+    y = np.asarray(response, dtype=float)
+    before = y[max(0, step_index - 50) : step_index]
+    initial = float(np.nanmean(before)) if before.size else float(y[0])
+    after = y[step_index:]
+    n_tail = max(8, int(round(0.2 * after.size)))
+    final = float(np.nanmean(after[-n_tail:]))
+    change = final - initial
+    direction = math.copysign(1.0, change) if abs(change) > 1e-12 else 1.0
+    peak = float(np.nanmax((after - final) * direction))
+    size = abs(step_size) if step_size else 1.0
+    overshoot = max(0.0, peak) / abs(change) if abs(change) > 1e-9 * size else 0.0
+    start = step_index + int(round(settle_s / sample_period_s))
+    stop = start + int(round(tail_s / sample_period_s))
+    residual = tone_amplitude(y[start:stop], sample_period_s, resonance_hz)
+    deviation = float(np.nanmax(np.abs(after - initial)))
+    return StepMetrics(
+        step_size=step_size,
+        overshoot=overshoot,
+        residual_oscillation=residual / size,
+        residual_amplitude=residual,
+        peak_deviation=deviation,
+        resonance_hz=resonance_hz,
+    )
+
+
+def hold_response(freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
+    """Frequency response of the host's zero-order hold, sinc(f T) exp(-j pi f T).
+
+    The host updates the injected torque once per SYNC period while the drive
+    runs its loop faster, so a measured complementary sensitivity carries this
+    factor (aliases of it sum to one, which is why a loop-free path measures 1).
+    """
+    x = np.asarray(freq_hz, dtype=float) * sample_period_s
+    return np.asarray(np.sinc(x) * np.exp(-1j * math.pi * x), dtype=np.complex128)
+
+
+def deembed_open_loop(
+    freq_hz: ArrayLike, measured_open_loop: ArrayLike, sample_period_s: float
+) -> ComplexArray:
+    """Open loop at the drive's own rate from one measured through a SYNC-period hold.
+
+    With S_m = 1/(1 + L_m) measured and T_m = 1 - S_m, the drive's
+    complementary sensitivity is T = T_m / hold(f) (the first alias; the others
+    are small where the loop gain is small), and L = T / (1 - T).
+
+    Parameters
+    ----------
+    freq_hz : array_like, shape (n,)
+        Frequencies, Hz.
+    measured_open_loop : array_like of complex, shape (n,)
+        L_m = S_dd/S_du - 1 as measured at the SYNC period.
+    sample_period_s : float
+        SYNC period the injection was held for, s.
+    """
+    lm = np.asarray(measured_open_loop, dtype=complex)
+    t_measured = lm / (1.0 + lm)
+    t_true = t_measured / hold_response(freq_hz, sample_period_s)
+    return np.asarray(t_true / (1.0 - t_true), dtype=np.complex128)
