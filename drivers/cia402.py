@@ -164,10 +164,14 @@ class _HeartbeatProducer:
         )
         self._thread.start()
 
+    def beat(self) -> None:
+        """Send one heartbeat now."""
+        with contextlib.suppress(Exception):  # a bus error shows up in the next SDO
+            self._network.send_message(self._cob_id, b"\x05")
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            with contextlib.suppress(Exception):  # a bus error shows up in the next SDO
-                self._network.send_message(self._cob_id, b"\x05")
+            self.beat()
             self._stop.wait(self._period_s)
 
     def stop(self) -> None:
@@ -208,6 +212,9 @@ class Drive:
     lockstep : bool
         True when experiments wait for every cycle's TPDOs before the next
         SYNC (in-process virtual drive); False for a fixed SYNC period.
+    sync_echo : bool
+        True when the bus hands the host its own frames back (SYNC included),
+        so that fixed-period experiments count SYNCs instead of timing TPDOs.
     """
 
     def __init__(
@@ -220,6 +227,7 @@ class Drive:
         lockstep: bool,
         timeout_s: float,
         request_heartbeat: bool = True,
+        sync_echo: bool = False,
     ) -> None:
         self.network = network
         self.node = node
@@ -228,6 +236,7 @@ class Drive:
         self.profile = profile
         self.channel_label = channel_label
         self.lockstep = lockstep
+        self.sync_echo = sync_echo
         self.timeout_s = timeout_s
         self._faults: list[Fault] = []
         self._fault_listeners: list[Callable[[Fault], None]] = []
@@ -286,6 +295,8 @@ class Drive:
             )
         consumer = (self.host_id << 16) | round(CONSUMER_HEARTBEAT_TIME_S * 1000)
         self._download(self.profile.parameter("consumer_heartbeat"), consumer)
+        # Monitoring starts with the first heartbeat after 0x1016 is set (CiA 301): send it now.
+        self._heartbeat_task.beat()
         producer = self.profile.parameter("producer_heartbeat_s")
         if self._producer_ms is None:
             self._producer_ms = int(self._upload(producer))
@@ -642,14 +653,38 @@ class Drive:
         exp.shutdown(quick=False)
 
 
-def _build_network(bus: can.BusABC, listeners: Sequence[can.Listener]) -> canopen.Network:
+def _build_network(
+    bus: can.BusABC, listeners: Sequence[can.Listener], node_id: int, own_echo: bool
+) -> canopen.Network:
     network = canopen.Network(bus)
     # The notifier's receive timeout bounds how long disconnecting takes (default 1 s).
     network.NOTIFIER_CYCLE = 0.05
-    if listeners:
+    if listeners and own_echo:
+        # The bus returns what the host sent: tell the directions apart by COB-ID.
+        network.listeners.append(_DirectionListener(listeners, node_id))  # type: ignore[arg-type]
+    elif listeners:
         network.listeners.extend(listeners)  # type: ignore[arg-type]
         _tap_sent_frames(bus, listeners)
     return network
+
+
+class _DirectionListener(can.Listener):
+    """Marks the host's own echoed frames ``is_rx=False`` before handing frames on."""
+
+    def __init__(self, listeners: Sequence[can.Listener], node_id: int) -> None:
+        self._listeners = list(listeners)
+        # What the drive sends: EMCY, TPDO 1-4, SDO response, heartbeat.
+        self._from_drive = {0x80 + node_id, 0x580 + node_id, 0x700 + node_id}
+        self._from_drive |= {0x180 + 0x100 * i + node_id for i in range(4)}
+
+    def on_message_received(self, msg: can.Message) -> None:
+        msg.is_rx = msg.arbitration_id in self._from_drive
+        for listener in self._listeners:
+            listener.on_message_received(msg)
+
+    def stop(self) -> None:
+        for listener in self._listeners:
+            listener.stop()
 
 
 def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None:
@@ -686,15 +721,18 @@ def connect_drive(
     lockstep: bool = False,
     channel_label: str | None = None,
     request_heartbeat: bool = True,
+    own_echo: bool = False,
 ) -> Iterator[Drive]:
     """Connect to the drive ``node`` on an open bus and yield a :class:`Drive`.
 
     The bus is not shut down on exit (the caller opened it). See :func:`open_drive`;
     ``request_heartbeat=False`` leaves a drive that sends no heartbeat (0x1017 = 0) so.
+    ``own_echo=True`` says the bus returns the host's own frames (opened with
+    ``receive_own_messages=True``): experiments then count SYNCs.
     """
     prof = profile if isinstance(profile, Profile) else load_profile(profile)
     label = channel_label or f"{bus.channel_info}"
-    network = _build_network(bus, listeners)
+    network = _build_network(bus, listeners, node, own_echo)
     network.connect()
     drive: Drive | None = None
     try:
@@ -708,6 +746,7 @@ def connect_drive(
             lockstep=lockstep,
             timeout_s=timeout_s,
             request_heartbeat=request_heartbeat,
+            sync_echo=own_echo,
         )
         drive.start_heartbeat()
         yield drive
@@ -776,7 +815,12 @@ def open_drive(
             yield drive
         return
     config = resolve_bus_config(interface, channel, bitrate)
-    bus = open_bus(interface, channel, bitrate)
+    # python-can-remote runs periodic SYNC in its server: only an echo of our own
+    # frames tells the host when each SYNC went out.
+    own_echo = config["interface"] == "remote"
+    bus = open_bus(
+        interface, channel, bitrate, **({"receive_own_messages": True} if own_echo else {})
+    )
     label = f"{config['interface']} channel {config.get('channel')}"
     try:
         with connect_drive(
@@ -791,6 +835,7 @@ def open_drive(
             # data changes (CyclicSendTask.modify_data calls super(self)), so over
             # a remote bus the drive is not asked for a heartbeat.
             request_heartbeat=config["interface"] != "remote",
+            own_echo=own_echo,
         ) as drive:
             yield drive
     finally:

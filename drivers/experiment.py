@@ -14,6 +14,7 @@ TPDOs and those become the capture's inputs.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import queue
@@ -24,11 +25,19 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import can
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from drivers.capture import Capture
-from drivers.errors import DriveError, DriveFaultError, ExperimentError, SafetyAbortError
+from drivers.errors import (
+    BusError,
+    DriveError,
+    DriveFaultError,
+    ExperimentError,
+    NodeNotFoundError,
+    SafetyAbortError,
+)
 from drivers.profile import Parameter
 
 if TYPE_CHECKING:
@@ -40,8 +49,14 @@ SW_OPERATION_ENABLED_MASK, SW_OPERATION_ENABLED = 0x6F, 0x27
 PDO_BITS = 64
 N_PDOS = 4
 LOCKSTEP_TIMEOUT_S = 0.1
+SYNC_COB_ID = 0x80
+#: Fixed period with SYNC echo: a SYNC without TPDOs after this many periods is lost.
+LATE_AFTER_PERIODS = 50
+LATE_AFTER_MIN_S = 0.25
 #: How long a quick stop may take before the drive is disabled anyway, s.
 QUICK_STOP_WAIT_S = 1.5
+#: SDO response timeout while stopping, s (canopen's default is 0.3 s).
+SHUTDOWN_SDO_TIMEOUT_S = 1.0
 CW_QUICK_STOP = 0x0002
 CW_DISABLE_VOLTAGE = 0x0000
 #: Fixed period: no cycle at all for this long means the bus or the drive is gone.
@@ -316,6 +331,10 @@ class Experiment:
                 rows, lost = self._run_lockstep(setpoints, progress)
             else:
                 rows, lost = self._run_fixed(setpoints, progress)
+        except (can.CanError, OSError) as exc:
+            raise BusError(
+                f"the bus failed during the experiment ({self.drive.channel_label}): {exc}"
+            ) from None
         finally:
             self.drive.remove_fault_listener(self._on_fault)
             self._unsubscribe()
@@ -408,6 +427,7 @@ class Experiment:
         start: dict[str, float] = {}
         sync = self.drive.network.sync
         step = max(1, n // 100)
+        quiet = 0  # consecutive lost cycles
         for k in range(n):
             self._send_setpoints(tuple(setpoints[k]))
             frames = {}
@@ -418,7 +438,12 @@ class Experiment:
                 lost[k] = True
                 if self._faults:
                     self._check(k, [0.0], ["statusword"], start)
+                self._check_lost(lost, final=False)
+                quiet += 1
+                if quiet * LOCKSTEP_TIMEOUT_S >= STALL_TIMEOUT_S:
+                    raise self._stalled(k)
             else:
+                quiet = 0
                 rows[k] = values
                 self._check(k, values, names, start)
             if progress is not None and (k % step == 0 or k == n - 1):
@@ -430,66 +455,57 @@ class Experiment:
         self, setpoints: NDArray[np.float64], progress: Callable[[int, int], None] | None
     ) -> tuple[list[list[float] | None], NDArray[np.bool_]]:
         n = len(setpoints)
-        first_cob = self._tx[0].cob_id
-        tx_cobs = {p.cob_id for p in self._tx}
-        completed: queue.Queue[tuple[float, dict[int, bytes]]] = queue.Queue()
-        state: dict[str, Any] = {"cycle": None, "next": 1}
+        period = self.sample_period_s
         setpoint_rows = [tuple(row) for row in setpoints]
-
-        def on_tpdo(can_id: int, data: bytearray, timestamp: float) -> None:
-            cycle = state["cycle"]
-            # A cycle starts with its first TPDO, or with any TPDO the current cycle
-            # already has (the first one of the new cycle was lost).
-            if can_id == first_cob or cycle is None or can_id in cycle[1]:
-                if cycle is not None:
-                    completed.put(cycle)
-                state["cycle"] = (timestamp, {can_id: bytes(data)})
-                # Send the next setpoints now: the sooner, the likelier the next SYNC latches them.
-                j = min(state["next"], n - 1)
-                state["next"] += 1
-                self._send_setpoints(setpoint_rows[j])
-            else:
-                cycle[1][can_id] = bytes(data)
-
+        # (slot, frames) per SYNC cycle, from the receive thread; frames None = nothing came.
+        completed: queue.Queue[tuple[int, dict[int, bytes] | None]] = queue.Queue()
+        slots = _SyncSlots(
+            first_cob=self._tx[0].cob_id,
+            period_s=period,
+            by_sync=self.drive.sync_echo,
+            put=completed.put,
+            send_next=lambda j: self._send_setpoints(setpoint_rows[min(j, n - 1)]),
+        )
         self._send_setpoints(setpoint_rows[0])
-        self._subscribe(on_tpdo)
+        self._subscribe(slots.on_tpdo)
+        if self.drive.sync_echo:
+            self.drive.network.subscribe(SYNC_COB_ID, slots.on_sync)
+            self._subscribed.append((SYNC_COB_ID, slots.on_sync))
+        tx_cobs = {p.cob_id for p in self._tx}
         names = self._tx_names()
         rows: list[list[float] | None] = [None] * n
         lost = np.zeros(n, dtype=bool)
         start: dict[str, float] = {}
-        period = self.sample_period_s
         step = max(1, n // 100)
         k = -1
-        last_ts: float | None = None
-        self.drive.network.sync.start(period)
-        self._sync_running = True
-        # On an exception SYNC keeps running: the quick stop in shutdown() needs it.
+        if not self._sync_running:
+            self.drive.network.sync.start(period)
+            self._sync_running = True
+        # SYNC keeps running after the run: the quick stop in shutdown() needs it, and
+        # restarting it would only queue more work for a drive that is behind.
         while k < n - 1:
             try:
-                ts, frames = completed.get(timeout=STALL_TIMEOUT_S + 10 * period)
+                slot, frames = completed.get(timeout=STALL_TIMEOUT_S + 10 * period)
             except queue.Empty:
                 if self._faults:
                     self._check(max(k, 0), [0.0], ["statusword"], start)
-                raise ExperimentError(
-                    f"no TPDO from node {self.drive.node_id} on {self.drive.channel_label} "
-                    f"for {STALL_TIMEOUT_S:g} s after cycle {k + 1} of {n}: drive or bus lost"
-                ) from None
-            gap = 1 if last_ts is None else max(1, round((ts - last_ts) / period))
-            last_ts = ts
-            for missing in range(k + 1, min(k + gap, n)):
-                lost[missing] = True
-            k += gap
+                raise self._stalled(k + 1) from None
+            if slot <= k:
+                continue
+            lost[k + 1 : min(slot, n)] = True  # cycles that never showed up at all
+            k = slot
             if k >= n:
                 break
-            values = self._decode(frames) if set(frames) == tx_cobs else None
+            values = self._decode(frames) if frames and set(frames) == tx_cobs else None
             if values is None:
                 lost[k] = True
             else:
                 rows[k] = values
                 self._check(k, values, names, start)
+            if lost[: k + 1].any():
+                self._check_lost(lost, final=False)
             if progress is not None and k % step == 0:
                 progress(k + 1, n)
-        self._stop_sync()
         if progress is not None:
             progress(n, n)
         self._check_lost(lost)
@@ -501,13 +517,21 @@ class Experiment:
             with contextlib.suppress(Exception):
                 self.drive.network.sync.stop()
 
-    def _check_lost(self, lost: NDArray[np.bool_]) -> None:
+    def _check_lost(self, lost: NDArray[np.bool_], *, final: bool = True) -> None:
+        """Fail when more cycles are lost than allowed (while running: as soon as that is sure)."""
         count = int(np.count_nonzero(lost))
         if count > self.max_lost_fraction * len(lost):
+            so_far = "" if final else "at least "
             raise ExperimentError(
-                f"{count} of {len(lost)} cycles lost ({100.0 * count / len(lost):.2f}%, limit "
-                f"{100.0 * self.max_lost_fraction:g}%) on {self.drive.channel_label}"
+                f"{so_far}{count} of {len(lost)} cycles lost ({100.0 * count / len(lost):.2f}%, "
+                f"limit {100.0 * self.max_lost_fraction:g}%) on {self.drive.channel_label}"
             )
+
+    def _stalled(self, k: int) -> ExperimentError:
+        return ExperimentError(
+            f"no TPDO from node {self.drive.node_id} on {self.drive.channel_label} for "
+            f"{STALL_TIMEOUT_S:g} s at cycle {k}: drive or bus lost"
+        )
 
     def _capture(
         self,
@@ -568,8 +592,23 @@ class Experiment:
         self._unsubscribe()
         drive = self.drive
         errors: list[DriveError] = []
+        sdo = drive.node.sdo
+        normal_timeout_s = sdo.RESPONSE_TIMEOUT
+        # A drive that is behind on SYNCs answers late; still better than giving up.
+        sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, SHUTDOWN_SDO_TIMEOUT_S)
+        try:
+            self._shutdown(quick, errors)
+        finally:
+            sdo.RESPONSE_TIMEOUT = normal_timeout_s
+        if errors and not quick:
+            raise errors[0]
+
+    def _shutdown(self, quick: bool, errors: list[DriveError]) -> None:
+        drive = self.drive
 
         def attempt(action: Callable[[], None]) -> None:
+            if any(isinstance(e, NodeNotFoundError) for e in errors):
+                return  # the drive does not answer: further SDOs would only time out
             try:
                 action()
             except DriveError as exc:
@@ -586,8 +625,6 @@ class Experiment:
         for name in ("target_velocity_rad_s", "torque_offset_nm", "target_torque_nm"):
             attempt(lambda name=name: drive.write(name, 0.0))  # type: ignore[misc]
         attempt(lambda: drive.controlword(CW_DISABLE_VOLTAGE))
-        if errors and not quick:
-            raise errors[0]
 
     def _wait_quick_stop(self) -> None:
         """Poll until the drive has left QUICK STOP ACTIVE (it brakes, then disables)."""
@@ -601,6 +638,75 @@ class Experiment:
                 time.sleep(0.005)
             if self.drive.statusword & 0x6F != 0x07:
                 return
+
+
+class _SyncSlots:
+    """Assigns received TPDOs to SYNC cycles in fixed-period mode (receive thread).
+
+    With the bus echoing the host's own frames (``by_sync``), every SYNC opens a
+    slot and the cycle's first TPDO fills the oldest open one; a slot left
+    empty for longer than :data:`LATE_AFTER_PERIODS` periods (at least
+    :data:`LATE_AFTER_MIN_S`) is lost. Without the echo, the slot of a cycle is
+    estimated from the time since the previous cycle's first TPDO, which is
+    exact with a steady SYNC (hardware or kernel timing) and counts a late SYNC
+    as a lost cycle.
+    """
+
+    def __init__(
+        self,
+        *,
+        first_cob: int,
+        period_s: float,
+        by_sync: bool,
+        put: Callable[[tuple[int, dict[int, bytes] | None]], None],
+        send_next: Callable[[int], None],
+    ) -> None:
+        self.first_cob = first_cob
+        self.period_s = period_s
+        self.by_sync = by_sync
+        self.late_s = max(LATE_AFTER_PERIODS * period_s, LATE_AFTER_MIN_S)
+        self.put = put
+        self.send_next = send_next
+        self.open: collections.deque[tuple[int, float]] = collections.deque()
+        self.syncs = 0
+        self.current: tuple[int, dict[int, bytes]] | None = None
+        self.last_ts: float | None = None
+        self.sent = 1  # setpoint rows sent so far (row 0 before SYNC started)
+
+    def _next_setpoints(self) -> None:
+        self.send_next(self.sent)
+        self.sent += 1
+
+    def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.open.append((self.syncs, timestamp))
+        self.syncs += 1
+        # Right after SYNC is the earliest moment for the next setpoints.
+        self._next_setpoints()
+
+    def _new_slot(self, timestamp: float) -> int | None:
+        if self.by_sync:
+            while self.open and timestamp - self.open[0][1] > self.late_s:
+                self.put((self.open.popleft()[0], None))
+            return self.open.popleft()[0] if self.open else None
+        self._next_setpoints()
+        if self.last_ts is None or self.current is None:
+            slot = 0
+        else:
+            slot = self.current[0] + max(1, round((timestamp - self.last_ts) / self.period_s))
+        self.last_ts = timestamp
+        return slot
+
+    def on_tpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        cycle = self.current
+        # A cycle starts with its first TPDO, or with any TPDO the current cycle
+        # already has (the first one of the new cycle was lost).
+        if can_id == self.first_cob or cycle is None or can_id in cycle[1]:
+            if cycle is not None:
+                self.put(cycle)
+            slot = self._new_slot(timestamp)
+            self.current = None if slot is None else (slot, {can_id: bytes(data)})
+        else:
+            cycle[1][can_id] = bytes(data)
 
 
 def _or(value: NDArray[np.float64] | None, default: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -153,6 +153,7 @@ def _extrema(
     band_hz: tuple[float, float] | None,
     coherence_min: float,
     min_prominence_db: float,
+    min_gain_db: float,
 ) -> list[Mode]:
     j_total = rigid_body_inertia(frf, band_hz=band_hz, coherence_min=coherence_min)
     level = _normalised_db(frf, j_total)
@@ -160,23 +161,25 @@ def _extrema(
     if valid.sum() < 3:
         return []
     sign = 1.0 if kind == "resonance" else -1.0
-    # Incoherent bins cannot make an extremum: flatten them to the floor.
-    work = np.where(valid, sign * level, np.min(sign * level[valid]))
-    peaks, props = sps.find_peaks(work, prominence=min_prominence_db)
+    # Incoherent bins cannot make an extremum, nor a deep base for a neighbour's.
+    index = np.flatnonzero(valid)
+    freq, lev = frf.freq_hz[index], level[index]
+    peaks, props = sps.find_peaks(sign * lev, prominence=min_prominence_db)
     modes = []
     for i, prominence in zip(peaks, props["prominences"], strict=True):
-        if not valid[i]:
+        # Relative to the rigid body: a resonance stands above 1/(J s), a notch below.
+        if sign * lev[i] < min_gain_db:
             continue
-        zeta, resolved = _half_power(frf.freq_hz, level, int(i), sign)
+        zeta, resolved = _half_power(freq, lev, int(i), sign)
         modes.append(
             Mode(
                 kind=kind,
-                frequency_hz=_refine(frf.freq_hz, level, int(i)),
+                frequency_hz=_refine(freq, lev, int(i)),
                 zeta=zeta,
                 damping_resolved=resolved,
                 prominence_db=float(prominence),
-                gain_db=float(level[i]),
-                coherence=float(frf.coherence[i]),
+                gain_db=float(lev[i]),
+                coherence=float(frf.coherence[index[i]]),
             )
         )
     modes.sort(key=lambda mode: mode.prominence_db, reverse=True)
@@ -189,6 +192,7 @@ def find_resonances(
     band_hz: tuple[float, float] | None = None,
     coherence_min: float = 0.6,
     min_prominence_db: float = 6.0,
+    min_gain_db: float = 6.0,
 ) -> list[Mode]:
     """Resonance peaks of a speed/torque FRF, the dominant (most prominent) first.
 
@@ -202,6 +206,9 @@ def find_resonances(
         Bins below this coherence cannot make a peak.
     min_prominence_db : float
         Smallest height over the surrounding response, dB.
+    min_gain_db : float
+        Smallest height over the rigid-body fit, dB (rejects noise bumps where
+        the response is far below it).
 
     Returns
     -------
@@ -212,7 +219,7 @@ def find_resonances(
     NoResonanceError
         No peak with enough coherence and prominence in the band.
     """
-    modes = _extrema(frf, "resonance", band_hz, coherence_min, min_prominence_db)
+    modes = _extrema(frf, "resonance", band_hz, coherence_min, min_prominence_db, min_gain_db)
     if not modes:
         low = frf.freq_hz[0] if band_hz is None else band_hz[0]
         high = frf.freq_hz[-1] if band_hz is None else band_hz[1]
@@ -229,12 +236,14 @@ def find_antiresonances(
     band_hz: tuple[float, float] | None = None,
     coherence_min: float = 0.6,
     min_prominence_db: float = 6.0,
+    min_gain_db: float = 3.0,
 ) -> list[Mode]:
     """Antiresonance notches of a motor-side speed/torque FRF, deepest first.
 
-    Parameters are those of :func:`find_resonances`; an empty list when none.
+    Parameters are those of :func:`find_resonances` (``min_gain_db``: depth below
+    the rigid-body fit, dB); an empty list when none.
     """
-    return _extrema(frf, "antiresonance", band_hz, coherence_min, min_prominence_db)
+    return _extrema(frf, "antiresonance", band_hz, coherence_min, min_prominence_db, min_gain_db)
 
 
 @dataclass(frozen=True)
@@ -279,7 +288,8 @@ class Ringdown:
 
 def _damped(t: FloatArray, *p: float) -> FloatArray:
     omega_d, sigma, a, b = p[:4]
-    env = np.exp(-sigma * t)
+    with np.errstate(over="ignore"):
+        env = np.exp(-sigma * t)
     baseline = np.polyval(np.array(p[4:][::-1]), t)
     return np.asarray(env * (a * np.cos(omega_d * t) + b * np.sin(omega_d * t)) + baseline)
 
@@ -337,7 +347,8 @@ def fit_ringdown(
     detrended = x - base
     low, high = band_hz if band_hz is not None else (1.0, 0.45 / dt)
     n_fft = 1 << max(16, math.ceil(math.log2(8 * x.size)))
-    spec = np.abs(np.fft.rfft(detrended * np.hanning(x.size), n_fft))
+    # No taper: a ring-down is strongest at its start, which a window would hide.
+    spec = np.abs(np.fft.rfft(detrended, n_fft))
     freq = np.fft.rfftfreq(n_fft, dt)
     in_band = (freq >= low) & (freq <= high)
     if not in_band.any():
@@ -355,6 +366,11 @@ def fit_ringdown(
     half = slice(x.size // 10, x.size // 2)
     slope = np.polyfit(t[half], np.log(analytic[half] + 1e-12), 1)[0]
     sigma0 = float(np.clip(-slope, 0.05, 0.5 * 2 * math.pi * f0))
+    if duration_s is None and x.size * dt * sigma0 > 8.0:
+        # Past about eight time constants only noise and baseline remain.
+        keep = max(round(8.0 / (sigma0 * dt)), round(4.0 / (f0 * dt)), 32)
+        x, t = x[:keep], t[:keep]
+        detrended = x - np.polyval(np.polyfit(t, x, baseline_order), t)
     best = None
     coeffs = np.polyfit(t, x, baseline_order)[::-1]
     for sigma_start in (sigma0, 2 * math.pi * f0 * 0.005, 2 * math.pi * f0 * 0.03):

@@ -190,12 +190,20 @@ class ModalGuess:
         Pole damping ratio.
     resonance_ratio : float
         Rr = omega_p / omega_z (> 1).
+    search_hz : tuple of float, optional
+        Search the resonance over this range first (a coarse guess, e.g. a
+        peak of a closed-loop FRF that the loop has shifted), Hz.
+    antiresonance_hz : float, optional
+        Measured antiresonance; ties Rr to resonance / antiresonance during the
+        search (motor-side sensor).
     """
 
     j_total: float
     resonance_hz: float
     zeta_p: float
     resonance_ratio: float = math.sqrt(2.0)
+    search_hz: tuple[float, float] | None = None
+    antiresonance_hz: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -341,7 +349,8 @@ class _Model:
         return TwoMassParams.from_modal(j, f, math.sqrt(1.0 + q), zeta)
 
     def delay_s(self, theta: NDArray[np.float64]) -> float:
-        return float(theta[-1]) * self.dt
+        delay = float(theta[-1]) * self.dt
+        return delay if self.loop is None else abs(delay)
 
     def response(
         self, theta: NDArray[np.float64], freq_hz: NDArray[np.float64]
@@ -353,20 +362,22 @@ class _Model:
             num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, self.feedback, self.lag)
             return direct_response(num, den, freq_hz, self.dt, delay)
         # Inside the loop the delay is a first-order Pade section (a state, not a factor).
-        num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, self.feedback, self.lag, max(delay, 0.0))
+        # The Pade section needs a non-negative delay: the sign is immaterial there.
+        num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, self.feedback, self.lag, abs(delay))
         t_dy, _, den_cl = lifted_response(num, den, self.loop, freq_hz, self.dt)
         return t_dy, den_cl
 
     def bounds(self, initial: ModalGuess) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Keep the search near the guess and below Nyquist: a lost search fails loudly."""
         nyquist = 0.5 / self.dt
-        f_low, f_high = 0.5 * initial.resonance_hz, min(2.0 * initial.resonance_hz, nyquist)
+        lo, hi = initial.search_hz or (initial.resonance_hz, initial.resonance_hz)
+        f_low, f_high = 0.5 * lo, min(2.0 * hi, nyquist)
         low = [math.log(initial.j_total / 20.0), math.log(f_low)]
         high = [math.log(initial.j_total * 20.0), math.log(f_high)]
         if self.feedback == "motor":
             low.append(math.log(1e-3))
             high.append(math.log(100.0))
-        low += [math.log(1e-4), -1.0 if self.loop is None else 0.0]
+        low += [math.log(1e-4), -1.0 if self.loop is None else -_MAX_DELAY_SAMPLES]
         high += [math.log(0.7), _MAX_DELAY_SAMPLES]
         return np.array(low), np.array(high)
 
@@ -473,45 +484,99 @@ def _cost(fun: Residual, theta: NDArray[np.float64]) -> float:
 
 
 def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[np.float64]]:
-    """The best few (resonance, damping, delay) grid points around the guess.
+    """Starting points from a coarse-to-fine grid over resonance and damping.
 
-    A weakly damped mode makes the cost surface narrow in frequency: local
-    search alone can lock onto a neighbouring bin.
+    A weakly damped mode makes the cost narrow in frequency: local search
+    alone can lock onto a neighbouring bin.
     """
-    span = max(0.01, 3.0 * initial.zeta_p)
-    ratios = [initial.resonance_ratio]
-    if model.feedback == "motor":
-        ratios += [1.15, 1.6, 2.5]
-    scored: list[tuple[float, NDArray[np.float64]]] = []
-    for f in initial.resonance_hz * (1.0 + np.linspace(-span, span, 13)):
-        for zeta in (0.003, 0.01, 0.03):
-            for ratio in ratios:
-                for delay in (0.0, 1.0):
+
+    def ratios(f: float) -> list[float]:
+        if model.feedback == "load":
+            return [model.ratio]
+        if initial.antiresonance_hz is not None:
+            return [max(f / initial.antiresonance_hz, 1.02)]
+        return [initial.resonance_ratio, 1.15, 1.6, 2.5]
+
+    def score(freqs: NDArray[np.float64], zetas: tuple[float, ...]) -> list[tuple[float, NDArray[np.float64]]]:
+        scored = []
+        for f in freqs:
+            for zeta in zetas:
+                for ratio in ratios(float(f)):
                     guess = ModalGuess(initial.j_total, float(f), zeta, ratio)
-                    theta = model.start(guess, delay)
+                    theta = model.start(guess, 0.5)
                     scored.append((_cost(fun, theta), theta))
-    scored.sort(key=lambda item: item[0])
-    return [theta for cost, theta in scored[:3] if math.isfinite(cost)]
+        return sorted(scored, key=lambda item: item[0])
+
+    if initial.search_hz is not None:
+        low, high = initial.search_hz
+        coarse = score(np.exp(np.arange(math.log(low), math.log(high), 0.01)), (0.02,))
+        centres = _distinct([theta for _, theta in coarse], 3, 0.015)
+        fine: list[tuple[float, NDArray[np.float64]]] = []
+        for theta in centres:
+            grid = math.exp(theta[1]) * np.exp(np.arange(-0.012, 0.0121, 0.003))
+            fine += score(grid, (0.004, 0.015, 0.05))
+        scored = sorted(fine, key=lambda item: item[0])
+    else:
+        span = max(0.01, 3.0 * initial.zeta_p)
+        grid = initial.resonance_hz * (1.0 + np.linspace(-span, span, 13))
+        scored = score(grid, (0.004, 0.015, 0.05))
+    finite = [theta for cost, theta in scored if math.isfinite(cost)]
+    # The best point, and the best one in a different valley.
+    return _distinct(finite, 2, 0.02)
+
+
+def _distinct(
+    thetas: list[NDArray[np.float64]], count: int, min_log_gap: float
+) -> list[NDArray[np.float64]]:
+    chosen: list[NDArray[np.float64]] = []
+    for theta in thetas:
+        if all(abs(theta[1] - other[1]) > min_log_gap for other in chosen):
+            chosen.append(theta)
+        if len(chosen) == count:
+            break
+    return chosen
 
 
 def _solve(fun: Residual, model: _Model, initial: ModalGuess) -> optimize.OptimizeResult:
-    best: optimize.OptimizeResult | None = None
     low, high = model.bounds(initial)
-    for theta in _starts(fun, model, initial):
-        theta = np.clip(theta, low + 1e-9, high - 1e-9)
+
+    def guarded(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        # Levenberg-Marquardt takes no bounds: a step out of the physical range
+        # (or one that breaks the model) gets a huge residual and is refused.
+        if np.any(theta < low - 1.0) or np.any(theta > high + 1.0):
+            return np.full(size, 1e6)
         try:
-            result = optimize.least_squares(
-                fun, theta, bounds=(low, high), method="trf", x_scale="jac", max_nfev=100
-            )
+            r = fun(theta)
         except (ValueError, np.linalg.LinAlgError):
+            return np.full(size, 1e6)
+        return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
+
+    best: optimize.OptimizeResult | None = None
+    for theta in _starts(fun, model, initial):
+        size = fun(theta).size
+        result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=300)
+        if np.any(result.x < low) or np.any(result.x > high) or result.cost >= 1e11:
             continue
         if best is None or result.cost < best.cost:
             best = result
     if best is None:
         raise IdentificationError(
-            "the two-mass model fit failed from every start; check the data and the guess"
+            "the two-mass model fit did not converge inside the physical range; check the "
+            "data (excitation level, sensor side) and the band"
         )
+    best.active_mask = np.zeros(low.size, dtype=int)
+    best.jac = _central_jacobian(fun, best.x)
     return best
+
+
+def _central_jacobian(fun: Residual, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Central differences: the covariance deserves a cleaner slope than the search used."""
+    columns = []
+    for i in range(theta.size):
+        step = np.zeros(theta.size)
+        step[i] = 1e-5
+        columns.append((fun(theta + step) - fun(theta - step)) / 2e-5)
+    return np.stack(columns, axis=1)
 
 
 def fit_two_mass(

@@ -15,8 +15,16 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from drivers.capture import Capture
-from identification.frf import Frf, closed_loop_frf
-from identification.twomass import TwoMassParams
+from identification._models import SpeedLoop
+from identification.errors import IdentificationError, NoResonanceError
+from identification.frf import Frf, closed_loop_frf, estimate_frf
+from identification.resonance import (
+    find_antiresonances,
+    find_resonances,
+    fit_ringdown,
+    rigid_body_inertia,
+)
+from identification.twomass import ModalGuess, TwoMassParams, fit_two_mass_records
 from tuner.loop import Compensator, LoopStructure, SpeedGains, open_loop
 from tuner.margins import margins_from_frf
 from tuner.metrics import deembed_open_loop
@@ -114,3 +122,121 @@ def compensator_frf(comp: Compensator, model: TwoMassParams, loop: LoopStructure
 def frf_of(frf: Frf) -> dict[str, list[float]]:
     """An identification :class:`~identification.frf.Frf` as an FRF dict."""
     return frf_dict(frf.freq_hz, frf.response, frf.coherence)
+
+
+def _records(records: list[Capture], skip: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    periods = {round(r.sample_period_s, 12) for r in records}
+    if len(periods) != 1:
+        raise IdentificationError(f"records have different sample periods: {sorted(periods)} s")
+    parts = []
+    for rec in records:
+        part = slice(skip, rec.t_s.size)
+        d, u, y = rec.torque_offset_nm[part], rec.torque_demand_nm[part], rec.speed_rad_s[part]
+        if rec.mode == "torque":
+            d = rec.target_torque_nm[part]
+        ok = np.isfinite(d) & np.isfinite(u) & np.isfinite(y)
+        parts.append([_fill(x, ok) for x in (d, u, y)])
+    d, u, y = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    return d, u, y, records[0].sample_period_s
+
+
+def identify_records(
+    records: list[Capture],
+    *,
+    skip: int = 0,
+    feedback: str = "motor",
+    band_hz: tuple[float, float] | None = None,
+    open_loop: bool = False,
+    excitation: str | None = None,
+    gains: SpeedGains | None = None,
+    loop: LoopStructure | None = None,
+) -> dict[str, Any]:
+    """Resonance, modes and two-mass model of one or more excitation records.
+
+    Parameters
+    ----------
+    records : list of Capture
+        Excitation experiments (the first ``skip`` samples of each are settling).
+    feedback : {"motor", "load"}
+        Which speed the records hold.
+    band_hz : (float, float), optional
+        Band searched for resonances, Hz.
+    open_loop : bool
+        Torque-mode records (the torque demand is the excitation).
+    excitation : str, optional
+        Kind of excitation; a ``"step"`` also gets a ring-down fit.
+    gains, loop : optional
+        The speed loop during the experiment (closed loop: the fit models it).
+    """
+    d, u, y, period = _records(records, skip)
+    if open_loop:
+        frf = estimate_frf(u, y, period)
+    else:
+        frf = closed_loop_frf(d, u, y, period).plant
+    try:
+        modes = find_resonances(frf, band_hz=band_hz)
+    except NoResonanceError:
+        lo, hi = band_hz or (float(frf.freq_hz[0]), float(frf.freq_hz[-1]))
+        raise NoResonanceError(
+            f"no resonance between {lo:.0f} and {hi:.0f} Hz: the axis looks rigid in that band "
+            "(nothing to compensate), or excite more strongly (--amplitude) or longer "
+            "(--duration)"
+        ) from None
+    try:
+        antis = find_antiresonances(frf, band_hz=band_hz)
+    except IdentificationError:
+        antis = []
+    dominant = modes[0]
+    j_total = rigid_body_inertia(frf)
+    ratio = math.sqrt(2.0)
+    below = [a for a in antis if a.frequency_hz < dominant.frequency_hz]
+    if feedback == "motor" and below:
+        ratio = max(1.02, dominant.frequency_hz / below[0].frequency_hz)
+    guess = ModalGuess(j_total=j_total, resonance_hz=dominant.frequency_hz,
+                       zeta_p=min(max(dominant.zeta, 0.002), 0.2), resonance_ratio=ratio)
+    speed_loop = None
+    lag = None
+    if loop is not None:
+        lag = loop.current_loop_pole_rad_s
+        if gains is not None and not open_loop:
+            speed_loop = SpeedLoop(gains.kp, gains.ki, loop.control_period_s)
+    fit = fit_two_mass_records(
+        u, y, period, initial=guess, feedback=feedback,
+        injected_nm=None if open_loop else d, speed_loop=speed_loop,
+        band_hz=band_hz, lag_pole_rad_s=lag,
+    )
+    p = fit.params
+    warnings = list(fit.warnings)
+    i_peak = int(np.argmin(np.abs(frf.freq_hz - fit.resonance_hz)))
+    result: dict[str, Any] = {
+        "resonance_hz": fit.resonance_hz,
+        "resonance_ci_hz": list(fit.resonance_ci_hz),
+        "antiresonance_hz": fit.antiresonance_hz,
+        "antiresonance_ci_hz": list(fit.antiresonance_ci_hz),
+        "damping": fit.zeta_p,
+        "damping_ci": list(fit.zeta_p_ci),
+        "t_osc_s": fit.t_osc_s,
+        "t_osc_ci_s": list(fit.t_osc_ci_s),
+        "resonance_ratio": fit.resonance_ratio,
+        "coherence": float(frf.coherence[i_peak]),
+        "modes": [{"hz": m.frequency_hz, "damping": m.zeta, "prominence_db": m.prominence_db,
+                   "damping_resolved": m.damping_resolved} for m in modes],
+        "antiresonances": [{"hz": m.frequency_hz, "damping": m.zeta} for m in antis],
+        "model": {"jm": p.jm, "jl": p.jl, "ks": p.ks, "kv": p.kv},
+        "j_total": fit.j_total,
+        "delay_s": fit.delay_s,
+        "feedback": feedback,
+        "sample_period_s": period,
+        "samples": int(d.size),
+        "frf": frf_of(frf),
+        "model_frf": frf_dict(frf.freq_hz, fit.response(frf.freq_hz)),
+        "warnings": warnings,
+    }
+    if excitation == "step" and not open_loop:
+        try:
+            ring = fit_ringdown(y, period, band_hz=band_hz)
+            result["ringdown"] = {"hz": ring.frequency_hz, "hz_ci": list(ring.frequency_ci_hz),
+                                  "damping": ring.zeta, "damping_ci": list(ring.zeta_ci)}
+        except IdentificationError as exc:
+            warnings.append(f"ring-down fit failed: {exc}")
+    return result

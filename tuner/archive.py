@@ -457,7 +457,9 @@ class RunWriter:
         with self._lock:
             self._add(self._channel(topic, schema), data)
 
-    def add_frame(self, msg: can.Message, direction: str | None = None) -> None:
+    def add_frame(
+        self, msg: can.Message, direction: str | None = None, *, timestamp: float | None = None
+    ) -> None:
         """Record one CAN frame; batched into ``/can/frames``. Thread-safe.
 
         Parameters
@@ -466,12 +468,17 @@ class RunWriter:
             The frame.
         direction : {"rx", "tx"} or None
             ``None`` takes it from ``msg.is_rx``.
+        timestamp : float, optional
+            Time stamp, s since the epoch, instead of ``msg.timestamp`` (which is
+            0.0 on frames built for sending; those get the present time).
         """
         if direction is None:
             direction = "rx" if msg.is_rx else "tx"
         elif direction not in ("rx", "tx"):
             raise ValueError(f"direction must be 'rx' or 'tx', got {direction!r}")
         record = _frame_record(msg, direction)
+        if timestamp is not None:
+            record["timestamp"] = timestamp
         with self._lock:
             if self._closed:
                 return  # frames still arriving after the end of the run are not part of it
@@ -516,8 +523,9 @@ class RunWriter:
         original = bus.send
 
         def send(msg: can.Message, timeout: float | None = None) -> None:
+            sent_s = time.time()  # before the send, so the frame sorts before its echo
             original(msg, timeout)
-            self.add_frame(msg, "tx")
+            self.add_frame(msg, "tx", timestamp=msg.timestamp or sent_s)
 
         bus.send = send  # type: ignore[method-assign]
         try:

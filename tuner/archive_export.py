@@ -9,7 +9,10 @@ by the file extension, so every CAN tool that reads those formats reads them.
 from __future__ import annotations
 
 import csv
+import heapq
+import math
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -80,6 +83,30 @@ def export_samples_csv(
     return chosen.name, chosen.n_samples
 
 
+# Frames reach the file in the order they were handed to the writer, which can differ
+# from time-stamp order by the notifier's latency (a sent frame and its echo).
+REORDER_WINDOW_S = 1.0
+
+
+def time_ordered(
+    frames: Iterator[can.Message], window_s: float = REORDER_WINDOW_S
+) -> Iterator[can.Message]:
+    """Yield ``frames`` sorted by time stamp, allowing each to be ``window_s`` late.
+
+    Streams with memory bounded by the frames of one window (a run may hold
+    millions); equal stamps keep their recorded order.
+    """
+    heap: list[tuple[float, int, can.Message]] = []
+    newest = -math.inf
+    for seq, msg in enumerate(frames):
+        heapq.heappush(heap, (msg.timestamp, seq, msg))
+        newest = max(newest, msg.timestamp)
+        while heap and heap[0][0] < newest - window_s:
+            yield heapq.heappop(heap)[2]
+    while heap:
+        yield heapq.heappop(heap)[2]
+
+
 def export_frames(run_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> int:
     """Write the CAN frames of a run with python-can's writer for ``out``'s extension.
 
@@ -95,7 +122,7 @@ def export_frames(run_path: str | os.PathLike[str], out: str | os.PathLike[str])
             f"cannot export frames to {out.name}: use a .log (candump), .asc or .blf file"
         )
     _refuse_existing(out)
-    frames = iter_frames(run_path)  # checks the run before the output file is made
+    frames = time_ordered(iter_frames(run_path))  # checks the run before making the file
     first = next(frames, None)
     count = 0
     with writer_cls(out) as writer:

@@ -17,6 +17,7 @@ import can
 import numpy as np
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from tuner import __version__
@@ -463,22 +464,20 @@ def _iter_salvage(path: Path) -> Iterator[tuple[Channel, Message]]:
                 _schema, channel, message = next(messages)
             except StopIteration:
                 return
-            except Exception:
+            except Exception:  # mcap, zstd or struct errors: the torn tail; keep what came before
                 return
             yield channel, message
 
 
 def _schemas_of(path: Path) -> dict[int, Schema]:
     # NonSeekingReader keeps schemas private; read them from the record stream again.
-    from mcap.stream_reader import StreamReader
-
     schemas: dict[int, Schema] = {}
     with open(path, "rb") as f:
         try:
             for record in StreamReader(f, validate_crcs=True).records:
                 if isinstance(record, Schema):
                     schemas[record.id] = record
-        except Exception:
+        except Exception:  # stop at the torn tail, as _iter_salvage does
             pass
     return schemas
 
@@ -544,8 +543,8 @@ def recover_run(path: str | os.PathLike[str], out: str | os.PathLike[str] | None
         raise ArchiveError(f"no run file {path}")
     if is_complete(path) and _reads_cleanly(path):
         raise ArchiveError(f"run file {path} is complete; nothing to recover")
-    salvaged = list(_iter_salvage(path))
-    if not any(channel.topic == TOPIC_META for channel, _ in salvaged):
+    first = next(_iter_salvage(path), None)  # the writer puts /run/meta first
+    if first is None or first[0].topic != TOPIC_META:
         raise ArchiveError(f"run file {path} holds nothing recoverable (no /run/meta)")
     schemas = _schemas_of(path)
     if out is None:
@@ -553,51 +552,58 @@ def recover_run(path: str | os.PathLike[str], out: str | os.PathLike[str] | None
     else:
         target = Path(out)
         stream = _new_exclusive(target)
-    with stream:
-        writer = Writer(stream, compression=CompressionType.ZSTD)
-        writer.start(profile="", library=f"servotune {__version__} (recovered)")
-        schema_ids: dict[int, int] = {}
-        channel_ids: dict[int, int] = {}
-        original_end: Any = None
-        last_log_time = 0
-        for channel, message in salvaged:
-            if channel.topic == TOPIC_END:
-                original_end = json.loads(message.data)
-                continue
-            if channel.id not in channel_ids:
-                schema = schemas.get(channel.schema_id)
-                new_schema = 0
-                if schema is not None:
-                    if schema.id not in schema_ids:
-                        schema_ids[schema.id] = writer.register_schema(
-                            schema.name, schema.encoding, schema.data
-                        )
-                    new_schema = schema_ids[schema.id]
-                channel_ids[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, new_schema, dict(channel.metadata)
-                )
-            writer.add_message(
-                channel_ids[channel.id],
-                log_time=message.log_time,
-                data=message.data,
-                publish_time=message.publish_time,
-                sequence=message.sequence,
-            )
-            last_log_time = max(last_log_time, message.log_time)
-        end_schema = writer.register_schema(
-            "servotune.RunEnd", "jsonschema", schema_bytes(SCHEMA_END)
-        )
-        end_channel = writer.register_channel(TOPIC_END, "json", end_schema)
-        now = time.time_ns()
-        end = {
-            "status": STATUS_RECOVERED,
-            "exit_code": None,
-            "finished": iso_utc(last_log_time or now),
-            "error": f"recovered from the truncated file {path.name}",
-            "original_end": original_end,
-        }
-        writer.add_message(
-            end_channel, log_time=max(last_log_time, now), data=encode(end), publish_time=now
-        )
-        writer.finish()
+    try:
+        with stream:
+            _copy_salvaged(path, stream, schemas)
+    except BaseException:
+        target.unlink(missing_ok=True)  # no half-written copy left behind
+        raise
     return target
+
+
+def _copy_salvaged(path: Path, stream: BinaryIO, schemas: Mapping[int, Schema]) -> None:
+    """Stream the salvageable messages of ``path`` into a new file, then a recovered end."""
+    writer = Writer(stream, compression=CompressionType.ZSTD)
+    writer.start(profile="", library=f"servotune {__version__} (recovered)")
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    original_end: Any = None
+    last_log_time = 0
+    for channel, message in _iter_salvage(path):
+        if channel.topic == TOPIC_END:
+            original_end = json.loads(message.data)
+            continue
+        if channel.id not in channel_ids:
+            schema = schemas.get(channel.schema_id)
+            new_schema = 0
+            if schema is not None:
+                if schema.id not in schema_ids:
+                    schema_ids[schema.id] = writer.register_schema(
+                        schema.name, schema.encoding, schema.data
+                    )
+                new_schema = schema_ids[schema.id]
+            channel_ids[channel.id] = writer.register_channel(
+                channel.topic, channel.message_encoding, new_schema, dict(channel.metadata)
+            )
+        writer.add_message(
+            channel_ids[channel.id],
+            log_time=message.log_time,
+            data=message.data,
+            publish_time=message.publish_time,
+            sequence=message.sequence,
+        )
+        last_log_time = max(last_log_time, message.log_time)
+    end_schema = writer.register_schema("servotune.RunEnd", "jsonschema", schema_bytes(SCHEMA_END))
+    end_channel = writer.register_channel(TOPIC_END, "json", end_schema)
+    now = time.time_ns()
+    end = {
+        "status": STATUS_RECOVERED,
+        "exit_code": None,
+        "finished": iso_utc(last_log_time or now),
+        "error": f"recovered from the truncated file {path.name}",
+        "original_end": original_end,
+    }
+    writer.add_message(
+        end_channel, log_time=max(last_log_time, now), data=encode(end), publish_time=now
+    )
+    writer.finish()

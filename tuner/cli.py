@@ -14,6 +14,7 @@ from types import FrameType
 import click
 
 from tuner import __version__
+from tuner.cmd_commission import apply, identify, tune, verify
 from tuner.cmd_report import report
 from tuner.cmd_runs import runs
 from tuner.cmd_sim import sim
@@ -39,6 +40,10 @@ cli.add_command(sim)
 cli.add_command(runs)
 cli.add_command(report)
 cli.add_command(status)
+cli.add_command(identify)
+cli.add_command(apply)
+cli.add_command(verify)
+cli.add_command(tune)
 
 
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:

@@ -15,7 +15,6 @@ import click
 from drivers.capture import Capture
 from drivers.cia402 import Drive, open_drive
 from drivers.experiment import SafetyLimits
-from identification.csvdata import read_capture_csv
 from tuner import analysis, session
 from tuner.archive import RunWriter, archive_option
 from tuner.archive_read import newest_run, read_run, resolve_run
@@ -123,7 +122,7 @@ def identify_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--duration", type=click.FloatRange(0.1, 600.0), default=4.0,
                      show_default=True, metavar="S", help="Excitation length, s."),
         click.option("--band", metavar="F1:F2", help="Band searched for the resonance, Hz."),
-        click.option("--speed", "speed_rad_s", type=float, default=15.0, show_default=True,
+        click.option("--speed", "speed_rad_s", type=float, default=5.0, show_default=True,
                      metavar="RAD/S", help="Constant speed held while exciting."),
         click.option("--max-torque", type=click.FloatRange(min=0.0, min_open=True),
                      metavar="NM", help="Torque clamp of the experiment [10 % of rated]."),
@@ -285,6 +284,8 @@ def _identify_offline(archive: Path, node: int, from_run: str | None,
         open_loop = bool(cap.meta.get("open_loop", False))
         records = [capture]
     else:
+        from identification.csvdata import read_capture_csv
+
         records = [read_capture_csv(path, feedback=feedback) for path in from_csv]
         skip, open_loop = 0, False
     with RunWriter.create(archive, "identify", node, sys.argv) as run:

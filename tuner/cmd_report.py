@@ -7,7 +7,6 @@ from pathlib import Path
 import click
 
 from tuner.archive import archive_option, read_run, resolve_run
-from tuner.report import require_matplotlib, write_report
 
 
 @click.command("report")
@@ -33,6 +32,9 @@ def report(run: str, out: Path, png_dir: Path | None, archive: Path) -> int:
     RUN is a file path, a run name, a unique prefix of one, or `latest`.
     Needs matplotlib (pip install 'servotune[plot]').
     """
+    # Imported here: plotting pulls in scipy and matplotlib, which other commands do not need.
+    from tuner.report import require_matplotlib, write_report
+
     require_matplotlib()  # before reading a long run
     data = read_run(resolve_run(archive, run))
     written = write_report(data, out, png_dir)

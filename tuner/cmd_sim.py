@@ -15,7 +15,8 @@ from types import FrameType
 
 import click
 
-from drivers.bus import open_bus
+from drivers.bus import NO_BUS_MESSAGE, open_bus
+from drivers.errors import BusError
 from drivers.virtual.node import VirtualDrive
 from drivers.virtual.plant import default_plant, load_plant
 
@@ -61,7 +62,15 @@ def sim(
     config = load_plant(plant) if plant is not None else default_plant()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_interrupt)
-    bus = open_bus(interface, channel, bitrate)
+    try:
+        bus = open_bus(interface, channel, bitrate)
+    except BusError as exc:
+        if str(exc) == NO_BUS_MESSAGE:  # its hint at --sim makes no sense here
+            raise BusError(
+                "no CAN bus given: pass --interface and --channel "
+                "(or set CAN_INTERFACE/CAN_CHANNEL or ~/.canrc)"
+            ) from None
+        raise
     try:
         with VirtualDrive(bus, node_id=node, plant=config, state_file=state_file) as drive:
             click.echo(

@@ -5,6 +5,8 @@ Public API (stable, used by :mod:`tuner.session`):
 * ``tune_gains(model, loop, compensator, min_gm_db=8, min_pm_deg=45,
   ki_rule="pi_zero", pi_zero_factor=5) -> SpeedGains``
 * ``ki_for(model, kp, ki_rule, pi_zero_factor) -> float``
+* ``gain_report(model, loop, gains, compensator) -> GainReport`` - margins,
+  largest stable multiplier and bandwidth of one setting, for before/after.
 
 The integral-gain rule ``"pi_zero"``: the PI zero Ki/Kp (rad/s) sits
 ``pi_zero_factor`` below the rigid-body crossover Kp/(Jm + Jl), i.e.
@@ -16,6 +18,7 @@ Kp stays well behaved. ``"none"`` gives a P controller (Ki = 0).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -23,7 +26,7 @@ import numpy as np
 from identification.twomass import TwoMassParams
 from tuner.errors import DesignError
 from tuner.loop import Compensator, LoopStructure, SpeedGains
-from tuner.margins import is_stable, margins
+from tuner.margins import Bandwidth, Margins, bandwidth, margins, max_stable_gain_multiplier
 
 KiRule = Literal["pi_zero", "none"]
 
@@ -73,10 +76,7 @@ def tune_gains(
         return SpeedGains(kp=kp, ki=ki_for(model, kp, ki_rule, pi_zero_factor))
 
     def acceptable(g: float) -> bool:
-        gains = gains_at(g)
-        if not is_stable(model, loop, gains, compensator):
-            return False
-        return margins(model, loop, gains, compensator).meets(min_gm_db, min_pm_deg)
+        return margins(model, loop, gains_at(g), compensator).meets(min_gm_db, min_pm_deg)
 
     grid = np.logspace(
         math.log10(_G_MIN),
@@ -103,3 +103,44 @@ def tune_gains(
             else:
                 g_hi = mid
     return gains_at(g_lo)
+
+
+@dataclass(frozen=True)
+class GainReport:
+    """One speed-loop setting seen through the model.
+
+    Attributes
+    ----------
+    gains : SpeedGains
+        The gains.
+    relative_gain : float
+        G = Kp / ((Jm + Jl) omega_p).
+    margins : Margins
+        Gain and phase margins, closed-loop stability.
+    max_gain_multiplier : float
+        Largest stable factor on the gains.
+    bandwidth : Bandwidth
+        Crossover and -3 dB closed-loop frequency, Hz.
+    """
+
+    gains: SpeedGains
+    relative_gain: float
+    margins: Margins
+    max_gain_multiplier: float
+    bandwidth: Bandwidth
+
+
+def gain_report(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    compensator: Compensator | None = None,
+) -> GainReport:
+    """Margins, stability limit and bandwidth of ``gains`` with ``compensator``."""
+    return GainReport(
+        gains=gains,
+        relative_gain=gains.relative_gain(model),
+        margins=margins(model, loop, gains, compensator),
+        max_gain_multiplier=max_stable_gain_multiplier(model, loop, gains, compensator),
+        bandwidth=bandwidth(model, loop, gains, compensator),
+    )

@@ -68,8 +68,9 @@ from tuner.loop import (
 # Relative-gain range scanned for the stability limit (G = Kp/((Jm+Jl) omega_p)).
 _G_SCAN_MIN = 1e-4
 _G_SCAN_MAX = 1e3
-_SCAN_PER_DECADE = 8
-_BISECTION_STEPS = 40
+_SCAN_PER_DECADE = 4
+_BISECTION_STEPS = 60
+_BISECTION_RTOL = 1e-9
 # A discrete pole counts as stable inside this radius; continuous: real part below
 # -tolerance * omega_p. Keeps the marginal integrator poles at low gain honest.
 _STABILITY_TOLERANCE = 1e-9
@@ -116,6 +117,9 @@ class Margins:
         Every phase crossing with its gain margin (dB), ascending frequency.
     gain_crossings : tuple of Crossing
         Every gain crossing with its phase margin (deg), ascending frequency.
+    closed_loop_stable : bool or None
+        From the closed-loop poles (model margins); ``None`` for a measured FRF.
+        An unstable loop has no meaningful margins: check this first.
     """
 
     gain_margin_db: float
@@ -124,9 +128,12 @@ class Margins:
     pm_freq_hz: float
     phase_crossings: tuple[Crossing, ...]
     gain_crossings: tuple[Crossing, ...]
+    closed_loop_stable: bool | None = None
 
     def meets(self, min_gm_db: float, min_pm_deg: float) -> bool:
-        """True if both margins reach the given minimums."""
+        """True if stable (where known) and both margins reach the given minimums."""
+        if self.closed_loop_stable is False:
+            return False
         return self.gain_margin_db >= min_gm_db and self.phase_margin_deg >= min_pm_deg
 
 
@@ -207,7 +214,7 @@ def _wrap_deg(x: float) -> float:
     return 180.0 if y == -180.0 else y
 
 
-def _summarise(phase: list[Crossing], gain: list[Crossing]) -> Margins:
+def _summarise(phase: list[Crossing], gain: list[Crossing], stable: bool | None = None) -> Margins:
     phase.sort(key=lambda c: c.freq_hz)
     gain.sort(key=lambda c: c.freq_hz)
     positive = [c for c in phase if c.margin > 0.0]
@@ -220,6 +227,7 @@ def _summarise(phase: list[Crossing], gain: list[Crossing]) -> Margins:
         pm_freq_hz=pm.freq_hz if pm else math.nan,
         phase_crossings=tuple(phase),
         gain_crossings=tuple(gain),
+        closed_loop_stable=stable,
     )
 
 
@@ -262,8 +270,11 @@ def margins(
     compensator: Compensator | None = None,
 ) -> Margins:
     """Gain and phase margins of the model loop (all crossings, see module docstring)."""
-    phase, gain = _model_crossings(open_loop(model, loop, gains, compensator))
-    return _summarise(phase, gain)
+    ol = open_loop(model, loop, gains, compensator)
+    phase, gain = _model_crossings(ol)
+    A0, A1 = ol.closed_loop_matrices()
+    stable = _stability_measure(A0 + A1, loop.is_continuous, model.omega_p_rad_s) < 0.0
+    return _summarise(phase, gain, stable)
 
 
 def margins_from_frf(
@@ -391,6 +402,8 @@ def _max_multiplier(ol: OpenLoop) -> float:
     else:
         return math.inf
     for _ in range(_BISECTION_STEPS):
+        if k_hi / k_lo < 1.0 + _BISECTION_RTOL:
+            break
         mid = math.sqrt(k_lo * k_hi)
         if unstable(mid):
             k_hi = mid

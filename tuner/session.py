@@ -108,7 +108,7 @@ class IdentifyOptions:
     amplitude_nm: float | None = None
     duration_s: float = 4.0
     band_hz: tuple[float, float] | None = None
-    speed_rad_s: float = 15.0
+    speed_rad_s: float = 5.0
     loop_gain: float | None = None
     open_loop: bool = False
     limits: SafetyLimits = SafetyLimits()
@@ -220,6 +220,11 @@ def make_excitation(
     return np.asarray(sig.samples, dtype=float)
 
 
+def capture_arrays(capture: Capture) -> dict[str, np.ndarray]:
+    """The per-sample arrays of a capture (its scalars go into the capture's meta)."""
+    return {k: v for k, v in capture.to_dict().items() if isinstance(v, np.ndarray)}
+
+
 def _progress_cb(progress: Progress | None, label: str) -> Callable[[int, int], None] | None:
     if progress is None:
         return None
@@ -270,12 +275,12 @@ def run_identify(
     finally:
         if restore:
             drive.write_many(restore)
-    run.write_capture("identify", capture.to_dict(), period,
+    run.write_capture("identify", capture_arrays(capture), period,
                       meta={"excitation": opts.excitation, "amplitude_nm": amplitude,
                             "open_loop": opts.open_loop, "settle_samples": n_settle,
                             "feedback": feedback})
-    result = analysis.identify_capture(
-        capture, skip=n_settle, feedback=feedback, band_hz=opts.band_hz,
+    result = analysis.identify_records(
+        [capture], skip=n_settle, feedback=feedback, band_hz=opts.band_hz,
         open_loop=opts.open_loop, excitation=opts.excitation,
         gains=gains, loop=loop_structure(drive),
     )
@@ -495,16 +500,16 @@ def run_verify(
     n_settle = int(round(0.3 / period))
     injected = np.concatenate([np.zeros(n_settle), signal])
     speed = iopts.speed_rad_s
-    n_step = int(round(0.6 / period))
-    i_step = int(round(0.1 / period))
+    # A compensator keeps the loop from exciting the mode but adds no damping to it:
+    # start each step only after a ring-down of the plant's own decay time has passed.
+    decay_s = 1.0 / max(model.zeta_p * model.omega_p_rad_s, 1e-3)
+    i_step = int(round(max(0.1, 4.0 * decay_s) / period))
+    n_step = i_step + int(round(0.5 / period))
     load_step = opts.load_step_nm if opts.load_step_nm is not None else 0.1 * rated
-    has_load = drive.has("load_torque") or drive.profile.signals.get("load_torque") is not None
+    has_load = drive.profile.signals.get("load_torque") is not None
+    reference = np.full(n_step, speed)
+    reference[i_step:] = speed + opts.step_rad_s
     with drive.experiment("velocity", iopts.limits) as ex:
-        loop_capture = ex.run(target_velocity_rad_s=_ramp_hold(n_settle, injected.size, speed),
-                              torque_offset_nm=injected,
-                              progress=_progress_cb(progress, "open loop"))
-        reference = np.full(n_step, speed)
-        reference[i_step:] = speed + opts.step_rad_s
         step_capture = ex.run(target_velocity_rad_s=reference,
                               progress=_progress_cb(progress, "speed step"))
         load_capture: Capture | None = None
@@ -514,12 +519,15 @@ def run_verify(
             load_capture = ex.run(target_velocity_rad_s=speed + opts.step_rad_s,
                                   load_torque_nm=load,
                                   progress=_progress_cb(progress, "load step"))
-    run.write_capture("open_loop", loop_capture.to_dict(), period, meta={"settle_samples": n_settle})
-    step_arrays = step_capture.to_dict()
+        loop_capture = ex.run(target_velocity_rad_s=_ramp_hold(n_settle, injected.size, speed),
+                              torque_offset_nm=injected,
+                              progress=_progress_cb(progress, "open loop"))
+    run.write_capture("open_loop", capture_arrays(loop_capture), period, meta={"settle_samples": n_settle})
+    step_arrays = capture_arrays(step_capture)
     step_arrays["speed_reference_rad_s"] = reference
     run.write_capture("step", step_arrays, period, meta={"step_index": i_step})
     if load_capture is not None:
-        run.write_capture("load_step", load_capture.to_dict(), period,
+        run.write_capture("load_step", capture_arrays(load_capture), period,
                           meta={"step_index": i_step, "load_step_nm": load_step})
 
     measured = analysis.measured_open_loop(loop_capture, skip=n_settle)

@@ -9,10 +9,12 @@ torque offset, clamp to the torque limit, and hold the result for one period
 (after ``computation_delay_samples`` periods) on the plant of
 :mod:`drivers.virtual.plant`, whose discretisation includes the current loop.
 
-In cyclic synchronous torque mode the speed loop is open: the compensator's
-input is the target torque. Trips (overspeed, torque limit held too long) set
-:attr:`Firmware.trip_code` to a CiA 402 error code and switch the torque off;
-the node turns that into a fault and an EMCY frame.
+The compensator filters the accumulated PI output; as it is linear this is
+the paper's filtering of every increment. In cyclic synchronous torque mode the
+speed loop is open: the compensator's input is the target torque. Trips
+(overspeed, torque limit held too long) set :attr:`Firmware.trip_code` to a
+CiA 402 error code and switch the torque off; the node turns that into a fault
+and an EMCY frame.
 """
 
 from __future__ import annotations

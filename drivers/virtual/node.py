@@ -2,6 +2,7 @@
 
 Usage (in-process, lockstep with the host)::
 
+    from pathlib import Path
     import can
     from drivers.virtual.node import VirtualDrive, default_plant, load_plant
 
@@ -27,6 +28,7 @@ readable over the bus.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import struct
 import threading
@@ -48,6 +50,8 @@ from drivers.virtual.plant import PlantConfig, default_plant, load_plant
 from drivers.virtual.state import Cia402StateMachine, State
 
 __all__ = ["EDS_PATH", "VirtualDrive", "default_plant", "load_plant"]
+
+logger = logging.getLogger(__name__)
 
 EDS_PATH = Path(str(resources.files("drivers.virtual").joinpath("servotune-virtual.eds")))
 
@@ -137,6 +141,10 @@ class VirtualDrive:
         self.od = self.local.object_dictionary
         self.local.add_read_callback(self._on_read)
         self.local.add_write_callback(self._on_write)
+        # Routed through the node: NMT resets need the node's own reset, and a
+        # stopped node answers no SDO (CiA 301). LocalNode subscribes these attributes.
+        self.local.nmt.on_command = self._on_nmt_command  # type: ignore[method-assign]
+        self.local.sdo.on_request = self._sdo_gate(self.local.sdo.on_request)  # type: ignore[method-assign]
         self._error_code = 0
         self._quick_stop_s = self._standstill_s = 0.0
         self._pending: dict[int, bytes] = {}
@@ -221,8 +229,6 @@ class VirtualDrive:
         network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         network.listeners.insert(0, _Listener(self))  # type: ignore[arg-type]
         network.add_node(self.local)
-        # NMT is handled here (reset node / reset communication need the node's own reset).
-        network.unsubscribe(0, self.local.nmt.on_command)
         try:
             network.connect()
         except can.CanError as exc:
@@ -255,7 +261,6 @@ class VirtualDrive:
         self.local.nmt.stop_heartbeat()
         if network.notifier is not None:
             network.notifier.stop(1.0)
-        network.subscribe(0, self.local.nmt.on_command)  # remove_network() expects it
         self.local.remove_network()
 
     def __enter__(self) -> VirtualDrive:
@@ -296,14 +301,19 @@ class VirtualDrive:
                 self._rebuild_pdos()
         if can_id == self._sync_cob_id:
             self._on_sync()
-        elif can_id == 0:
-            self._on_nmt(bytes(msg.data))
         elif can_id == self._hb_cob_id:
             self._hb_last = time.monotonic()
         elif can_id in self._rpdo_by_cob:
             self._on_rpdo(can_id, bytes(msg.data))
 
-    def _on_nmt(self, data: bytes) -> None:
+    def _sdo_gate(self, on_request: Callable[[int, bytes, float], None]) -> Callable[..., None]:
+        def gated(can_id: int, data: bytes, timestamp: float) -> None:
+            if self.local.nmt._state != NMT_STOPPED:
+                on_request(can_id, data, timestamp)
+
+        return gated
+
+    def _on_nmt_command(self, can_id: int, data: bytes, timestamp: float) -> None:
         if len(data) < 2 or data[1] not in (0, self.node_id):
             return
         command = data[0]
@@ -634,7 +644,10 @@ class _Listener(can.Listener):
         self._drive = drive
 
     def on_message_received(self, msg: can.Message) -> None:
-        self._drive.on_message(msg)
+        try:
+            self._drive.on_message(msg)
+        except Exception:  # an exception here would end the notifier thread: the node dies
+            logger.exception("virtual drive: frame 0x%X not handled", msg.arbitration_id)
 
     def stop(self) -> None:
         """Nothing to release."""

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tuner.archive import RunWriter, read_run
-from tuner.archive_export import export_frames, export_samples_csv
+from tuner.archive_export import export_frames, export_samples_csv, time_ordered
 from tuner.errors import InputError
 
 
@@ -45,7 +45,7 @@ def record_from_virtual_bus(archive: Path) -> tuple[Path, list[can.Message]]:
     # Ends in digits beyond BLF's 16-bit channel field: the export must cope.
     channel = f"archive-test-{uuid.uuid4().hex}-{10**6}"
     sent = _sent_frames()
-    counter = _Counter(len(sent))
+    counter = _Counter(len(sent) + 1)
     with (
         can.Bus(interface="virtual", channel=channel) as host,
         can.Bus(interface="virtual", channel=channel) as drive,
@@ -53,9 +53,12 @@ def record_from_virtual_bus(archive: Path) -> tuple[Path, list[can.Message]]:
     ):
         notifier = can.Notifier(drive, [run.frame_listener(), counter], timeout=0.05)
         try:
-            for msg in sent:
-                host.send(msg)
-                run.add_frame(msg, "tx")  # what the sender logs of its own frames
+            with run.tap_sent_frames(host):
+                for msg in sent:
+                    host.send(msg)
+            host.send(
+                can.Message(arbitration_id=0x7FF, is_extended_id=False)
+            )  # after the tap: not recorded as tx
             assert counter.done.wait(5.0), f"only {counter.count} of {len(sent)} frames arrived"
         finally:
             notifier.stop()
@@ -76,9 +79,9 @@ def test_listener_records_received_frames(recorded: tuple[Path, list[can.Message
     frames = read_run(path, frames=True).frames
     rx = [f for f in frames if f.is_rx]
     tx = [f for f in frames if not f.is_rx]
-    assert [_key(f) for f in rx] == [_key(m) for m in sent]
+    assert [_key(f) for f in rx] == [_key(m) for m in sent] + [(0x7FF, False, b"")]
     assert [_key(f) for f in tx] == [_key(m) for m in sent]
-    assert all(f.timestamp > 1e9 for f in rx)  # the bus's timestamps are kept
+    assert all(f.timestamp > 1e9 for f in frames)  # bus time stamps; sent ones stamped
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
@@ -86,13 +89,16 @@ def test_frame_exports_read_back_with_python_can(
     recorded: tuple[Path, list[can.Message]], tmp_path: Path, suffix: str
 ) -> None:
     path, _sent = recorded
-    stored = read_run(path, frames=True).frames
+    # Exports are in time-stamp order (the file holds them in the order recorded).
+    stored = sorted(read_run(path, frames=True).frames, key=lambda m: m.timestamp)
     out = tmp_path / f"frames{suffix}"
     assert export_frames(path, out) == len(stored)
     back = list(can.LogReader(out))
     assert [_key(m) for m in back] == [_key(m) for m in stored]
+    # .asc keeps times relative to its first frame: compare times since the first one
     for original, copy in zip(stored, back, strict=True):
-        assert copy.timestamp == pytest.approx(original.timestamp, abs=1e-3)
+        since_first = copy.timestamp - back[0].timestamp
+        assert since_first == pytest.approx(original.timestamp - stored[0].timestamp, abs=1e-3)
     if suffix != ".log":  # candump logs do not carry the direction
         assert [m.is_rx for m in back] == [m.is_rx for m in stored]
     with pytest.raises(InputError, match="exists"):
@@ -125,3 +131,12 @@ def test_samples_csv_reads_back_exactly(archive: Path, tmp_path: Path) -> None:
     np.testing.assert_array_equal(values[:, 1], speed)
     with pytest.raises(InputError, match="no capture 'ramp'"):
         export_samples_csv(run.path, tmp_path / "b.csv", "ramp")
+
+
+def test_time_ordered_sorts_late_frames_within_the_window() -> None:
+    rng = np.random.default_rng(3)
+    stamps = np.arange(2000) * 1e-3 + 1.7e9
+    jittered = stamps + rng.uniform(0.0, 0.2, stamps.size)  # up to 200 ms late
+    frames = [can.Message(timestamp=float(t), arbitration_id=k) for k, t in enumerate(jittered)]
+    ordered = list(time_ordered(iter(frames), window_s=0.5))
+    assert [m.timestamp for m in ordered] == sorted(float(t) for t in jittered)

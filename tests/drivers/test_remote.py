@@ -22,7 +22,7 @@ import pytest
 from drivers.cia402 import connect_drive, open_drive
 from drivers.errors import ExperimentError
 
-from .conftest import drop_frames
+from .conftest import Recorder, drop_frames
 
 NODE = 2
 
@@ -104,7 +104,10 @@ def remote_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 
 
 def test_connect_and_parameter_access(remote_url: str) -> None:
-    with open_drive(interface="remote", channel=remote_url, node=NODE, profile="virtual") as drive:
+    recorder = Recorder()
+    with open_drive(
+        interface="remote", channel=remote_url, node=NODE, profile="virtual", listeners=[recorder]
+    ) as drive:
         assert drive.identity.device_type & 0xFFFF == 402
         assert drive.cia402_state in ("SWITCH ON DISABLED", "FAULT")
         before = drive.read("speed_ki")
@@ -112,9 +115,14 @@ def test_connect_and_parameter_access(remote_url: str) -> None:
         assert drive.read("speed_ki") == pytest.approx(7.5)
         drive.write("speed_ki", before)
         assert drive.channel_label == f"remote channel {remote_url}"
+    # The server echoes the host's frames: the archive still gets each once, with its direction.
+    requests, responses = recorder.sent(0x600 + NODE), recorder.received(0x580 + NODE)
+    assert requests and len(requests) == len(responses)
+    assert not recorder.received(0x600 + NODE) and recorder.sent(0x77F)
 
 
-def test_fixed_period_experiment_reports_lost_cycles(remote_url: str) -> None:
+@pytest.mark.parametrize("own_echo", [True, False], ids=["sync-echo", "tpdo-timing"])
+def test_fixed_period_experiment_reports_lost_cycles(remote_url: str, own_echo: bool) -> None:
     dropped: list[int] = []
     statusword_cob = 0x180 + NODE
 
@@ -125,17 +133,21 @@ def test_fixed_period_experiment_reports_lost_cycles(remote_url: str) -> None:
             return len(dropped) % 100 != 50
         return True
 
-    bus = can.Bus(interface="remote", channel=remote_url)
+    bus = can.Bus(interface="remote", channel=remote_url, receive_own_messages=own_echo)
     drop_frames(bus, keep)
     offset = np.random.default_rng(3).normal(0.0, 0.2, 1000)
     try:
-        with connect_drive(bus, node=NODE, profile="virtual", request_heartbeat=False) as drive:
+        with connect_drive(
+            bus, node=NODE, profile="virtual", request_heartbeat=False, own_echo=own_echo
+        ) as drive:
             if drive.cia402_state == "FAULT":
                 drive.fault_reset()
             with drive.experiment("velocity", max_lost_fraction=0.2) as ex:
                 cap = ex.run(target_velocity_rad_s=3.0, torque_offset_nm=offset)
             with (
-                pytest.raises(ExperimentError, match=r"\d+ of 300 cycles lost .*limit 0.1%"),
+                pytest.raises(
+                    ExperimentError, match=r"at least \d+ of 300 cycles lost .*limit 0.1%"
+                ),
                 drive.experiment("velocity", max_lost_fraction=0.001) as ex,
             ):
                 ex.run(target_velocity_rad_s=3.0, n_cycles=300)
@@ -143,7 +155,11 @@ def test_fixed_period_experiment_reports_lost_cycles(remote_url: str) -> None:
     finally:
         bus.shutdown()
     assert len(cap) == 1000 and cap.inputs_echoed
-    assert 10 <= cap.lost_count < 200
+    if own_echo:  # SYNCs counted: exactly the dropped cycles are lost
+        assert cap.lost_count == 10
+        assert list(np.flatnonzero(cap.lost) % 100) == [49] * 10
+    else:  # estimated from TPDO timing: a late SYNC counts as lost too
+        assert 10 <= cap.lost_count < 200
     assert np.all(np.isnan(cap.speed_rad_s[cap.lost]))
     ok = ~cap.lost
     assert not np.any(np.isnan(cap.speed_rad_s[ok]))

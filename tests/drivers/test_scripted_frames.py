@@ -97,6 +97,7 @@ def test_tpdo_values_are_decoded_and_scaled() -> None:
     k = np.arange(50)[ok]
     np.testing.assert_allclose(cap.speed_rad_s[ok], (1500 + k) * 1e-3)
     np.testing.assert_allclose(cap.torque_demand_nm[ok], -0.5)
+    assert cap.position_rad is not None
     np.testing.assert_allclose(cap.position_rad[ok], k * 1e-2)
     assert np.all(cap.statusword[ok] == 0x1237)
 

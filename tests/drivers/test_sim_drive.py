@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from drivers.cia402 import open_drive
-from drivers.errors import DriveFaultError, ProfileError, SafetyAbortError, SdoError
+from drivers.errors import (
+    DriveFaultError,
+    ExperimentError,
+    ProfileError,
+    SafetyAbortError,
+    SdoError,
+)
 from drivers.experiment import SafetyLimits
 from drivers.profile import load_profile
 
@@ -207,3 +213,19 @@ def test_stored_parameters_survive_a_restart(tmp_path: Path) -> None:
         assert drive.read("fir_delay_s") == pytest.approx(3.0e-3)
         drive.stop_heartbeat(release_drive=True)
         assert drive.read_raw("consumer_heartbeat") == 0
+
+
+def test_a_drive_that_goes_silent_ends_the_experiment_quickly(tmp_path: Path) -> None:
+    with owned_sim(tmp_path, node=NODE) as (drive, virtual):
+
+        def vanish(done: int, total: int) -> None:
+            if done > 100:
+                virtual.stop()
+
+        started = time.monotonic()
+        with (
+            pytest.raises(ExperimentError, match=r"no TPDO from node 3 .* drive or bus lost"),
+            drive.experiment("velocity") as ex,
+        ):
+            ex.run(target_velocity_rad_s=1.0, n_cycles=5000, progress=vanish)
+        assert time.monotonic() - started < 3.0

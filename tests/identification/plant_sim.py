@@ -60,6 +60,7 @@ def simulate(
     noise_rad_s: float = 0.05,
     control_period_s: float = 125e-6,
     sync_period_s: float = 1e-3,
+    gains: tuple[float, float] | None = None,
 ) -> Capture:
     """Run the drive on an injected torque offset sampled at the SYNC period.
 
@@ -75,6 +76,8 @@ def simulate(
         Rigid-body crossover of the PI speed loop, Hz (Kp = J * 2 pi f).
     integral_ratio : float
         Integral corner as a fraction of the crossover.
+    gains : tuple of float, optional
+        (Kp N m s/rad, Ki N m/rad) instead of the two above.
     """
     sub = round(sync_period_s / control_period_s)
     d = np.asarray(injected_nm, dtype=np.float64)
@@ -105,8 +108,11 @@ def simulate(
     x = np.zeros((m, batch))
     x[1, :] = x[2, :] = speed_setpoint_rad_s
     fb = 1 if feedback == "motor" else 2
-    kp = params.j_total * 2.0 * np.pi * speed_loop_hz
-    ki = kp * 2.0 * np.pi * speed_loop_hz * integral_ratio * control_period_s
+    if gains is None:
+        kp = params.j_total * 2.0 * np.pi * speed_loop_hz
+        ki = kp * 2.0 * np.pi * speed_loop_hz * integral_ratio * control_period_s
+    else:
+        kp, ki = gains[0], gains[1] * control_period_s
     m_pi = np.zeros(batch)
     err_prev = np.zeros(batch)
     u = np.empty((n, batch))
@@ -131,3 +137,51 @@ def simulate(
                 u[k], y[k], ym[k], yl[k] = cmd, meas, x[1], x[2]
             x = ad @ x + np.outer(bd, cmd)
     return Capture(d, u, y, yl, ym, sync_period_s)
+
+
+def speed_loop_gains(
+    params: TwoMassParams,
+    *,
+    feedback: str = "motor",
+    speed_loop_hz: float = 15.0,
+    integral_ratio: float = 0.1,
+    lag_pole_rad_s: float | None = 2000.0,
+    control_period_s: float = 125e-6,
+) -> tuple[float, float, float]:
+    """(Kp N m s/rad, Ki N m/rad, crossover Hz) of a stable PI loop, lowering the crossover
+    until the loop (plant, lag and PI at the control period) is stable with margin."""
+    jm, jl, ks, kv = params.jm, params.jl, params.ks, params.kv
+    a = np.zeros((5, 5))
+    a[0, 1], a[0, 2] = 1.0, -1.0
+    a[1, :3] = [-ks / jm, -kv / jm, kv / jm]
+    a[2, :3] = [ks / jl, kv / jl, -kv / jl]
+    b = np.zeros(5)
+    if lag_pole_rad_s is None:
+        a, b = a[:3, :3], np.array([0.0, 1.0 / jm, 0.0])
+    else:
+        wc = lag_pole_rad_s
+        a[1, 4] = 1.0 / jm
+        a[3, 3], a[4, 3], a[4, 4] = -wc, wc, -wc
+        b[3] = wc
+    m = a.shape[0]
+    aug = np.zeros((m + 1, m + 1))
+    aug[:m, :m], aug[:m, m] = a * control_period_s, b * control_period_s
+    e = expm(aug)
+    ad, bd = e[:m, :m], e[:m, m]
+    c = np.zeros(m)
+    c[1 if feedback == "motor" else 2] = 1.0
+    hz = speed_loop_hz
+    while hz > 0.05:
+        kp = params.j_total * 2.0 * np.pi * hz
+        ki = kp * 2.0 * np.pi * hz * integral_ratio
+        ki_t = ki * control_period_s
+        closed = np.zeros((m + 1, m + 1))
+        closed[:m, :m] = ad - np.outer(bd, (kp + ki_t) * c)
+        closed[:m, m] = bd
+        closed[m, :m] = -ki_t * c
+        closed[m, m] = 1.0
+        # Decay within about 0.3 s per mode at 8 kHz: a loop that rings on its own is no test.
+        if np.max(np.abs(np.linalg.eigvals(closed))) < 1.0 - 1e-6:
+            return kp, ki, hz
+        hz /= 2.0
+    raise ValueError("no stable speed-loop gain found")

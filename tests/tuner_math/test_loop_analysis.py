@@ -10,10 +10,9 @@ import pytest
 from identification.twomass import TwoMassParams
 from tuner.compensators import NoCompensator, choose_compensator, design_fir, design_notch
 from tuner.errors import DesignError
-from tuner.gains import ki_for, tune_gains
+from tuner.gains import gain_report, ki_for, tune_gains
 from tuner.loop import LoopStructure, SpeedGains, detuned, open_loop
 from tuner.margins import (
-    bandwidth,
     detuning_table,
     is_stable,
     margins,
@@ -113,10 +112,22 @@ def test_tuned_gains_meet_the_margins_and_are_the_largest(
 
 def test_compensator_buys_bandwidth(paper: TwoMassParams, motor_loop: LoopStructure) -> None:
     notch = design_notch(paper, motor_loop)
-    before = bandwidth(paper, motor_loop, tune_gains(paper, motor_loop, None), None)
-    after = bandwidth(paper, motor_loop, tune_gains(paper, motor_loop, notch), notch)
-    assert after.crossover_hz > 2.0 * before.crossover_hz
-    assert after.closed_loop_3db_hz > after.crossover_hz > 0.0
+    before = gain_report(paper, motor_loop, tune_gains(paper, motor_loop, None), None)
+    after = gain_report(paper, motor_loop, tune_gains(paper, motor_loop, notch), notch)
+    assert after.bandwidth.crossover_hz > 2.0 * before.bandwidth.crossover_hz
+    assert after.bandwidth.closed_loop_3db_hz > after.bandwidth.crossover_hz > 0.0
+    assert after.relative_gain > 2.0 * before.relative_gain
+    for report in (before, after):
+        assert report.margins.meets(8.0, 45.0)
+        # The upward gain margin and the pole-based limit say the same.
+        assert 20 * math.log10(report.max_gain_multiplier) == pytest.approx(
+            report.margins.gain_margin_db, abs=1e-3
+        )
+    # Bandwidth agrees with a direct look at |L| and |L/(1+L)|.
+    ol = open_loop(paper, motor_loop, after.gains, notch)
+    assert abs(ol([after.bandwidth.crossover_hz])[0]) == pytest.approx(1.0, abs=1e-6)
+    t3 = ol([after.bandwidth.closed_loop_3db_hz])[0]
+    assert abs(t3 / (1 + t3)) == pytest.approx(1 / math.sqrt(2), abs=1e-6)
 
 
 def test_tuning_refuses_impossible_margins(paper: TwoMassParams, load_loop: LoopStructure) -> None:
@@ -186,3 +197,12 @@ def test_loop_structure_from_a_drive_profile() -> None:
         LoopStructure(fir_realisation="spline")  # type: ignore[arg-type]
     with pytest.raises(DesignError, match="lacks"):
         LoopStructure.from_drive(object())
+
+
+def test_margins_flag_an_unstable_loop(paper: TwoMassParams, motor_loop: LoopStructure) -> None:
+    above = SpeedGains.from_relative_gain(paper, 1.3)  # limit 1.12
+    m = margins(paper, motor_loop, above)
+    assert m.closed_loop_stable is False
+    assert not m.meets(0.0, 0.0)
+    assert any(c.margin < 0.0 for c in m.phase_crossings)
+    assert margins(paper, motor_loop, SpeedGains.from_relative_gain(paper, 0.9)).closed_loop_stable

@@ -10,8 +10,8 @@ import pytest
 
 from identification.twomass import TwoMassParams
 from tuner.compensators import FirCompensator, NotchCompensator, design_notch
-from tuner.loop import LoopStructure, SpeedGains
-from tuner.margins import max_stable_gain_multiplier
+from tuner.loop import LoopStructure, SpeedGains, detuned
+from tuner.margins import max_relative_gain_p, max_stable_gain_multiplier
 
 from .conftest import BELT, PAPER
 from .simulation import SimPlant, growth_ratio, simulate
@@ -39,6 +39,11 @@ CASES = [
         id="paper-delay2-PI",
     ),
     pytest.param(BELT, LoopStructure(), 1.0, 0.0, "fir", 50.0, id="belt-motor-fir50"),
+    # The FIR designed for 157.6 Hz on a plant whose real resonance is 5 % lower:
+    # the cliff of the detuning table (G limit 1.34 -> 0.19) is real.
+    pytest.param(
+        detuned(PAPER, -0.05), LoopStructure(), 0.2, 0.0, "fir", 25.37, id="paper-detuned-fir"
+    ),
 ]
 
 
@@ -79,3 +84,14 @@ def test_limit_separates_decay_from_growth(
         )
         ratios.append(growth_ratio(speed))
     assert ratios[0] < 1.0 < ratios[1], f"growth below/above the limit {k_star:.4g}: {ratios}"
+
+
+def test_detuned_fir_limit_is_far_below_the_nominal_one() -> None:
+    # Checked against the simulation by the "paper-detuned-fir" case above.
+    fir = FirCompensator(delay_s=25.37 * 125e-6, delay_samples=25.37, sample_period_s=125e-6)
+    nominal = max_relative_gain_p(PAPER, LoopStructure(), fir)
+    real = detuned(PAPER, -0.05)
+    limit = (
+        max_relative_gain_p(real, LoopStructure(), fir) * real.omega_p_rad_s / PAPER.omega_p_rad_s
+    )
+    assert nominal > 1.3 and limit < 0.2 * nominal

@@ -39,7 +39,7 @@ def wait_for_port(port: int, timeout_s: float = 10.0) -> None:
     raise AssertionError(f"can_remote did not listen on port {port}")
 
 
-def stop(proc: subprocess.Popen[str]) -> None:
+def stop(proc: subprocess.Popen[str] | subprocess.Popen[bytes]) -> None:
     if proc.poll() is None:
         proc.terminate()
         try:
@@ -53,8 +53,19 @@ def stop(proc: subprocess.Popen[str]) -> None:
 def remote_url() -> Iterator[str]:
     port = free_port()
     server = subprocess.Popen(
-        [sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel", "0",
-         "--host", "127.0.0.1", "--port", str(port)],
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "--interface",
+            "virtual",
+            "--channel",
+            "0",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -71,11 +82,23 @@ def test_sim_serves_a_host_in_another_process(remote_url: str, tmp_path: Path) -
     network = canopen.Network(host_bus)
     network.NOTIFIER_CYCLE = 0.1
     boot: list[can.Message] = []
-    network.listeners.append(_Collect(boot))
+    network.listeners.append(_Collect(boot))  # type: ignore[arg-type]
     network.connect()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tuner", "sim", "--interface", "remote", "--channel", remote_url,
-         "--node", str(NODE_ID), "--state-file", str(tmp_path / "state.json")],
+        [
+            sys.executable,
+            "-m",
+            "tuner",
+            "sim",
+            "--interface",
+            "remote",
+            "--channel",
+            remote_url,
+            "--node",
+            str(NODE_ID),
+            "--state-file",
+            str(tmp_path / "state.json"),
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -89,7 +112,7 @@ def test_sim_serves_a_host_in_another_process(remote_url: str, tmp_path: Path) -
         node.nmt.send_command(0x01)
         node.sdo[0x2000][1].raw = 0.9
         node.sdo[0x1010][1].raw = 0x65766173
-        got = []
+        got: list[can.Message] = []
         for _ in range(20):
             network.send_message(0x80, b"")
             time.sleep(0.01)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import can
 import pytest
-from canopen.sdo import SdoAbortedError
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.virtual.plant import default_plant
 from tests.virtual.conftest import (
@@ -49,8 +49,14 @@ def test_nmt_start_stop_and_pre_operational_switch_the_tpdos(bench: Bench) -> No
     host.node.nmt.send_command(0x80)  # pre-operational
     host.frames.clear()
     host.sync(expect=())
-    host.node.nmt.send_command(0x02)  # stopped
-    host.sync(expect=())
+    host.node.nmt.send_command(0x02)  # stopped: no PDO, no SDO
+    host.raw.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+    host.node.sdo.RESPONSE_TIMEOUT = 0.1
+    with pytest.raises(SdoCommunicationError):
+        host.node.sdo.upload(0x1000, 0)
+    host.node.sdo.RESPONSE_TIMEOUT = 1.0
+    while (msg := host.raw.recv(0.0)) is not None:
+        host.frames.append(msg)
     assert not [m for m in host.frames if m.arbitration_id in (TPDO1, TPDO2)]
     host.operational()
     assert set(host.sync()) == {TPDO1, TPDO2}
@@ -58,7 +64,7 @@ def test_nmt_start_stop_and_pre_operational_switch_the_tpdos(bench: Bench) -> No
 
 def test_heartbeat_producer_sends_the_nmt_state(bench: Bench) -> None:
     bench.host.node.sdo[0x1017].raw = 10
-    states = []
+    states: list[int] = []
     deadline = time.monotonic() + 1.0
     while len(states) < 3 and time.monotonic() < deadline:
         msg = bench.host.raw.recv(0.1)
@@ -106,7 +112,9 @@ def test_plant_is_not_readable_over_the_bus(bench: Bench) -> None:
             if not var.readable or var.data_type != 0x08:
                 continue
             value = bench.host.node.sdo.upload(index, var.subindex)
-            assert struct.unpack("<f", value)[0] not in {struct.unpack("<f", struct.pack("<f", s))[0] for s in secrets}
+            assert struct.unpack("<f", value)[0] not in {
+                struct.unpack("<f", struct.pack("<f", s))[0] for s in secrets
+            }
 
 
 def statusword(bench: Bench) -> int:
@@ -179,14 +187,15 @@ def test_torque_limit_clamps_then_trips(bench: Bench) -> None:
 def test_host_heartbeat_lost_faults_the_drive(bench: Bench) -> None:
     host, sdo = bench.host, bench.host.node.sdo
     host_id = 0x7F
-    sdo[0x1016][1].raw = host_id << 16 | 50
+    sdo[0x1016][1].raw = host_id << 16 | 200  # 200 ms
     host.enable(mode=10)
     sdo[0x6071].raw = 10
+    beat = can.Message(arbitration_id=0x700 + host_id, data=b"\x05", is_extended_id=False)
     for _ in range(5):
-        host.raw.send(can.Message(arbitration_id=0x700 + host_id, data=b"\x05", is_extended_id=False))
+        host.raw.send(beat)
         time.sleep(0.02)
     assert statusword(bench) & 0x6F == 0x27  # beats arriving: still enabled
-    time.sleep(0.2)
+    time.sleep(0.5)
     data = host.run(2)
     assert data["status"][-1] & 0x4F == 0x08
     assert data["demand"][-1] == 0.0
@@ -210,7 +219,11 @@ def test_rpdo_setpoints_are_latched_at_the_next_sync(bench: Bench) -> None:
     host.enable(mode=10)
     host.run(2)
     per_mille = 150
-    host.raw.send(can.Message(arbitration_id=RPDO3, data=struct.pack("<hh", per_mille, 0), is_extended_id=False))
+    host.raw.send(
+        can.Message(
+            arbitration_id=RPDO3, data=struct.pack("<hh", per_mille, 0), is_extended_id=False
+        )
+    )
     host.drain()
     assert sdo[0x6074].raw == 0  # received, not yet latched
     data = host.run(1)
@@ -224,7 +237,9 @@ def test_tpdo_mapping_is_configurable_over_sdo(bench: Bench) -> None:
     host.map_tpdo(1, [(0x6041, 0), (0x6074, 0), (0x6061, 0)])
     host.node.tpdo.read()
     assert [(v.index, v.subindex) for v in host.node.tpdo[1].map] == [
-        (0x6041, 0), (0x6074, 0), (0x6061, 0)
+        (0x6041, 0),
+        (0x6074, 0),
+        (0x6061, 0),
     ]
     host.operational()
     frames = host.sync()
@@ -239,7 +254,9 @@ def test_tpdo_mapping_is_configurable_over_sdo(bench: Bench) -> None:
     assert abort_code(lambda: sdo.download(0x1A01, 0, b"\x03")) == 0x06040042
 
 
-def test_store_and_restore_across_a_restart(make_bench: Callable[..., Bench], tmp_path: Path) -> None:
+def test_store_and_restore_across_a_restart(
+    make_bench: Callable[..., Bench], tmp_path: Path
+) -> None:
     state = tmp_path / "drive.json"
     bench = make_bench(state_file=state)
     sdo = bench.host.node.sdo
@@ -290,3 +307,44 @@ def test_sensor_quantisation_and_noise(make_bench: Callable[..., Bench]) -> None
     ideal_bench.host.operational()
     assert not ideal_bench.host.run(50)["speed"].any()
 
+
+def test_controlword_by_rpdo_and_short_rpdo_gives_emcy(bench: Bench) -> None:
+    host = bench.host
+    rpdo1 = 0x200 + NODE_ID
+    for word in (0x06, 0x07, 0x0F):
+        host.raw.send(
+            can.Message(
+                arbitration_id=rpdo1, data=struct.pack("<Hb", word, 10), is_extended_id=False
+            )
+        )
+        host.sync()
+    assert statusword(bench) & 0x6F == 0x27
+    assert host.node.sdo[0x6061].raw == 10
+    host.raw.send(can.Message(arbitration_id=rpdo1, data=b"\x06", is_extended_id=False))
+    host.sync()
+    assert 0x8210 in host.emcy_codes()
+    assert statusword(bench) & 0x6F == 0x27  # the short PDO was not applied
+
+
+def test_nmt_reset_node_reloads_defaults_and_boots_again(bench: Bench) -> None:
+    host, sdo = bench.host, bench.host.node.sdo
+    sdo[0x2000][1].raw = 2.5
+    host.enable()
+    host.frames.clear()
+    host.node.nmt.send_command(0x81)
+    host.recv_until(lambda m: m.arbitration_id == 0x700 + NODE_ID)
+    assert bytes(host.frames[-1].data) == b"\x00"
+    assert sdo[0x2000][1].raw == pytest.approx(0.5)
+    assert statusword(bench) & 0x4F == 0x40
+    assert bench.drive.nmt_state == "PRE-OPERATIONAL"
+
+
+def test_tpdo_transmission_type_n_sends_on_every_nth_sync(bench: Bench) -> None:
+    host = bench.host
+    host.node.sdo[0x1801][2].raw = 3
+    host.frames.clear()
+    for _ in range(9):
+        host.sync(expect=(TPDO1,))
+    host.drain()
+    assert sum(m.arbitration_id == TPDO1 for m in host.frames) == 9
+    assert sum(m.arbitration_id == TPDO2 for m in host.frames) == 3

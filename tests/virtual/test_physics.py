@@ -60,7 +60,7 @@ def test_free_oscillation_matches_omega_p_and_zeta_p(
     assert zeta == pytest.approx(plant.zeta_p, rel=0.02)
 
 
-@pytest.mark.parametrize("name", ["paper", "belt"])
+@pytest.mark.parametrize("name", shipped_plant_names())
 def test_rigid_body_acceleration_is_torque_over_total_inertia(
     make_bench: Callable[..., Bench], name: str
 ) -> None:
@@ -144,3 +144,24 @@ def test_p_gain_stability_limit_of_the_paper_plant(
         assert late > 3.0 * early
     else:
         assert late < 0.3 * early
+
+
+def test_load_side_feedback_puts_the_resonance_inside_the_loop(
+    make_bench: Callable[..., Bench],
+) -> None:
+    """A gain that is well damped with the motor sensor goes unstable with the load sensor."""
+    outcomes = {}
+    for name in ("paper", "paper-load"):
+        plant = ideal(load_plant(shipped_plant_path(name)))
+        bench = make_bench(plant)
+        host, sdo = bench.host, bench.host.node.sdo
+        sdo[0x2000][1].raw = 0.4 * plant.j_total * plant.omega_p_rad_s
+        sdo[0x2000][2].raw = 0.0
+        host.enable(mode=9)
+        host.operational()
+        sdo[0x60FF].raw = 1000
+        data = host.run(200)
+        error = np.abs(data["speed"] - 1.0)
+        faulted = bool(data["status"][-1] & 0x08)
+        outcomes[name] = faulted or error[150:].max() > 3.0 * error[30:60].max()
+    assert outcomes == {"paper": False, "paper-load": True}

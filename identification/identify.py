@@ -1,0 +1,284 @@
+"""One call from a capture to the resonance: FRF, peaks, two-mass model fit.
+
+API
+---
+``identify(torque_nm, speed_rad_s, sample_period_s, *, injected_nm=None,
+feedback="motor", speed_loop=None, band_hz=None, lag_pole_rad_s=None,
+resonance_ratio=None, resolution_hz=None, coherence_min=0.6) -> Identification``
+
+:class:`Identification` (frozen): ``model`` (:class:`TwoMassFit`), ``modes``
+(FRF peaks, dominant first), ``antiresonances``, ``plant_frf`` and
+``open_loop_frf`` (:class:`Frf`), ``coherence_at_resonance``, ``closed_loop``,
+``warnings``; shortcuts ``resonance_hz``, ``resonance_ci_hz``, ``zeta_p``,
+``zeta_p_ci``, ``t_osc_s``, ``t_osc_ci_s``.
+
+Closed-loop data (``injected_nm`` differs from the torque demand) should come
+with ``speed_loop``: the fit then models the drive's PI between samples, which
+otherwise makes the mode look more damped and shifts its peak.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from identification._models import SpeedLoop
+from identification._signals import as_signal, check_not_saturated, check_period, same_length
+from identification.errors import NoResonanceError, NyquistLimitError
+from identification.frf import Frf, closed_loop_frf, estimate_frf
+from identification.resonance import (
+    Mode,
+    find_antiresonances,
+    find_resonances,
+    rigid_body_inertia,
+)
+from identification.twomass import ModalGuess, TwoMassFit, fit_two_mass_records
+
+#: A resonance above this fraction of the sample rate is not trusted (aliasing, lags).
+NYQUIST_FRACTION = 0.4
+
+
+@dataclass(frozen=True, eq=False)
+class Identification:
+    """Everything one identification experiment yields.
+
+    Attributes
+    ----------
+    model : TwoMassFit
+        The fitted two-mass model with 95% intervals: the numbers to use.
+    modes : tuple of Mode
+        Resonance peaks of ``plant_frf``, the dominant first (may be empty when
+        the resonance was found from its antiresonance).
+    antiresonances : tuple of Mode
+        Antiresonance notches of ``plant_frf``.
+    plant_frf : Frf
+        Measured speed per torque demand (S_dy / S_du in closed loop), (rad/s)/(N m).
+    open_loop_frf : Frf or None
+        Measured open loop L = S_dd / S_du - 1 (closed-loop data only).
+    coherence_at_resonance : float
+        Coherence of ``plant_frf`` at the fitted resonance.
+    closed_loop : bool
+        Whether the data came from a running speed loop.
+    warnings : tuple of str
+        Everything the data support poorly; empty when all is well.
+    """
+
+    model: TwoMassFit
+    modes: tuple[Mode, ...]
+    antiresonances: tuple[Mode, ...]
+    plant_frf: Frf
+    open_loop_frf: Frf | None
+    coherence_at_resonance: float
+    closed_loop: bool
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def resonance_hz(self) -> float:
+        """Fitted resonance, Hz."""
+        return self.model.resonance_hz
+
+    @property
+    def resonance_ci_hz(self) -> tuple[float, float]:
+        """95% interval of the resonance, Hz."""
+        return self.model.resonance_ci_hz
+
+    @property
+    def zeta_p(self) -> float:
+        """Fitted pole damping ratio."""
+        return self.model.zeta_p
+
+    @property
+    def zeta_p_ci(self) -> tuple[float, float]:
+        """95% interval of the damping ratio."""
+        return self.model.zeta_p_ci
+
+    @property
+    def t_osc_s(self) -> float:
+        """Oscillation period 2 pi / omega_p, s."""
+        return self.model.t_osc_s
+
+    @property
+    def t_osc_ci_s(self) -> tuple[float, float]:
+        """95% interval of the oscillation period, s."""
+        return self.model.t_osc_ci_s
+
+
+def _search_range(
+    peak: Mode | None, notch: Mode | None, band: tuple[float, float]
+) -> tuple[float, float]:
+    if peak is not None:
+        # A running loop can shift the measured peak by tens of percent.
+        low, high = 0.7 * peak.frequency_hz, 1.3 * peak.frequency_hz
+    else:
+        assert notch is not None
+        low, high = 1.02 * notch.frequency_hz, 3.5 * notch.frequency_hz
+    return (max(low, band[0], 0.5), min(high, band[1]))
+
+
+def identify(
+    torque_nm: ArrayLike,
+    speed_rad_s: ArrayLike,
+    sample_period_s: float,
+    *,
+    injected_nm: ArrayLike | None = None,
+    feedback: str = "motor",
+    speed_loop: SpeedLoop | None = None,
+    band_hz: tuple[float, float] | None = None,
+    lag_pole_rad_s: float | None = None,
+    resonance_ratio: float | None = None,
+    resolution_hz: float | None = None,
+    coherence_min: float = 0.6,
+) -> Identification:
+    """Resonance, damping and two-mass model of an axis from one capture.
+
+    Parameters
+    ----------
+    torque_nm : array_like, shape (n,)
+        Total torque demand u per capture sample, N m.
+    speed_rad_s : array_like, shape (n,)
+        Measured speed y (motor or load side, see ``feedback``), rad/s.
+    sample_period_s : float
+        Capture (SYNC) period, s.
+    injected_nm : array_like, shape (n,), optional
+        Injected torque offset d, N m (closed-loop experiments; equal to the
+        torque in open loop).
+    feedback : {"motor", "load"}
+        Where the speed is measured (and fed back).
+    speed_loop : SpeedLoop, optional
+        The drive's PI speed controller during a closed-loop experiment.
+    band_hz : tuple of float, optional
+        Band searched, Hz (default: 1 Hz to 0.45 times the sample rate).
+    lag_pole_rad_s : float, optional
+        Known current-loop double pole, rad/s.
+    resonance_ratio : float, optional
+        Rr to assume with a load-side sensor (default sqrt 2, with a warning).
+    resolution_hz : float, optional
+        Welch resolution of ``plant_frf``, Hz.
+    coherence_min : float
+        Bins below this coherence cannot make a peak.
+
+    Returns
+    -------
+    Identification
+
+    Raises
+    ------
+    InvalidSignalError
+        NaN/inf, constant or saturated signals, mismatched lengths.
+    InsufficientDataError
+        A record too short for the band or resolution.
+    NoResonanceError
+        No resonance (nor antiresonance) with enough coherence in the band.
+    NyquistLimitError
+        The resonance lies too close to the Nyquist frequency to be trusted.
+    """
+    dt = check_period(sample_period_s)
+    u = as_signal(torque_nm, "torque demand")
+    y = as_signal(speed_rad_s, "speed")
+    same_length(torque=u, speed=y)
+    check_not_saturated(u, "torque demand")
+    d = None if injected_nm is None else as_signal(injected_nm, "injected torque")
+    closed = d is not None and not np.allclose(d, u, atol=1e-9 * float(np.max(np.abs(u))))
+    band = band_hz or (1.0, 0.45 / dt)
+    notes: list[str] = []
+    if closed:
+        assert d is not None
+        both = closed_loop_frf(d, u, y, dt, resolution_hz=resolution_hz)
+        plant_frf, open_loop = both.plant, both.open_loop
+        if speed_loop is None:
+            notes.append(
+                "closed-loop data without the speed-loop gains: pass speed_loop for an "
+                "unbiased damping"
+            )
+    else:
+        plant_frf, open_loop = estimate_frf(u, y, dt, resolution_hz=resolution_hz), None
+    try:
+        modes = find_resonances(plant_frf, band_hz=band, coherence_min=coherence_min)
+    except NoResonanceError:
+        modes = []
+    notches = (
+        find_antiresonances(plant_frf, band_hz=band, coherence_min=coherence_min)
+        if feedback == "motor"
+        else []
+    )
+    trusted = [m for m in modes if m.frequency_hz <= NYQUIST_FRACTION / dt]
+    peak = trusted[0] if trusted else None
+    if peak is None and modes:
+        raise NyquistLimitError(
+            f"the resonance near {modes[0].frequency_hz:.4g} Hz is above "
+            f"{NYQUIST_FRACTION / dt:.4g} Hz ({NYQUIST_FRACTION:g} of the sample rate); "
+            "capture at a shorter SYNC period"
+        )
+    notch = None
+    if peak is not None:
+        below = [n for n in notches if n.frequency_hz < peak.frequency_hz]
+        notch = max(below, key=lambda n: n.prominence_db) if below else None
+    elif notches:
+        notch = notches[0]
+        notes.append(
+            f"no clear resonance peak; searched above the antiresonance at "
+            f"{notch.frequency_hz:.4g} Hz"
+        )
+    if peak is None and notch is None:
+        raise NoResonanceError(
+            f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= "
+            f"{coherence_min}: the axis looks rigid there (or excite more strongly)"
+        )
+    search = _search_range(peak, notch, band)
+    # Below the first notch or peak the axis moves as one rigid body.
+    first = min(m.frequency_hz for m in (peak, notch) if m is not None)
+    rigid_band = (band[0], max(0.6 * first, band[0] + 3.0 * plant_frf.resolution_hz))
+    try:
+        j_total = rigid_body_inertia(plant_frf, band_hz=rigid_band, coherence_min=coherence_min)
+    except NoResonanceError:
+        j_total = rigid_body_inertia(plant_frf, band_hz=band, coherence_min=coherence_min)
+    centre = math.sqrt(search[0] * search[1]) if peak is None else peak.frequency_hz
+    guess = ModalGuess(
+        j_total=j_total,
+        resonance_hz=centre,
+        zeta_p=0.01,
+        resonance_ratio=resonance_ratio or math.sqrt(2.0),
+        search_hz=search,
+        antiresonance_hz=None if notch is None else notch.frequency_hz,
+    )
+    model = fit_two_mass_records(
+        u,
+        y,
+        dt,
+        initial=guess,
+        feedback=feedback,
+        injected_nm=d,
+        speed_loop=speed_loop if closed else None,
+        band_hz=(band[0], min(0.9 * 0.5 / dt, max(band[1], 0.45 / dt))),
+        lag_pole_rad_s=lag_pole_rad_s,
+        resonance_ratio=resonance_ratio or math.sqrt(2.0),
+    )
+    if model.resonance_hz > NYQUIST_FRACTION / dt:
+        raise NyquistLimitError(
+            f"the fitted resonance {model.resonance_hz:.4g} Hz is above "
+            f"{NYQUIST_FRACTION / dt:.4g} Hz; capture at a shorter SYNC period"
+        )
+    coherence = float(np.interp(model.resonance_hz, plant_frf.freq_hz, plant_frf.coherence))
+    if coherence < coherence_min:
+        notes.append(
+            f"coherence at the resonance is {coherence:.2f} (< {coherence_min}); "
+            "excite more strongly or longer"
+        )
+    if model.rms_residual > 0.3:
+        notes.append(
+            f"the two-mass model leaves {100 * model.rms_residual:.0f}% of the speed "
+            "unexplained: more than one mode, or lags not modelled"
+        )
+    return Identification(
+        model=model,
+        modes=tuple(modes),
+        antiresonances=tuple(notches),
+        plant_frf=plant_frf,
+        open_loop_frf=open_loop,
+        coherence_at_resonance=coherence,
+        closed_loop=closed,
+        warnings=(*notes, *model.warnings),
+    )

@@ -1,0 +1,48 @@
+"""Fixtures of the end-to-end tests: the CLI in-process, an archive per test."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from tuner.cli import run
+
+PLANTS = Path(__file__).resolve().parents[2] / "drivers" / "virtual" / "plants"
+
+
+@dataclass
+class Result:
+    code: int
+    out: str
+    err: str
+
+    def json(self) -> dict:
+        return json.loads(self.out)
+
+
+CliRunner = Callable[..., Result]
+
+
+@pytest.fixture
+def archive(tmp_path: Path) -> Path:
+    return tmp_path / "runs"
+
+
+@pytest.fixture
+def cli(archive: Path, capsys: pytest.CaptureFixture[str]) -> CliRunner:
+    """Run ``servotune ARGS --archive <tmp>`` in this process; return code and output."""
+
+    def invoke(*args: str, with_archive: bool = True) -> Result:
+        argv = list(args)
+        if with_archive:
+            argv += ["--archive", str(archive)]
+        capsys.readouterr()
+        code = run(argv)
+        captured = capsys.readouterr()
+        return Result(code, captured.out, captured.err)
+
+    return invoke

@@ -1,0 +1,123 @@
+"""identify(): resonance, damping and intervals from synthetic drive captures."""
+
+from __future__ import annotations
+
+import statistics
+
+import numpy as np
+import pytest
+
+from identification.errors import (
+    InsufficientDataError,
+    InvalidSignalError,
+    NoResonanceError,
+    NyquistLimitError,
+)
+from identification.excitation import prbs
+from identification.identify import identify
+from identification.twomass import SpeedLoop, TwoMassParams
+from tests.identification.plant_sim import plant, simulate, speed_loop_gains
+
+DT = 1e-3
+LAG = 2000.0
+
+
+def closed_loop_results(params: TwoMassParams, seeds: int, seed: int = 0, duration_s: float = 4.0):
+    kp, ki, _ = speed_loop_gains(params)
+    excitation = prbs(1.0, DT, duration_s, seed=1 + seed)
+    cap = simulate(params, excitation.samples, seeds=seeds, seed=seed, gains=(kp, ki))
+    return [
+        identify(
+            cap.torque_nm[:, s],
+            cap.speed_rad_s[:, s],
+            DT,
+            injected_nm=cap.injected_nm[:, s],
+            speed_loop=SpeedLoop(kp, ki),
+            lag_pole_rad_s=LAG,
+        )
+        for s in range(seeds)
+    ]
+
+
+# A representative corner subset of the accuracy matrix (the benchmark runs all of it).
+CASES = [(30.0, 0.003, 3.0), (156.0, 0.0056, 1.41), (300.0, 0.05, 1.1), (100.0, 0.01, 2.0)]
+
+
+@pytest.mark.parametrize(("resonance_hz", "zeta", "ratio"), CASES)
+def test_closed_loop_motor_side_meets_the_accuracy_target(
+    resonance_hz: float, zeta: float, ratio: float
+) -> None:
+    results = closed_loop_results(plant(resonance_hz, zeta, ratio), seeds=3)
+    f_err = [abs(r.resonance_hz / resonance_hz - 1.0) for r in results]
+    z_err = [abs(r.zeta_p / zeta - 1.0) for r in results]
+    assert statistics.median(f_err) < 0.003
+    assert statistics.median(z_err) < 0.25
+    covered = sum(r.resonance_ci_hz[0] <= resonance_hz <= r.resonance_ci_hz[1] for r in results)
+    assert covered >= 2
+    for r in results:
+        assert r.t_osc_ci_s[0] < r.t_osc_s < r.t_osc_ci_s[1]
+        assert r.model.resonance_ratio == pytest.approx(ratio, rel=0.05)
+        assert r.closed_loop and r.open_loop_frf is not None
+
+
+def test_intervals_cover_the_truth_in_most_seeds() -> None:
+    truth = plant(156.0, 0.0056, 1.41)
+    results = closed_loop_results(truth, seeds=8, seed=11)
+    f_cov = sum(r.resonance_ci_hz[0] <= truth.resonance_hz <= r.resonance_ci_hz[1] for r in results)
+    z_cov = sum(r.zeta_p_ci[0] <= truth.zeta_p <= r.zeta_p_ci[1] for r in results)
+    assert f_cov >= 7
+    assert z_cov >= 7
+
+
+def test_closed_loop_without_the_gains_warns_about_damping() -> None:
+    params = plant(156.0, 0.0056, 1.41)
+    kp, ki, _ = speed_loop_gains(params)
+    cap = simulate(params, prbs(1.0, DT, 4.0).samples, gains=(kp, ki))
+    result = identify(
+        cap.torque_nm[:, 0], cap.speed_rad_s[:, 0], DT, injected_nm=cap.injected_nm[:, 0]
+    )
+    assert any("speed-loop gains" in w for w in result.warnings)
+    assert result.resonance_hz == pytest.approx(156.0, rel=0.02)
+
+
+def test_open_loop_load_side_finds_the_mode_and_says_rr_is_assumed() -> None:
+    params = plant(80.0, 0.01, 1.6)
+    cap = simulate(params, prbs(0.3, DT, 4.0).samples, closed_loop=False, feedback="load")
+    result = identify(
+        cap.torque_nm[:, 0], cap.speed_rad_s[:, 0], DT, feedback="load", lag_pole_rad_s=LAG
+    )
+    assert result.resonance_hz == pytest.approx(80.0, rel=0.003)
+    assert result.zeta_p == pytest.approx(0.01, rel=0.25)
+    assert any("load-side" in w for w in result.warnings)
+    assert np.isnan(result.model.resonance_ratio_ci[0])
+
+
+def test_a_rigid_axis_reports_no_resonance() -> None:
+    # Shaft so stiff that the mode sits far above the band (and is not excited).
+    params = TwoMassParams.from_modal(0.00146, 20_000.0, 1.05, 0.05)
+    cap = simulate(params, prbs(1.0, DT, 4.0).samples, closed_loop=False)
+    with pytest.raises(NoResonanceError, match="no resonance between"):
+        identify(cap.torque_nm[:, 0], cap.speed_rad_s[:, 0], DT, lag_pole_rad_s=LAG)
+
+
+def test_a_resonance_near_nyquist_is_refused() -> None:
+    params = plant(440.0, 0.01, 2.0)
+    cap = simulate(params, prbs(1.0, DT, 4.0).samples, closed_loop=False, lag_pole_rad_s=None)
+    with pytest.raises(NyquistLimitError, match="sample rate"):
+        identify(cap.torque_nm[:, 0], cap.speed_rad_s[:, 0], DT)
+
+
+def test_bad_signals_are_refused_with_a_clear_error() -> None:
+    torque = prbs(1.0, DT, 1.0).samples
+    speed = np.cumsum(torque) * 0.01
+    with pytest.raises(InvalidSignalError, match="NaN"):
+        identify(torque, np.where(np.arange(speed.size) == 7, np.nan, speed), DT)
+    with pytest.raises(InvalidSignalError, match="different lengths"):
+        identify(torque, speed[:-1], DT)
+    with pytest.raises(InvalidSignalError, match="constant"):
+        identify(torque, np.zeros_like(speed), DT)
+    clipped = np.clip(np.random.default_rng(0).normal(size=torque.size), -1.0, 1.0)
+    with pytest.raises(InvalidSignalError, match="saturated"):
+        identify(clipped, speed, DT)
+    with pytest.raises(InsufficientDataError):
+        identify(torque[:10], speed[:10], DT)
