@@ -5,23 +5,28 @@ Public API (stable; tuner.session builds on it)
 ``open_drive(*, interface=None, channel=None, bitrate=None, node=1, profile=None,
 sim=False, sim_plant=None, sim_state_file=None, listeners=(), timeout_s=2.0)``
     Context manager yielding a connected :class:`Drive`. ``sim=True`` starts the
-    virtual drive on a private in-process ``virtual`` channel (lockstep timing);
-    otherwise the bus comes from :func:`drivers.bus.open_bus` (fixed-period timing).
+    virtual drive on a private in-process ``virtual`` channel (lockstep timing;
+    state file in a temporary directory unless ``sim_state_file``); otherwise the
+    bus comes from :func:`drivers.bus.open_bus` (fixed-period timing). Profile
+    default: ``virtual`` with ``sim``, else ``generic-cia402``.
 ``connect_drive(bus, *, node=1, profile=None, listeners=(), timeout_s=2.0,
-lockstep=False, channel_label=None)``
-    The same on a bus the caller opened (tests, tools).
+lockstep=False, channel_label=None, request_heartbeat=True, own_echo=False)``
+    The same on a bus the caller opened and keeps (tests, tools).
 ``Drive``
-    ``identity`` (:class:`Identity`), ``profile`` (:class:`drivers.profile.Profile`),
-    ``read(name) -> float``, ``write(name, value)``, ``read_many(names) -> dict``,
-    ``write_many(mapping)``, ``has(name)``, ``store_parameters()``, ``nmt_state``,
-    ``statusword``, ``cia402_state``, ``mode``, ``faults`` (list of :class:`Fault`),
-    ``loop_structure`` (:class:`drivers.profile.LoopStructure`), ``rated_torque_nm``,
-    ``sample_period_s``, ``fault_reset()``, ``disable()``, ``quick_stop()``,
-    ``experiment(mode="velocity"|"torque", limits=SafetyLimits(...), max_lost_fraction=0.01)``
-    -> context manager yielding an :class:`drivers.experiment.Experiment` whose
-    ``run(target_velocity_rad_s=..., torque_offset_nm=..., target_torque_nm=...,
-    load_torque_nm=..., n_cycles=None, progress=None) -> Capture``. Leaving the
-    ``with`` block in any way ends in quick stop (on error) and disable.
+    ``identity`` (:class:`Identity`), ``profile``, ``node_id``, ``channel_label``,
+    ``read(name) -> float``, ``read_raw(name)``, ``write(name, value)``,
+    ``read_many(names) -> dict``, ``write_many(mapping)``, ``has(name)``,
+    ``store_parameters()``, ``nmt_state``, ``statusword``, ``cia402_state``, ``mode``,
+    ``faults`` (list of :class:`Fault`), ``fault_text()``, ``loop_structure``
+    (:class:`drivers.profile.LoopStructure`), ``rated_torque_nm``, ``sample_period_s``,
+    ``enable(mode)``, ``disable()``, ``quick_stop()``, ``fault_reset()``, and
+    ``experiment(mode="velocity"|"torque", limits=SafetyLimits(torque_nm=None,
+    speed_rad_s=60.0, travel_rad=20*pi), *, max_lost_fraction=0.01, lockstep=None,
+    reset_fault=False)`` -> context manager yielding a
+    :class:`drivers.experiment.Experiment` whose ``run(*, target_velocity_rad_s=0.0,
+    torque_offset_nm=None, target_torque_nm=None, load_torque_nm=None, n_cycles=None,
+    progress=None) -> drivers.capture.Capture``. Leaving the ``with`` block in any way
+    ends in quick stop and disable.
 Errors: everything raised is a :class:`drivers.errors.DriveError` subclass
 (``ProfileError`` for bad names/values, ``SdoError`` with ``abort_code``).
 """
@@ -843,13 +848,6 @@ def open_drive(
             bus.shutdown()
 
 
-def _stop_virtual(virtual: Any) -> None:
-    # VirtualDrive.stop() raises KeyError from canopen's remove_network() (it
-    # unsubscribed NMT itself): the node is stopped by then, so ignore it.
-    with contextlib.suppress(KeyError):
-        virtual.stop()
-
-
 @contextlib.contextmanager
 def _sim_drive(
     node: int, plant_path: str | Path | None, state_file: str | Path | None
@@ -868,7 +866,7 @@ def _sim_drive(
         stack.callback(node_bus.shutdown)
         virtual = VirtualDrive(node_bus, node_id=node, plant=plant, state_file=Path(state_file))
         virtual.start()
-        stack.callback(_stop_virtual, virtual)
+        stack.callback(virtual.stop)
         host_bus = can.Bus(interface="virtual", channel=channel)
         stack.callback(host_bus.shutdown)
         yield host_bus

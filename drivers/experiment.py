@@ -625,6 +625,11 @@ class Experiment:
         for name in ("target_velocity_rad_s", "torque_offset_nm", "target_torque_nm"):
             attempt(lambda name=name: drive.write(name, 0.0))  # type: ignore[misc]
         attempt(lambda: drive.controlword(CW_DISABLE_VOLTAGE))
+        if any(isinstance(e, NodeNotFoundError) for e in errors):
+            # Unconfirmed, but it needs no answer: leaving OPERATIONAL stops the PDOs,
+            # and a CiA 402 drive reacts to that by its abort connection option (0x6007).
+            with contextlib.suppress(DriveError):
+                drive.set_nmt("PRE-OPERATIONAL")
 
     def _wait_quick_stop(self) -> None:
         """Poll until the drive has left QUICK STOP ACTIVE (it brakes, then disables)."""

@@ -154,7 +154,9 @@ def read_capture_csv(
                     f"{path}: line {line}: {header[i]} value {field!r} is not a number"
                 ) from None
             if not math.isfinite(value):
-                raise DataFileError(f"{path}: line {line}: {header[i]} value {field!r} is not finite")
+                raise DataFileError(
+                    f"{path}: line {line}: {header[i]} value {field!r} is not finite"
+                )
             columns[role].append(value)
         lines.append(line)
     if len(lines) < MIN_ROWS:
@@ -176,7 +178,7 @@ def read_capture_csv(
     else:
         assert sample_rate_hz is not None
         period = 1.0 / sample_rate_hz
-        time = np.arange(len(lines)) * period
+        time = np.arange(len(lines), dtype=np.float64) * period
     return CsvCapture(
         sample_period_s=period,
         torque_nm=arrays["torque"],

@@ -72,7 +72,7 @@ class Excitation:
     @property
     def time_s(self) -> FloatArray:
         """Sample instants, s, shape (n,)."""
-        return np.arange(self.samples.size) * self.sample_period_s
+        return np.arange(self.samples.size, dtype=np.float64) * self.sample_period_s
 
     def spectrum(self) -> tuple[FloatArray, FloatArray]:
         """One-sided amplitude spectrum of the whole signal.
@@ -90,7 +90,7 @@ class Excitation:
         spec[0] /= 2.0
         if n % 2 == 0:
             spec[-1] /= 2.0
-        return np.fft.rfftfreq(n, self.sample_period_s), spec
+        return np.asarray(np.fft.rfftfreq(n, self.sample_period_s), dtype=np.float64), spec
 
 
 def _check_common(amplitude: float, sample_period_s: float) -> tuple[float, float]:
@@ -294,9 +294,7 @@ def multisine(
     one *= amplitude / np.max(np.abs(one))
     samples = np.tile(one, periods)
     band = (float(lines[0] * df), float(lines[-1] * df))
-    return Excitation(
-        samples, period, "multisine", amplitude, band, _crest(samples), n_period
-    )
+    return Excitation(samples, period, "multisine", amplitude, band, _crest(samples), n_period)
 
 
 def step(

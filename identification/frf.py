@@ -145,6 +145,19 @@ def _welch_setup(
     return nperseg, noverlap, n_seg
 
 
+def _segments_fft(
+    x: FloatArray, nperseg: int, noverlap: int, window: FloatArray
+) -> NDArray[np.complex128]:
+    """FFT of every linearly detrended, windowed segment, shape (segments, bins)."""
+    step = nperseg - noverlap
+    n_seg = 1 + (x.size - nperseg) // step
+    seg = np.lib.stride_tricks.sliding_window_view(x, nperseg)[::step][:n_seg]
+    t = np.arange(nperseg, dtype=np.float64) - 0.5 * (nperseg - 1)
+    mean = seg.mean(axis=1, keepdims=True)
+    slope = (seg @ t)[:, None] / float(t @ t)
+    return np.asarray(np.fft.rfft((seg - mean - slope * t) * window, axis=1))
+
+
 def _spectra(
     x: FloatArray,
     ys: list[FloatArray],
@@ -153,18 +166,18 @@ def _spectra(
     noverlap: int,
     window: str,
 ) -> tuple[FloatArray, FloatArray, list[ComplexArray], list[FloatArray]]:
-    kwargs = {
-        "fs": 1.0 / sample_period_s,
-        "window": window,
-        "nperseg": nperseg,
-        "noverlap": noverlap,
-        "detrend": "linear",
-    }
-    freq, sxx = sps.welch(x, **kwargs)
-    sxy = [sps.csd(x, y, **kwargs)[1] for y in ys]
-    syy = [sps.welch(y, **kwargs)[1] for y in ys]
+    # One FFT pass per signal (scipy's csd would redo the input's for every output).
+    win = np.asarray(sps.get_window(window, nperseg), dtype=np.float64)
+    fx = _segments_fft(x, nperseg, noverlap, win)
+    fys = [_segments_fft(y, nperseg, noverlap, win) for y in ys]
+    freq = np.asarray(np.fft.rfftfreq(nperseg, sample_period_s), dtype=np.float64)
+    # Common scale factors cancel in every ratio below; keep a density scale anyway.
+    scale = 2.0 * sample_period_s / float(win @ win)
+    sxx = np.mean(np.abs(fx) ** 2, axis=0) * scale
+    sxy = [np.mean(np.conj(fx) * fy, axis=0) * scale for fy in fys]
+    syy = [np.mean(np.abs(fy) ** 2, axis=0) * scale for fy in fys]
     # Drop DC: detrending empties it and a speed loop's integrator makes it meaningless.
-    return freq[1:], sxx[1:], [s[1:] for s in sxy], [s[1:] for s in syy]
+    return freq[1:], sxx[1:], [v[1:] for v in sxy], [v[1:] for v in syy]
 
 
 def _coherence(sxy: ComplexArray, sxx: FloatArray, syy: FloatArray) -> FloatArray:

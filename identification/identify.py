@@ -118,6 +118,15 @@ def _search_range(
     return (max(low, band[0], 0.5), min(high, band[1]))
 
 
+def _convincing(model: TwoMassFit) -> bool:
+    """Whether a mode found by a blind model search is real rather than fitted noise."""
+    f_low, f_high = model.resonance_ci_hz
+    narrow = f_high - f_low < 0.02 * model.resonance_hz
+    damped_like_a_mode = model.zeta_p < 0.2 and model.zeta_p_ci[1] < 2.0 * model.zeta_p
+    compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
+    return bool(narrow and damped_like_a_mode and compliant)
+
+
 def identify(
     torque_nm: ArrayLike,
     speed_rad_s: ArrayLike,
@@ -222,15 +231,24 @@ def identify(
             f"no clear resonance peak; searched above the antiresonance at "
             f"{notch.frequency_hz:.4g} Hz"
         )
-    if peak is None and notch is None:
-        raise NoResonanceError(
-            f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= "
-            f"{coherence_min}: the axis looks rigid there (or excite more strongly)"
+    no_resonance = NoResonanceError(
+        f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= "
+        f"{coherence_min}: the axis looks rigid there (or excite more strongly)"
+    )
+    # Without a peak or notch (a mode narrower than the Welch bins, or a weak one) the
+    # model search covers the whole band; the mode must then prove itself.
+    blind = peak is None and notch is None
+    search = (
+        _search_range(peak, notch, band)
+        if not blind
+        else (
+            max(2.0 * band[0], 2.0),
+            min(band[1], NYQUIST_FRACTION / dt),
         )
-    search = _search_range(peak, notch, band)
+    )
     # Below the first notch or peak the axis moves as one rigid body.
-    first = min(m.frequency_hz for m in (peak, notch) if m is not None)
-    rigid_band = (band[0], max(0.6 * first, band[0] + 3.0 * plant_frf.resolution_hz))
+    first = min((m.frequency_hz for m in (peak, notch) if m is not None), default=band[1])
+    rigid_band = (band[0], max(0.7 * first, band[0] + 3.0 * plant_frf.resolution_hz))
     try:
         j_total = rigid_body_inertia(plant_frf, band_hz=rigid_band, coherence_min=coherence_min)
     except NoResonanceError:
@@ -256,6 +274,13 @@ def identify(
         lag_pole_rad_s=lag_pole_rad_s,
         resonance_ratio=resonance_ratio or math.sqrt(2.0),
     )
+    if blind and not _convincing(model):
+        raise no_resonance
+    if blind:
+        notes.append(
+            "no resonance peak in the Welch FRF (mode narrower than its bins, or weak); "
+            "found by the model fit alone"
+        )
     if model.resonance_hz > NYQUIST_FRACTION / dt:
         raise NyquistLimitError(
             f"the fitted resonance {model.resonance_hz:.4g} Hz is above "

@@ -85,8 +85,9 @@ def rigid_body_inertia(
 ) -> float:
     """Total inertia J of the rigid-body fit |P| = 1/(J omega), kg m^2.
 
-    The median over coherent bins of the lower half of the band: the narrow
-    peaks and notches of a compliant coupling do not move a median.
+    The median of |P| omega over the coherent bins below the first peak or
+    notch (above a compliant mode a motor-side response follows 1/(Jm s)
+    instead); the whole band when there is neither.
 
     Parameters
     ----------
@@ -106,8 +107,18 @@ def rigid_body_inertia(
             f"fewer than 3 bins with coherence >= {coherence_min} below {high:g} Hz: "
             "the excitation did not reach the axis (check amplitude and mode)"
         )
-    omega = 2.0 * math.pi * frf.freq_hz[mask]
-    return float(np.exp(np.median(-np.log(np.abs(frf.response[mask]) * omega))))
+    freq = frf.freq_hz[mask]
+    log_gain = np.log(np.abs(frf.response[mask]) * 2.0 * math.pi * freq)
+    level_db = 20.0 / math.log(10.0) * (log_gain - np.median(log_gain))
+    first = math.inf
+    for sign in (1.0, -1.0):
+        peaks, _ = sps.find_peaks(sign * level_db, prominence=6.0)
+        if peaks.size:
+            first = min(first, float(freq[peaks[0]]))
+    below = freq < 0.35 * first
+    if below.sum() >= 3:
+        log_gain = log_gain[below]
+    return float(np.exp(-np.median(log_gain)))
 
 
 def _normalised_db(frf: Frf, j_total: float) -> FloatArray:
@@ -169,6 +180,10 @@ def _extrema(
     for i, prominence in zip(peaks, props["prominences"], strict=True):
         # Relative to the rigid body: a resonance stands above 1/(J s), a notch below.
         if sign * lev[i] < min_gain_db:
+            continue
+        # A peak needs coherent neighbours: an edge next to a gap is no extremum.
+        k = index[i]
+        if not (0 < k < valid.size - 1 and valid[k - 1] and valid[k + 1]):
             continue
         zeta, resolved = _half_power(freq, lev, int(i), sign)
         modes.append(
@@ -342,14 +357,14 @@ def fit_ringdown(
         x = x[: max(1, round(duration_s / dt))]
     if x.size < 32:
         raise InsufficientDataError(f"only {x.size} samples after the step; record longer")
-    t = np.arange(x.size) * dt
+    t = np.arange(x.size, dtype=np.float64) * dt
     base = np.polyval(np.polyfit(t, x, baseline_order), t)
     detrended = x - base
     low, high = band_hz if band_hz is not None else (1.0, 0.45 / dt)
     n_fft = 1 << max(16, math.ceil(math.log2(8 * x.size)))
     # No taper: a ring-down is strongest at its start, which a window would hide.
     spec = np.abs(np.fft.rfft(detrended, n_fft))
-    freq = np.fft.rfftfreq(n_fft, dt)
+    freq = np.asarray(np.fft.rfftfreq(n_fft, dt), dtype=np.float64)
     in_band = (freq >= low) & (freq <= high)
     if not in_band.any():
         raise NoResonanceError(f"no resonance between {low:g} and {high:g} Hz in the ring-down")

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -172,6 +172,8 @@ _Z95 = 1.959963984540054
 _MAX_DELAY_SAMPLES = 6.0
 #: Record fits split longer data into blocks of this many samples (memory, speed).
 _BLOCK_SAMPLES = 16384
+#: At most this many blocks enter a record fit (evenly spread over a longer record).
+_MAX_BLOCKS = 24
 
 Residual = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 
@@ -497,7 +499,9 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
             return [max(f / initial.antiresonance_hz, 1.02)]
         return [initial.resonance_ratio, 1.15, 1.6, 2.5]
 
-    def score(freqs: NDArray[np.float64], zetas: tuple[float, ...]) -> list[tuple[float, NDArray[np.float64]]]:
+    def score(
+        freqs: NDArray[np.float64], zetas: tuple[float, ...]
+    ) -> list[tuple[float, NDArray[np.float64]]]:
         scored = []
         for f in freqs:
             for zeta in zetas:
@@ -537,7 +541,13 @@ def _distinct(
     return chosen
 
 
-def _solve(fun: Residual, model: _Model, initial: ModalGuess) -> optimize.OptimizeResult:
+def _solve(
+    fun: Residual,
+    model: _Model,
+    initial: ModalGuess,
+    scan: Residual | None = None,
+    max_starts: int = 2,
+) -> optimize.OptimizeResult:
     low, high = model.bounds(initial)
 
     def guarded(theta: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -552,7 +562,7 @@ def _solve(fun: Residual, model: _Model, initial: ModalGuess) -> optimize.Optimi
         return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
 
     best: optimize.OptimizeResult | None = None
-    for theta in _starts(fun, model, initial):
+    for theta in _starts(scan or fun, model, initial)[:max_starts]:
         size = fun(theta).size
         result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=300)
         if np.any(result.x < low) or np.any(result.x > high) or result.cost >= 1e11:
@@ -667,6 +677,7 @@ def fit_two_mass_records(
     lag_pole_rad_s: float | None = None,
     resonance_ratio: float = math.sqrt(2.0),
     block_samples: int = _BLOCK_SAMPLES,
+    max_blocks: int = _MAX_BLOCKS,
 ) -> TwoMassFit:
     """Fit the two-mass model to a torque/speed record, transient included.
 
@@ -675,7 +686,9 @@ def fit_two_mass_records(
     (initial minus final state) that no window removes from a mode ringing
     longer than the record. It is fitted with the model (by linear
     projection), so weakly damped modes are not smeared and any excitation
-    works. Long records are cut into blocks of ``block_samples``, fitted jointly.
+    works. Long records are cut into blocks of ``block_samples``, fitted jointly;
+    beyond ``max_blocks`` blocks an evenly spread selection is fitted (an hour
+    at 1 kHz holds some 220 blocks; two dozen already pin the figures down).
 
     Closed loop: with ``injected_nm`` and ``speed_loop`` the model is the whole
     speed loop (PI at its control period acting inside each capture period,
@@ -711,6 +724,8 @@ def fit_two_mass_records(
         Rr assumed with a load-side sensor.
     block_samples : int
         Block length for long records, samples.
+    max_blocks : int
+        Most blocks fitted.
 
     Returns
     -------
@@ -736,8 +751,15 @@ def fit_two_mass_records(
             )
     low, high = _fit_band(band_hz, dt)
     xb, yb = _blocks(x - x.mean(), block_samples), _blocks(y - y.mean(), block_samples)
+    if xb.shape[0] > max_blocks:
+        pick = np.linspace(0, xb.shape[0] - 1, max_blocks).round().astype(int)
+        xb, yb = xb[pick], yb[pick]
+        notes.append(
+            f"fitted {max_blocks} of the record's blocks of {block_samples} samples "
+            "(evenly spread); the intervals reflect those"
+        )
     n = xb.shape[1]
-    freq_all = np.fft.rfftfreq(n, dt)
+    freq_all = np.asarray(np.fft.rfftfreq(n, dt), dtype=np.float64)
     keep = (freq_all > low) & (freq_all <= high)
     model = _Model(feedback, dt, lag_pole_rad_s, resonance_ratio, loop)
     if keep.sum() < 4 * len(model.names):
@@ -751,17 +773,24 @@ def fit_two_mass_records(
     xf, yf = xf / scale, yf / scale
     z_inv = np.exp(-2j * np.pi * freq * dt)
 
-    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        g, den = model.response(theta, freq)
-        err = yf - g[:, None] * xf
-        # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
-        a = np.polyval(den[::-1], z_inv)
-        basis = z_inv[:, None] ** np.arange(den.size) / a[:, None]
-        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]))
-        e = np.concatenate([err.real, err.imag])
-        return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
+    def projected(xs: NDArray[np.complex128], ys: NDArray[np.complex128]) -> Residual:
+        def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+            g, den = model.response(theta, freq)
+            err = ys - g[:, None] * xs
+            # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
+            a = np.polyval(den[::-1], z_inv)
+            basis = z_inv[:, None] ** np.arange(den.size) / a[:, None]
+            q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]))
+            e = np.concatenate([err.real, err.imag])
+            return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
 
-    result = _solve(residual, model, initial)
+        return residual
+
+    residual = projected(xf, yf)
+    # Long records: search the start on a few blocks, one local fit on all of them.
+    long = xf.shape[1] > 4
+    scan = projected(xf[:, :4], yf[:, :4]) if long else None
+    result = _solve(residual, model, initial, scan, max_starts=1 if long else 2)
     n_res = result.fun.size
     n_transient = model.response(result.x, freq[:1])[1].size * xb.shape[0]
     dof = n_res - len(model.names) - n_transient
@@ -773,6 +802,4 @@ def fit_two_mass_records(
 
 
 def _with_warnings(fit: TwoMassFit, notes: list[str]) -> TwoMassFit:
-    from dataclasses import replace
-
     return replace(fit, warnings=(*notes, *fit.warnings))

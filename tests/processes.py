@@ -31,9 +31,21 @@ def wait_port(port: int, timeout_s: float = 10.0) -> None:
 def start_remote_server(port: int) -> subprocess.Popen[bytes]:
     """``python -m can_remote`` on a virtual bus, bound to 127.0.0.1:port."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "can_remote", "--interface", "virtual", "--channel", "0",
-         "--host", "127.0.0.1", "--port", str(port)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "can_remote",
+            "--interface",
+            "virtual",
+            "--channel",
+            "0",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     wait_port(port)
     return proc
@@ -42,9 +54,24 @@ def start_remote_server(port: int) -> subprocess.Popen[bytes]:
 def start_sim(url: str, node: int, state_file: Path, *extra: str) -> subprocess.Popen[str]:
     """``servotune sim`` on the remote bus; returns once it reports its address."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tuner", "sim", "-i", "remote", "-c", url, "-n", str(node),
-         "--state-file", str(state_file), *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "tuner",
+            "sim",
+            "-i",
+            "remote",
+            "-c",
+            url,
+            "-n",
+            str(node),
+            "--state-file",
+            str(state_file),
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     assert proc.stdout is not None
     line = proc.stdout.readline()

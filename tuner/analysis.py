@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from numpy.typing import ArrayLike
 
 from drivers.capture import Capture
 from identification._models import SpeedLoop
+from identification.csvdata import read_capture_csv
 from identification.errors import IdentificationError, NoResonanceError
 from identification.frf import Frf, closed_loop_frf, estimate_frf
 from identification.resonance import (
@@ -33,12 +35,16 @@ from tuner.metrics import deembed_open_loop
 OPEN_LOOP_COHERENCE_MIN = 0.8
 
 
-def frf_dict(freq_hz: ArrayLike, response: ArrayLike, coherence: ArrayLike | None = None
-             ) -> dict[str, list[float]]:
+def frf_dict(
+    freq_hz: ArrayLike, response: ArrayLike, coherence: ArrayLike | None = None
+) -> dict[str, list[float]]:
     """An FRF as the archive and the report store it: {freq_hz, re, im[, coherence]}."""
     h = np.asarray(response, dtype=complex)
-    out = {"freq_hz": np.asarray(freq_hz, dtype=float).tolist(),
-           "re": h.real.tolist(), "im": h.imag.tolist()}
+    out = {
+        "freq_hz": np.asarray(freq_hz, dtype=float).tolist(),
+        "re": h.real.tolist(),
+        "im": h.imag.tolist(),
+    }
     if coherence is not None:
         out["coherence"] = np.asarray(coherence, dtype=float).tolist()
     return out
@@ -100,19 +106,28 @@ def margins_agree(model_db: float, measured_db: float, tolerance_db: float) -> b
     """True when two gain margins agree within ``tolerance_db`` (both infinite agree)."""
     if math.isinf(model_db) and math.isinf(measured_db):
         return True
-    return math.isfinite(model_db) and math.isfinite(measured_db) and abs(
-        model_db - measured_db) <= tolerance_db
+    return (
+        math.isfinite(model_db)
+        and math.isfinite(measured_db)
+        and abs(model_db - measured_db) <= tolerance_db
+    )
 
 
-def model_open_loop_frf(model: TwoMassParams, loop: LoopStructure, gains: SpeedGains,
-                        comp: Compensator, freq_hz: ArrayLike) -> dict[str, list[float]]:
+def model_open_loop_frf(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    comp: Compensator,
+    freq_hz: ArrayLike,
+) -> dict[str, list[float]]:
     """The model's open loop at ``freq_hz`` as an FRF dict."""
     f = np.asarray(freq_hz, dtype=float)
     return frf_dict(f, open_loop(model, loop, gains, comp)(f))
 
 
-def compensator_frf(comp: Compensator, model: TwoMassParams, loop: LoopStructure
-                    ) -> dict[str, list[float]]:
+def compensator_frf(
+    comp: Compensator, model: TwoMassParams, loop: LoopStructure
+) -> dict[str, list[float]]:
     """The compensator's response from 1 Hz to Nyquist (or 5 f_osc), for the report."""
     top = min(0.5 / loop.control_period_s, 5.0 * model.resonance_hz)
     f = np.logspace(0.0, math.log10(top), 400)
@@ -122,6 +137,43 @@ def compensator_frf(comp: Compensator, model: TwoMassParams, loop: LoopStructure
 def frf_of(frf: Frf) -> dict[str, list[float]]:
     """An identification :class:`~identification.frf.Frf` as an FRF dict."""
     return frf_dict(frf.freq_hz, frf.response, frf.coherence)
+
+
+def capture_from_csv(
+    path: str | Path,
+    *,
+    time_column: str | None = "time_s",
+    sample_rate_hz: float | None = None,
+    torque_column: str = "torque_nm",
+    speed_column: str = "speed_rad_s",
+    injected_column: str | None = None,
+) -> Capture:
+    """A recorded CSV file as a :class:`~drivers.capture.Capture` (torque mode without an
+    injected-torque column, velocity mode with one)."""
+    data = read_capture_csv(
+        path,
+        torque_column=torque_column,
+        speed_column=speed_column,
+        time_column=None if sample_rate_hz else time_column,
+        sample_rate_hz=sample_rate_hz,
+        injected_column=injected_column,
+    )
+    n = data.speed_rad_s.size
+    zeros = np.zeros(n)
+    injected = data.injected_nm
+    return Capture(
+        sample_period_s=data.sample_period_s,
+        mode="torque" if injected is None else "velocity",
+        t_s=data.time_s - data.time_s[0],
+        torque_offset_nm=injected if injected is not None else zeros,
+        target_velocity_rad_s=zeros,
+        target_torque_nm=data.torque_nm if injected is None else zeros,
+        torque_demand_nm=data.torque_nm,
+        speed_rad_s=data.speed_rad_s,
+        statusword=np.zeros(n, dtype=np.uint16),
+        lost=np.zeros(n, dtype=bool),
+        load_speed_rad_s=data.load_speed_rad_s,
+    )
 
 
 def _records(records: list[Capture], skip: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -169,10 +221,7 @@ def identify_records(
         The speed loop during the experiment (closed loop: the fit models it).
     """
     d, u, y, period = _records(records, skip)
-    if open_loop:
-        frf = estimate_frf(u, y, period)
-    else:
-        frf = closed_loop_frf(d, u, y, period).plant
+    frf = estimate_frf(u, y, period) if open_loop else closed_loop_frf(d, u, y, period).plant
     try:
         modes = find_resonances(frf, band_hz=band_hz)
     except NoResonanceError:
@@ -192,8 +241,12 @@ def identify_records(
     below = [a for a in antis if a.frequency_hz < dominant.frequency_hz]
     if feedback == "motor" and below:
         ratio = max(1.02, dominant.frequency_hz / below[0].frequency_hz)
-    guess = ModalGuess(j_total=j_total, resonance_hz=dominant.frequency_hz,
-                       zeta_p=min(max(dominant.zeta, 0.002), 0.2), resonance_ratio=ratio)
+    guess = ModalGuess(
+        j_total=j_total,
+        resonance_hz=dominant.frequency_hz,
+        zeta_p=min(max(dominant.zeta, 0.002), 0.2),
+        resonance_ratio=ratio,
+    )
     speed_loop = None
     lag = None
     if loop is not None:
@@ -201,9 +254,15 @@ def identify_records(
         if gains is not None and not open_loop:
             speed_loop = SpeedLoop(gains.kp, gains.ki, loop.control_period_s)
     fit = fit_two_mass_records(
-        u, y, period, initial=guess, feedback=feedback,
-        injected_nm=None if open_loop else d, speed_loop=speed_loop,
-        band_hz=band_hz, lag_pole_rad_s=lag,
+        u,
+        y,
+        period,
+        initial=guess,
+        feedback=feedback,
+        injected_nm=None if open_loop else d,
+        speed_loop=speed_loop,
+        band_hz=band_hz,
+        lag_pole_rad_s=lag,
     )
     p = fit.params
     warnings = list(fit.warnings)
@@ -219,8 +278,15 @@ def identify_records(
         "t_osc_ci_s": list(fit.t_osc_ci_s),
         "resonance_ratio": fit.resonance_ratio,
         "coherence": float(frf.coherence[i_peak]),
-        "modes": [{"hz": m.frequency_hz, "damping": m.zeta, "prominence_db": m.prominence_db,
-                   "damping_resolved": m.damping_resolved} for m in modes],
+        "modes": [
+            {
+                "hz": m.frequency_hz,
+                "damping": m.zeta,
+                "prominence_db": m.prominence_db,
+                "damping_resolved": m.damping_resolved,
+            }
+            for m in modes
+        ],
         "antiresonances": [{"hz": m.frequency_hz, "damping": m.zeta} for m in antis],
         "model": {"jm": p.jm, "jl": p.jl, "ks": p.ks, "kv": p.kv},
         "j_total": fit.j_total,
@@ -235,8 +301,12 @@ def identify_records(
     if excitation == "step" and not open_loop:
         try:
             ring = fit_ringdown(y, period, band_hz=band_hz)
-            result["ringdown"] = {"hz": ring.frequency_hz, "hz_ci": list(ring.frequency_ci_hz),
-                                  "damping": ring.zeta, "damping_ci": list(ring.zeta_ci)}
+            result["ringdown"] = {
+                "hz": ring.frequency_hz,
+                "hz_ci": list(ring.frequency_ci_hz),
+                "damping": ring.zeta,
+                "damping_ci": list(ring.zeta_ci),
+            }
         except IdentificationError as exc:
             warnings.append(f"ring-down fit failed: {exc}")
     return result

@@ -108,9 +108,15 @@ def _print(status: dict[str, Any]) -> None:
     }
     settings = status["settings"]
     if settings:
-        emit_table(
-            [(k, fmt(v, ".5g", units.get(k, ""))) for k, v in settings.items()], title="settings"
-        )
+        rows = [(k, fmt(v, ".5g", units.get(k, ""))) for k, v in settings.items()]
+        side = settings.get("feedback_side")
+        rows = [
+            ("feedback_side", {0: "motor", 1: "load"}.get(round(side), str(side)))
+            if k == "feedback_side" and side is not None
+            else (k, v)
+            for k, v in rows
+        ]
+        emit_table(rows, title="settings")
     comp = dict(status["compensator"])
     if comp:
         kind = comp.pop("compensator_type", None)

@@ -10,7 +10,7 @@ Public API (stable, used by :mod:`tuner.session`):
   ``y[k] = K1 y[k-1] - K2 y[k-2] + K3 x[k] - K4 x[k-1] + K5 x[k-2]``.
 * ``design_fir(model_or_t_osc_s, loop, resonance_ci_hz=None, gains=None) -> FirDesign``
 * ``design_notch(model, loop, zeta_p=0.5, fixed_point=None) -> NotchCompensator``
-* ``choose_compensator(mode, model, loop, gains, resonance_ci_hz) -> Choice``
+* ``choose_compensator(mode, model, loop, gains, resonance_ci_hz, ..., criterion) -> Choice``
 
 Every compensator has ``frequency_response(freq_hz, sample_period_s)`` and
 ``state_space(sample_period_s)`` (:class:`tuner.loop.Compensator`).
@@ -28,7 +28,7 @@ so that ``W(1) = K3 (1 - a1 + a2) / (1 - K1 + K2) = 1`` exactly.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike
 
 from identification.twomass import TwoMassParams
 from tuner.errors import DesignError
+from tuner.gains import tune_gains
 from tuner.loop import (
     Compensator,
     ComplexArray,
@@ -54,6 +55,7 @@ from tuner.margins import (
 )
 
 Mode = Literal["auto", "fir", "notch", "none"]
+Criterion = Literal["stable_gain", "tuned_gain"]
 
 
 def _z(freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
@@ -431,6 +433,7 @@ def design_fir(
     loop: LoopStructure,
     resonance_ci_hz: tuple[float, float] | None = None,
     gains: SpeedGains | None = None,
+    robust: bool = False,
 ) -> FirDesign:
     """FIR ``0.5 + 0.5 z^-n`` with ``n T`` as close to T_osc/2 as the drive realises.
 
@@ -445,6 +448,11 @@ def design_fir(
     gains : SpeedGains, optional
         Present speed-loop gains: the comparison uses them (else a P
         controller) and the phase lag is reported at their crossover.
+    robust : bool
+        Interpolating drives only (needs a model): instead of exactly T_osc/2,
+        take the delay among T_osc/2 * (1, 1.05, 1.10, 1.15) (motor feedback) or
+        (1, 0.95, 0.90, 0.85) (load feedback) with the largest worst-case stable
+        gain over the interval. Off by default: the paper's design is T_osc/2.
 
     Notes
     -----
@@ -473,7 +481,7 @@ def design_fir(
             f"({T * 1e6:.0f} us): the FIR cannot be realised"
         )
     candidates: list[FirCandidate] = []
-    if loop.fir_realisation == "interpolated":
+    if loop.fir_realisation == "interpolated" and not (robust and model is not None):
         fir = _fir(exact, loop)
         reason = f"delay T_osc/2 = {exact:.2f} samples, interpolated by the drive"
     elif model is None:
@@ -486,20 +494,24 @@ def design_fir(
         )
     else:
         shifts = ci_shifts(model, resonance_ci_hz)
-        lo = max(1, math.floor(exact) - 1)
-        for n in range(lo, math.ceil(exact) + 2):
-            table = detuning_table(model, loop, gains, _fir(float(n), loop), shifts)
+        if loop.fir_realisation == "interpolated":
+            # The safe side of the cliff: longer for motor, shorter for load feedback.
+            sign = 1.0 if loop.feedback == "motor" else -1.0
+            delays = [exact * (1.0 + sign * d) for d in (0.0, 0.05, 0.10, 0.15)]
+        else:
+            delays = [float(k) for k in range(max(1, math.floor(exact) - 1), math.ceil(exact) + 2)]
+        for delay in delays:
+            table = detuning_table(model, loop, gains, _fir(delay, loop), shifts)
             nominal = next(r for r in table.rows if abs(r.shift) < 1e-12)
             candidates.append(
-                FirCandidate(
-                    float(n), nominal.max_gain_multiplier, table.worst().max_gain_multiplier
-                )
+                FirCandidate(delay, nominal.max_gain_multiplier, table.worst().max_gain_multiplier)
             )
         best = max(candidates, key=lambda c: (c.worst_case_gain, c.nominal_gain))
         fir = _fir(best.delay_samples, loop)
+        what = "whole-sample" if loop.fir_realisation != "interpolated" else "robust interpolated"
         reason = (
-            f"whole-sample delay {best.delay_samples:.0f} ({exact:.2f} exact): largest worst-case "
-            f"stable gain {best.worst_case_gain:.3g} over the resonance interval"
+            f"{what} delay {best.delay_samples:.2f} samples ({exact:.2f} exact): largest "
+            f"worst-case stable gain {best.worst_case_gain:.3g} over the resonance interval"
         )
     f_osc = 1.0 / t_osc
     crossover = lag = None
@@ -536,6 +548,10 @@ class ChoiceRow:
         The resonance shift of that worst case.
     note : str
         Design remark or the reason it could not be designed.
+    tuned_relative_gain : float
+        With ``criterion="tuned_gain"``: the relative gain G of
+        :func:`tuner.gains.tune_gains` with the margins held over the whole
+        resonance interval (``nan`` otherwise).
     """
 
     kind: str
@@ -543,6 +559,7 @@ class ChoiceRow:
     worst_case_gain: float
     worst_case_shift: float
     note: str
+    tuned_relative_gain: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -562,12 +579,23 @@ def choose_compensator(
     resonance_ci_hz: tuple[float, float] | None = None,
     notch_zeta_p: float = 0.5,
     fixed_point: FixedPointFormat | None = None,
+    robust_fir: bool = False,
+    criterion: Criterion = "stable_gain",
 ) -> Choice:
     """Pick a compensator; ``"auto"`` takes the largest worst-case stable gain.
 
     The worst case is over the resonance interval ``resonance_ci_hz``
     (default +-10 % of the identified resonance). With ``gains`` the numbers
     are multipliers on them; without, relative gains G of a P controller.
+    ``robust_fir`` is passed to :func:`design_fir` as ``robust``.
+
+    ``criterion="tuned_gain"`` ranks instead by the largest gain
+    :func:`tuner.gains.tune_gains` finds with its default margins (8 dB,
+    45 deg) held at the interval's ends, middle and the identified resonance.
+    The stability limit alone
+    ignores how well damped the resonance is below it: on the paper plant
+    with motor feedback no compensator has the best worst-case limit but,
+    at 45 deg phase margin, the lowest usable gain. Slower (seconds).
     """
     if mode not in ("auto", "fir", "notch", "none"):
         raise DesignError(f"compensator must be auto, fir, notch or none, got {mode!r}")
@@ -578,7 +606,7 @@ def choose_compensator(
         designed["none"] = (NoCompensator(), "")
     if mode in ("auto", "fir"):
         try:
-            d = design_fir(model, loop, resonance_ci_hz, gains)
+            d = design_fir(model, loop, resonance_ci_hz, gains, robust=robust_fir)
             designed["fir"] = (d.compensator, f"{d.reason}; {d.attenuation_db:.0f} dB at f_osc")
         except DesignError as exc:
             errors["fir"] = str(exc)
@@ -600,16 +628,39 @@ def choose_compensator(
                 kind, nominal.max_gain_multiplier, worst.max_gain_multiplier, worst.shift, note
             )
         )
+    if criterion == "tuned_gain":
+        ci = resonance_ci_hz or (0.9 * model.resonance_hz, 1.1 * model.resonance_hz)
+        for i, row in enumerate(rows):
+            try:
+                tuned = tune_gains(
+                    model, loop, designed[row.kind][0], resonance_ci_hz=ci, ci_points=3
+                )
+                rows[i] = replace(row, tuned_relative_gain=tuned.relative_gain(model))
+            except DesignError:
+                rows[i] = replace(row, tuned_relative_gain=0.0)
+    elif criterion != "stable_gain":
+        raise DesignError(f"criterion must be stable_gain or tuned_gain, got {criterion!r}")
     rows.extend(ChoiceRow(k, math.nan, math.nan, math.nan, e) for k, e in errors.items())
     valid = [r for r in rows if not math.isnan(r.worst_case_gain)]
-    best = max(valid, key=lambda r: (r.worst_case_gain, r.nominal_gain))
+    if criterion == "tuned_gain":
+        best = max(valid, key=lambda r: (r.tuned_relative_gain, r.worst_case_gain))
+    else:
+        best = max(valid, key=lambda r: (r.worst_case_gain, r.nominal_gain))
     unit = "x the present gains" if gains is not None else "relative gain G (P controller)"
     interval = (
         f"{resonance_ci_hz[0]:.1f}..{resonance_ci_hz[1]:.1f} Hz"
         if resonance_ci_hz is not None
         else "+-10 % of the identified resonance"
     )
-    if mode == "auto":
+    if mode == "auto" and criterion == "tuned_gain":
+        others = ", ".join(
+            f"{r.kind} {r.tuned_relative_gain:.3g}" for r in valid if r.kind != best.kind
+        )
+        reason = (
+            f"{best.kind}: largest gain G {best.tuned_relative_gain:.3g} keeping 8 dB / 45 deg "
+            f"over {interval}" + (f"; {others}" if others else "")
+        )
+    elif mode == "auto":
         others = ", ".join(
             f"{r.kind} {r.worst_case_gain:.3g}" for r in valid if r.kind != best.kind
         )

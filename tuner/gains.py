@@ -25,8 +25,15 @@ import numpy as np
 
 from identification.twomass import TwoMassParams
 from tuner.errors import DesignError
-from tuner.loop import Compensator, LoopStructure, SpeedGains
-from tuner.margins import Bandwidth, Margins, bandwidth, margins, max_stable_gain_multiplier
+from tuner.loop import Compensator, LoopStructure, SpeedGains, detuned
+from tuner.margins import (
+    Bandwidth,
+    Margins,
+    bandwidth,
+    ci_shifts,
+    margins,
+    max_stable_gain_multiplier,
+)
 
 KiRule = Literal["pi_zero", "none"]
 
@@ -57,6 +64,8 @@ def tune_gains(
     min_pm_deg: float = 45.0,
     ki_rule: KiRule = "pi_zero",
     pi_zero_factor: float = 5.0,
+    resonance_ci_hz: tuple[float, float] | None = None,
+    ci_points: int = 5,
 ) -> SpeedGains:
     """The largest Kp (Ki by ``ki_rule``): stable, GM >= ``min_gm_db``, PM >= ``min_pm_deg``.
 
@@ -64,6 +73,10 @@ def tune_gains(
     1e-3; the first gain that fails (unstable or a margin short) ends the
     scan and the boundary is refined by bisection, so the result lies in the
     acceptable range connected to low gains.
+
+    With ``resonance_ci_hz`` the margins must hold on every plant of the
+    interval (``ci_points`` resonances spread over it, plus the identified
+    one; :func:`tuner.loop.detuned`), the compensator staying as designed.
 
     Raises
     ------
@@ -75,8 +88,18 @@ def tune_gains(
         kp = g * model.j_total * model.omega_p_rad_s
         return SpeedGains(kp=kp, ki=ki_for(model, kp, ki_rule, pi_zero_factor))
 
+    plants = [model]
+    if resonance_ci_hz is not None:
+        shifts = ci_shifts(model, resonance_ci_hz, ci_points)
+        # Extremes first: they fail first, and all() stops at the first failure.
+        order = sorted(shifts, key=lambda x: -abs(x))
+        plants = [detuned(model, float(x)) for x in order]
+
     def acceptable(g: float) -> bool:
-        return margins(model, loop, gains_at(g), compensator).meets(min_gm_db, min_pm_deg)
+        gains = gains_at(g)
+        return all(
+            margins(p, loop, gains, compensator).meets(min_gm_db, min_pm_deg) for p in plants
+        )
 
     grid = np.logspace(
         math.log10(_G_MIN),

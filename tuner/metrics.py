@@ -54,9 +54,7 @@ class StepMetrics:
         }
 
 
-def tone_amplitude(
-    values: ArrayLike, sample_period_s: float, freq_hz: float
-) -> float:
+def tone_amplitude(values: ArrayLike, sample_period_s: float, freq_hz: float) -> float:
     """Amplitude of a sinusoid at ``freq_hz`` in ``values`` (least squares, linear trend removed).
 
     Parameters
@@ -112,15 +110,15 @@ def step_metrics(
     before = y[max(0, step_index - 50) : step_index]
     initial = float(np.nanmean(before)) if before.size else float(y[0])
     after = y[step_index:]
-    n_tail = max(8, int(round(0.2 * after.size)))
+    n_tail = max(8, round(0.2 * after.size))
     final = float(np.nanmean(after[-n_tail:]))
     change = final - initial
     direction = math.copysign(1.0, change) if abs(change) > 1e-12 else 1.0
     peak = float(np.nanmax((after - final) * direction))
     size = abs(step_size) if step_size else 1.0
     overshoot = max(0.0, peak) / abs(change) if abs(change) > 1e-9 * size else 0.0
-    start = step_index + int(round(settle_s / sample_period_s))
-    stop = start + int(round(tail_s / sample_period_s))
+    start = step_index + round(settle_s / sample_period_s)
+    stop = start + round(tail_s / sample_period_s)
     residual = tone_amplitude(y[start:stop], sample_period_s, resonance_hz)
     deviation = float(np.nanmax(np.abs(after - initial)))
     return StepMetrics(

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -111,7 +111,7 @@ class IdentifyOptions:
     speed_rad_s: float = 5.0
     loop_gain: float | None = None
     open_loop: bool = False
-    limits: SafetyLimits = SafetyLimits()
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
     seed: int = 1
 
 
@@ -142,7 +142,7 @@ class VerifyOptions:
     step_rad_s: float = 10.5
     load_step_nm: float | None = None
     allow_none: bool = False
-    identify: IdentifyOptions = IdentifyOptions()
+    identify: IdentifyOptions = field(default_factory=IdentifyOptions)
 
 
 # --- helpers ---------------------------------------------------------------------------
@@ -175,7 +175,7 @@ def present_gains(drive: Drive) -> SpeedGains:
 def feedback_side(drive: Drive) -> Literal["motor", "load"]:
     """Which speed the drive's sensor measures (motor unless the drive says load)."""
     if drive.has("feedback_side"):
-        return "load" if int(round(drive.read("feedback_side"))) == 1 else "motor"
+        return "load" if round(drive.read("feedback_side")) == 1 else "motor"
     return "motor"
 
 
@@ -206,13 +206,15 @@ def make_excitation(
     nyquist_hz = 0.5 / sample_period_s
     band = opts.band_hz or (5.0, 0.9 * nyquist_hz)
     if opts.excitation == "prbs":
-        sig = exc_mod.prbs(amplitude_nm, sample_period_s, duration_s=opts.duration_s,
-                           seed=opts.seed)
+        sig = exc_mod.prbs(
+            amplitude_nm, sample_period_s, duration_s=opts.duration_s, seed=opts.seed
+        )
     elif opts.excitation == "chirp":
         sig = exc_mod.log_chirp(amplitude_nm, sample_period_s, opts.duration_s, band[0], band[1])
     elif opts.excitation == "multisine":
-        sig = exc_mod.multisine(amplitude_nm, sample_period_s, duration_s=opts.duration_s,
-                                band_hz=band)
+        sig = exc_mod.multisine(
+            amplitude_nm, sample_period_s, duration_s=opts.duration_s, band_hz=band
+        )
     elif opts.excitation == "step":
         sig = exc_mod.step(amplitude_nm, sample_period_s, opts.duration_s)
     else:
@@ -262,33 +264,53 @@ def run_identify(
         gains = gains.scaled(opts.loop_gain)
         drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
     try:
-        n_settle = int(round(0.3 / period))
+        n_settle = round(0.3 / period)
         injected = np.concatenate([np.zeros(n_settle), signal])
         with drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex:
             if opts.open_loop:
-                capture = ex.run(target_torque_nm=injected,
-                                 progress=_progress_cb(progress, "identify"))
+                capture = ex.run(
+                    target_torque_nm=injected, progress=_progress_cb(progress, "identify")
+                )
             else:
                 target = _ramp_hold(n_settle, injected.size, opts.speed_rad_s)
-                capture = ex.run(target_velocity_rad_s=target, torque_offset_nm=injected,
-                                 progress=_progress_cb(progress, "identify"))
+                capture = ex.run(
+                    target_velocity_rad_s=target,
+                    torque_offset_nm=injected,
+                    progress=_progress_cb(progress, "identify"),
+                )
     finally:
         if restore:
             drive.write_many(restore)
-    run.write_capture("identify", capture_arrays(capture), period,
-                      meta={"excitation": opts.excitation, "amplitude_nm": amplitude,
-                            "open_loop": opts.open_loop, "settle_samples": n_settle,
-                            "feedback": feedback})
+    run.write_capture(
+        "identify",
+        capture_arrays(capture),
+        period,
+        meta={
+            "excitation": opts.excitation,
+            "amplitude_nm": amplitude,
+            "open_loop": opts.open_loop,
+            "settle_samples": n_settle,
+            "feedback": feedback,
+        },
+    )
     result = analysis.identify_records(
-        [capture], skip=n_settle, feedback=feedback, band_hz=opts.band_hz,
-        open_loop=opts.open_loop, excitation=opts.excitation,
-        gains=gains, loop=loop_structure(drive),
+        [capture],
+        skip=n_settle,
+        feedback=feedback,
+        band_hz=opts.band_hz,
+        open_loop=opts.open_loop,
+        excitation=opts.excitation,
+        gains=gains,
+        loop=loop_structure(drive),
     )
     result["node"] = drive.node_id
     result["run"] = run.name
     result["lost_cycles"] = int(capture.lost_count)
-    result["excitation"] = {"kind": opts.excitation, "amplitude_nm": amplitude,
-                            "duration_s": opts.duration_s}
+    result["excitation"] = {
+        "kind": opts.excitation,
+        "amplitude_nm": amplitude,
+        "duration_s": opts.duration_s,
+    }
     if gains is not None:
         result["gains"] = {"kp": gains.kp, "ki": gains.ki}
     run.write_result("identify", result)
@@ -302,12 +324,22 @@ def run_identify(
 def compensator_writes(comp: Compensator) -> dict[str, float]:
     """Logical parameter values that put ``comp`` into the drive (type written last)."""
     if isinstance(comp, FirCompensator):
-        return {"fir_delay_s": comp.delay_s, "fir_w0": comp.w0, "fir_w1": comp.w1,
-                "compensator_type": COMPENSATOR_CODES["fir"]}
+        return {
+            "fir_delay_s": comp.delay_s,
+            "fir_w0": comp.w0,
+            "fir_w1": comp.w1,
+            "compensator_type": COMPENSATOR_CODES["fir"],
+        }
     if isinstance(comp, NotchCompensator):
         k1, k2, k3, k4, k5 = comp.coefficients
-        return {"notch_k1": k1, "notch_k2": k2, "notch_k3": k3, "notch_k4": k4,
-                "notch_k5": k5, "compensator_type": COMPENSATOR_CODES["notch"]}
+        return {
+            "notch_k1": k1,
+            "notch_k2": k2,
+            "notch_k3": k3,
+            "notch_k4": k4,
+            "notch_k5": k5,
+            "compensator_type": COMPENSATOR_CODES["notch"],
+        }
     return {"compensator_type": COMPENSATOR_CODES["none"]}
 
 
@@ -332,7 +364,7 @@ def _same(old: float, new: float) -> bool:
     return math.isclose(old, new, rel_tol=2e-6, abs_tol=1e-9)
 
 
-def write_parameters(drive: Drive, values: Mapping[str, float]) -> list[dict[str, Any]]:
+def write_parameters(drive: Drive, values: Mapping[str, float]) -> list[str]:
     """Write and read back parameters in order; raise on a mismatch."""
     done = []
     for name, value in values.items():
@@ -358,8 +390,14 @@ def run_apply(
     model = model_from_result(ident)
     loop = loop_structure(drive)
     gains = present_gains(drive)
-    choice = choose_compensator(mode, model, loop, gains, _ci(ident),  # type: ignore[arg-type]
-                                notch_zeta_p=notch_zeta_p)
+    choice = choose_compensator(
+        mode,
+        model,
+        loop,
+        gains,
+        _ci(ident),  # type: ignore[arg-type]
+        notch_zeta_p=notch_zeta_p,
+    )
     comp = choice.compensator
     wanted = compensator_writes(comp)
     missing = [name for name in wanted if not drive.has(name)]
@@ -371,14 +409,23 @@ def run_apply(
     backup = snapshot(drive)
     run.write_parameters("backup", backup)
     # Switch the stage off while its coefficients change, so no half-written filter runs.
-    order = {"compensator_type": 0.0, **{k: v for k, v in wanted.items()
-                                         if k != "compensator_type"}}
+    order = {
+        "compensator_type": 0.0,
+        **{k: v for k, v in wanted.items() if k != "compensator_type"},
+    }
     order["compensator_type"] = float(wanted["compensator_type"])
     writes = []
     for name, new in wanted.items():
         param = drive.profile.parameter(name)
-        writes.append({"name": name, "index": param.index, "subindex": param.subindex,
-                       "old": backup.get(name), "new": float(new)})
+        writes.append(
+            {
+                "name": name,
+                "index": param.index,
+                "subindex": param.subindex,
+                "old": backup.get(name),
+                "new": float(new),
+            }
+        )
     result: dict[str, Any] = {
         "node": drive.node_id,
         "run": run.name,
@@ -386,16 +433,23 @@ def run_apply(
         "compensator": comp.kind,
         "fir_delay_s": comp.delay_s if isinstance(comp, FirCompensator) else None,
         "fir_delay_samples": comp.delay_samples if isinstance(comp, FirCompensator) else None,
-        "notch": (dict(zip(("K1", "K2", "K3", "K4", "K5"), comp.coefficients, strict=True))
-                  if isinstance(comp, NotchCompensator) else None),
+        "notch": (
+            dict(zip(("K1", "K2", "K3", "K4", "K5"), comp.coefficients, strict=True))
+            if isinstance(comp, NotchCompensator)
+            else None
+        ),
         "writes": writes,
         "stored": False,
         "dry_run": dry_run,
         "reason": choice.reason,
         "comparison": [
-            {"compensator": r.kind, "nominal_gain": r.nominal_gain,
-             "worst_case_gain": r.worst_case_gain, "worst_shift": r.worst_case_shift,
-             "note": r.note}
+            {
+                "compensator": r.kind,
+                "nominal_gain": r.nominal_gain,
+                "worst_case_gain": r.worst_case_gain,
+                "worst_shift": r.worst_case_shift,
+                "note": r.note,
+            }
             for r in choice.table
         ],
         "compensator_frf": analysis.compensator_frf(comp, model, loop),
@@ -439,8 +493,12 @@ def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> dict[str, Any]:
     restore_parameters(drive, backup, names)
     after = snapshot(drive)
     run.write_parameters("after", after)
-    result = {"node": drive.node_id, "run": run.name, "reverted": apply_run.name,
-              "restored": {n: backup[n] for n in names if n in backup}}
+    result = {
+        "node": drive.node_id,
+        "run": run.name,
+        "reverted": apply_run.name,
+        "restored": {n: backup[n] for n in names if n in backup},
+    }
     run.write_result("revert", result)
     return result
 
@@ -452,7 +510,7 @@ def active_compensator(drive: Drive, loop: LoopStructure) -> Compensator:
     """The compensator the drive runs now, rebuilt from its parameters."""
     if not drive.has("compensator_type"):
         return NoCompensator()
-    code = int(round(drive.read("compensator_type")))
+    code = round(drive.read("compensator_type"))
     period = loop.control_period_s
     if code == COMPENSATOR_CODES["fir"]:
         delay_s = drive.read("fir_delay_s")
@@ -461,14 +519,27 @@ def active_compensator(drive: Drive, loop: LoopStructure) -> Compensator:
             samples = float(round(samples))
         elif loop.fir_realisation == "truncate":
             samples = float(math.floor(samples))
-        return FirCompensator(delay_s=delay_s, delay_samples=samples, sample_period_s=period,
-                              w0=drive.read("fir_w0"), w1=drive.read("fir_w1"),
-                              realisation=loop.fir_realisation)
+        return FirCompensator(
+            delay_s=delay_s,
+            delay_samples=samples,
+            sample_period_s=period,
+            w0=drive.read("fir_w0"),
+            w1=drive.read("fir_w1"),
+            realisation=loop.fir_realisation,
+        )
     if code == COMPENSATOR_CODES["notch"]:
         k = [drive.read(f"notch_k{i}") for i in range(1, 6)]
-        return NotchCompensator(k1=k[0], k2=k[1], k3=k[2], k4=k[3], k5=k[4],
-                                frequency_hz=math.nan, zeta_z=math.nan, zeta_p=math.nan,
-                                sample_period_s=period)
+        return NotchCompensator(
+            k1=k[0],
+            k2=k[1],
+            k3=k[2],
+            k4=k[3],
+            k5=k[4],
+            frequency_hz=math.nan,
+            zeta_z=math.nan,
+            zeta_p=math.nan,
+            sample_period_s=period,
+        )
     if code == 0:
         return NoCompensator()
     raise DesignError(f"the drive runs compensator type {code}, which servotune cannot analyse")
@@ -497,38 +568,49 @@ def run_verify(
     iopts = opts.identify
     amplitude = iopts.amplitude_nm if iopts.amplitude_nm is not None else 0.05 * rated
     signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
-    n_settle = int(round(0.3 / period))
+    n_settle = round(0.3 / period)
     injected = np.concatenate([np.zeros(n_settle), signal])
     speed = iopts.speed_rad_s
     # A compensator keeps the loop from exciting the mode but adds no damping to it:
     # start each step only after a ring-down of the plant's own decay time has passed.
     decay_s = 1.0 / max(model.zeta_p * model.omega_p_rad_s, 1e-3)
-    i_step = int(round(max(0.1, 4.0 * decay_s) / period))
-    n_step = i_step + int(round(0.5 / period))
+    i_step = round(max(0.1, 4.0 * decay_s) / period)
+    n_step = i_step + round(0.5 / period)
     load_step = opts.load_step_nm if opts.load_step_nm is not None else 0.1 * rated
     has_load = drive.profile.signals.get("load_torque") is not None
     reference = np.full(n_step, speed)
     reference[i_step:] = speed + opts.step_rad_s
     with drive.experiment("velocity", iopts.limits) as ex:
-        step_capture = ex.run(target_velocity_rad_s=reference,
-                              progress=_progress_cb(progress, "speed step"))
+        step_capture = ex.run(
+            target_velocity_rad_s=reference, progress=_progress_cb(progress, "speed step")
+        )
         load_capture: Capture | None = None
         if has_load:
             load = np.zeros(n_step)
             load[i_step:] = load_step
-            load_capture = ex.run(target_velocity_rad_s=speed + opts.step_rad_s,
-                                  load_torque_nm=load,
-                                  progress=_progress_cb(progress, "load step"))
-        loop_capture = ex.run(target_velocity_rad_s=_ramp_hold(n_settle, injected.size, speed),
-                              torque_offset_nm=injected,
-                              progress=_progress_cb(progress, "open loop"))
-    run.write_capture("open_loop", capture_arrays(loop_capture), period, meta={"settle_samples": n_settle})
+            load_capture = ex.run(
+                target_velocity_rad_s=speed + opts.step_rad_s,
+                load_torque_nm=load,
+                progress=_progress_cb(progress, "load step"),
+            )
+        loop_capture = ex.run(
+            target_velocity_rad_s=_ramp_hold(n_settle, injected.size, speed),
+            torque_offset_nm=injected,
+            progress=_progress_cb(progress, "open loop"),
+        )
+    run.write_capture(
+        "open_loop", capture_arrays(loop_capture), period, meta={"settle_samples": n_settle}
+    )
     step_arrays = capture_arrays(step_capture)
     step_arrays["speed_reference_rad_s"] = reference
     run.write_capture("step", step_arrays, period, meta={"step_index": i_step})
     if load_capture is not None:
-        run.write_capture("load_step", capture_arrays(load_capture), period,
-                          meta={"step_index": i_step, "load_step_nm": load_step})
+        run.write_capture(
+            "load_step",
+            capture_arrays(load_capture),
+            period,
+            meta={"step_index": i_step, "load_step_nm": load_step},
+        )
 
     measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
     model_m = margins(model, loop, gains, comp)
@@ -549,7 +631,8 @@ def run_verify(
         "phase_margin": model_m.phase_margin_deg >= opts.min_pm_deg
         and measured["phase_margin_deg"] >= opts.min_pm_deg,
         "model_agreement": analysis.margins_agree(
-            model_m.gain_margin_db, measured["gain_margin_db"], opts.max_model_mismatch_db),
+            model_m.gain_margin_db, measured["gain_margin_db"], opts.max_model_mismatch_db
+        ),
         "residual_oscillation": step.residual_oscillation <= opts.max_residual,
     }
     result: dict[str, Any] = {
@@ -563,30 +646,46 @@ def run_verify(
         "gain_margin_hz": model_m.gm_freq_hz,
         "phase_margin_deg": model_m.phase_margin_deg,
         "phase_margin_hz": model_m.pm_freq_hz,
-        "measured": {k: measured[k] for k in
-                     ("gain_margin_db", "gain_margin_hz", "phase_margin_deg", "phase_margin_hz")},
+        "measured": {
+            k: measured[k]
+            for k in ("gain_margin_db", "gain_margin_hz", "phase_margin_deg", "phase_margin_hz")
+        },
         "max_stable_gain": {"uncompensated": g_none, "compensated": g_comp},
         "gain_multiplier": k_max,
         "relative_gain": gains.relative_gain(model),
         "gains": {"kp": gains.kp, "ki": gains.ki},
         "bandwidth_hz": bw.closed_loop_3db_hz,
         "crossover_hz": bw.crossover_hz,
-        "detuning": [{"shift": r.shift, "resonance_hz": r.resonance_hz,
-                      "max_stable_gain": r.max_gain_multiplier,
-                      "max_relative_gain": r.max_relative_gain,
-                      "stable": r.stable_at_gains} for r in table.rows],
+        "detuning": [
+            {
+                "shift": r.shift,
+                "resonance_hz": r.resonance_hz,
+                "max_stable_gain": r.max_gain_multiplier,
+                "max_relative_gain": r.max_relative_gain,
+                "stable": r.stable_at_gains,
+            }
+            for r in table.rows
+        ],
         "step": step.as_dict(),
         "load_step": load_metrics.as_dict() if load_metrics is not None else None,
-        "limits": {"min_gm_db": opts.min_gm_db, "min_pm_deg": opts.min_pm_deg,
-                   "max_model_mismatch_db": opts.max_model_mismatch_db,
-                   "max_residual": opts.max_residual},
-        "lost_cycles": int(loop_capture.lost_count + step_capture.lost_count
-                           + (load_capture.lost_count if load_capture is not None else 0)),
+        "limits": {
+            "min_gm_db": opts.min_gm_db,
+            "min_pm_deg": opts.min_pm_deg,
+            "max_model_mismatch_db": opts.max_model_mismatch_db,
+            "max_residual": opts.max_residual,
+        },
+        "lost_cycles": int(
+            loop_capture.lost_count
+            + step_capture.lost_count
+            + (load_capture.lost_count if load_capture is not None else 0)
+        ),
         "open_loop": measured["frf"],
-        "model_open_loop": analysis.model_open_loop_frf(model, loop, gains, comp,
-                                                        measured["frf"]["freq_hz"]),
+        "model_open_loop": analysis.model_open_loop_frf(
+            model, loop, gains, comp, measured["frf"]["freq_hz"]
+        ),
         "model_open_loop_uncompensated": analysis.model_open_loop_frf(
-            model, loop, gains, NoCompensator(), measured["frf"]["freq_hz"]),
+            model, loop, gains, NoCompensator(), measured["frf"]["freq_hz"]
+        ),
     }
     run.write_result("verify", result)
     return result
@@ -619,12 +718,20 @@ def run_raise_gain(
         restore_parameters(drive, backup, ["speed_kp", "speed_ki"])
         raise
     result = {
-        "before": {"kp": before.kp, "ki": before.ki, "relative_gain": before.relative_gain(model),
-                   "bandwidth_hz": bw_before.closed_loop_3db_hz,
-                   "crossover_hz": bw_before.crossover_hz},
-        "after": {"kp": new.kp, "ki": new.ki, "relative_gain": new.relative_gain(model),
-                  "bandwidth_hz": bw_after.closed_loop_3db_hz,
-                  "crossover_hz": bw_after.crossover_hz},
+        "before": {
+            "kp": before.kp,
+            "ki": before.ki,
+            "relative_gain": before.relative_gain(model),
+            "bandwidth_hz": bw_before.closed_loop_3db_hz,
+            "crossover_hz": bw_before.crossover_hz,
+        },
+        "after": {
+            "kp": new.kp,
+            "ki": new.ki,
+            "relative_gain": new.relative_gain(model),
+            "bandwidth_hz": bw_after.closed_loop_3db_hz,
+            "crossover_hz": bw_after.crossover_hz,
+        },
         "stored": store,
     }
     run.write_result("raise_gain", result)

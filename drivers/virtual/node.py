@@ -179,6 +179,10 @@ class VirtualDrive:
                 0x6072, 0, odmod.clamp_int(cfg.torque_limit_nm / cfg.rated_torque_nm * 1e3, 6)
             )
             self._put(0x2200, 0, 1 if cfg.feedback == "load" else 0)
+            if cfg.speed_kp is not None:
+                self._put(0x2000, 1, cfg.speed_kp)
+            if cfg.speed_ki is not None:
+                self._put(0x2000, 2, cfg.speed_ki)
             for (index, sub), spec in odmod.FIRMWARE_PARAMS.items():
                 var = self._var(index, sub)
                 spec.apply(self.fw, odmod.decode(var.data_type, self.local.get_data(index, sub)))

@@ -71,6 +71,10 @@ class PlantConfig:
         Peak torque of the drive, N m.
     rated_torque_nm : float
         Rated torque (the base of per-mille torque objects), N m.
+    speed_kp, speed_ki : float or None
+        The speed-loop gains the drive comes with (0x2000), N m s/rad and
+        N m/rad; ``None`` keeps the EDS defaults (0.5 and 5.0). A machine with
+        load-side feedback needs far lower ones to be stable at all.
     description : str
         Free text.
     """
@@ -88,6 +92,8 @@ class PlantConfig:
     computation_delay_samples: int = 0
     torque_limit_nm: float = 24.0
     rated_torque_nm: float = 5.7
+    speed_kp: float | None = None
+    speed_ki: float | None = None
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -134,6 +140,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
         "computation_delay_samples": ("computation_delay_samples", "int"),
         "torque_limit_nm": ("torque_limit_nm", "float"),
         "rated_torque_nm": ("rated_torque_nm", "float"),
+        "speed_kp": ("speed_kp", "float"),
+        "speed_ki": ("speed_ki", "float"),
     },
 }
 _REQUIRED_PLANT_KEYS = ("jm", "jl", "ks", "kv")
@@ -163,6 +171,10 @@ def _check_config(cfg: PlantConfig) -> None:
         value = getattr(cfg, name)
         if not (math.isfinite(value) and value > 0.0):
             raise bad(name, "must be positive and finite")
+    for name in ("speed_kp", "speed_ki"):
+        value = getattr(cfg, name)
+        if value is not None and not (math.isfinite(value) and value >= 0.0):
+            raise bad(name, "must be non-negative and finite")
     if cfg.feedback not in ("motor", "load"):
         raise bad("feedback", 'must be "motor" or "load"')
     if not 0 <= cfg.computation_delay_samples <= 255:

@@ -1,7 +1,7 @@
 """Drive-link performance: SDO reads/s, lockstep cycles/s, fastest clean SYNC rate.
 
 Run: ``pytest tests/benchmarks/bench_drivelink.py -o python_files='bench_*.py' -s``
-(prints its figures; about 30 s on 2 cores).
+(prints its figures; about 40 s on 2 cores).
 """
 
 from __future__ import annotations
@@ -16,14 +16,15 @@ import numpy as np
 import pytest
 
 from drivers.cia402 import open_drive
+from drivers.errors import DriveError
 from tests.drivers.test_remote import _free_port, _wait_port
 
 NODE = 1
 SDO_READS = 2000
 LOCKSTEP_CYCLES = 10000
-FIXED_CYCLES = 2000
+FIXED_DURATION_S = 2.0
 #: SYNC periods tried over the remote bus, slowest first (multiples of the 125 us control period).
-FIXED_PERIODS_S = (4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4)
+FIXED_PERIODS_S = (4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4)
 CLEAN_LOST_FRACTION = 0.001
 
 
@@ -99,17 +100,21 @@ def test_highest_fixed_sync_rate_over_remote(remote_url: str) -> None:
     with open_drive(interface="remote", channel=remote_url, node=NODE, profile="virtual") as drive:
         for period_s in FIXED_PERIODS_S:
             drive.write("cycle_period_s", period_s)
-            with drive.experiment("velocity", max_lost_fraction=1.0) as ex:
-                cap = ex.run(target_velocity_rad_s=2.0, n_cycles=FIXED_CYCLES)
+            n_cycles = round(FIXED_DURATION_S / period_s)
+            try:
+                with drive.experiment("velocity", max_lost_fraction=1.0) as ex:
+                    cap = ex.run(target_velocity_rad_s=2.0, n_cycles=n_cycles)
+            except DriveError as exc:  # the node fell so far behind that it stopped answering
+                print(f"\nSYNC {1 / period_s:6.0f} Hz: failed ({exc})", end="")
+                break
             results.append((period_s, cap.lost_fraction))
             print(
-                f"\nSYNC {1 / period_s:6.0f} Hz: {cap.lost_count:4d} of {FIXED_CYCLES} lost "
+                f"\nSYNC {1 / period_s:6.0f} Hz: {cap.lost_count:5d} of {len(cap)} lost "
                 f"({100 * cap.lost_fraction:.2f}%)",
                 end="",
             )
             if cap.lost_fraction >= CLEAN_LOST_FRACTION:
                 break
-        drive.write("cycle_period_s", 1e-3)
     clean = [p for p, lost in results if lost < CLEAN_LOST_FRACTION]
     best = f"{1 / min(clean):.0f} Hz" if clean else f"below {1 / FIXED_PERIODS_S[0]:.0f} Hz"
     print(

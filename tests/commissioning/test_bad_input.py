@@ -17,8 +17,9 @@ def one_line_error(err: str) -> str:
     return lines[0]
 
 
-def test_no_bus_names_both_ways(cli: CliRunner, monkeypatch: pytest.MonkeyPatch,
-                                tmp_path: Path) -> None:
+def test_no_bus_names_both_ways(
+    cli: CliRunner, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.canrc
@@ -30,8 +31,7 @@ def test_no_bus_names_both_ways(cli: CliRunner, monkeypatch: pytest.MonkeyPatch,
 
 
 def test_unknown_interface_is_a_bus_error(cli: CliRunner) -> None:
-    result = cli("status", "--interface", "no-such-interface", "--channel", "x",
-                 with_archive=False)
+    result = cli("status", "--interface", "no-such-interface", "--channel", "x", with_archive=False)
     assert result.code == 3
     assert "no-such-interface" in one_line_error(result.err)
 
@@ -72,15 +72,14 @@ def test_truncated_run_file_is_refused_until_recovered(cli: CliRunner, archive: 
     # The capture is in the first chunks: it survives the cut (or the run says it lacks one).
     assert again.code in (0, 2)
     if again.code == 0:
-        assert again.json()["resonance_hz"] == pytest.approx(first.json()["resonance_hz"],
-                                                             rel=1e-9)
+        assert again.json()["resonance_hz"] == pytest.approx(first.json()["resonance_hz"], rel=1e-9)
 
 
 def test_rigid_plant_reports_no_resonance(cli: CliRunner, tmp_path: Path) -> None:
     plant = tmp_path / "rigid.toml"
     plant.write_text(
         "[plant]\njm = 0.00062\njl = 0.00084\nks = 2.0e6\nkv = 0.004\n"
-        "[sensor]\nfeedback = \"motor\"\nquantum_rad_s = 0.15\nnoise_rad_s = 0.05\n"
+        '[sensor]\nfeedback = "motor"\nquantum_rad_s = 0.15\nnoise_rad_s = 0.05\n'
     )
     result = cli("identify", "--sim", "--sim-plant", str(plant))
     assert result.code == 2

@@ -71,9 +71,20 @@ def test_ctrl_c_during_identify_disables_the_drive_and_keeps_the_run(
     sim = start_sim(url, NODE, flash)
     try:
         host = subprocess.Popen(
-            [sys.executable, "-m", "tuner", "identify", *bus_args(url), "--duration", "8",
-             "--archive", str(archive)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            [
+                sys.executable,
+                "-m",
+                "tuner",
+                "identify",
+                *bus_args(url),
+                "--duration",
+                "8",
+                "--archive",
+                str(archive),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         time.sleep(3.0)  # connected and moving by now
         host.send_signal(signal.SIGINT)

@@ -40,15 +40,6 @@ def recorder() -> Recorder:
     return Recorder()
 
 
-@pytest.fixture(autouse=True)
-def _fast_notifier_shutdown(monkeypatch: pytest.MonkeyPatch) -> None:
-    # VirtualDrive.stop() waits out canopen's 1 s notifier receive timeout; the
-    # tests start dozens of drives, so shorten it for every canopen Network.
-    import canopen
-
-    monkeypatch.setattr(canopen.Network, "NOTIFIER_CYCLE", 0.05)
-
-
 def drop_frames(bus: can.BusABC, keep: Callable[[can.Message], bool]) -> None:
     """Make ``bus`` lose every received frame for which ``keep(msg)`` is False."""
     original = bus.recv
@@ -87,7 +78,6 @@ def owned_sim(
         ) as drive:
             yield drive, virtual
     finally:
-        with contextlib.suppress(KeyError):  # see drivers.cia402._stop_virtual
-            virtual.stop()
+        virtual.stop()
         host_bus.shutdown()
         node_bus.shutdown()

@@ -75,9 +75,9 @@ def test_frf_refuses_unusable_input() -> None:
         estimate_frf(x, x[:-5], DT)
     with pytest.raises(InvalidSignalError, match="constant"):
         estimate_frf(x, np.ones_like(x), DT)
-    with pytest.raises(InsufficientDataError, match="resolution of 0.5 Hz"):
+    with pytest.raises(InsufficientDataError, match=r"resolution of 0\.5 Hz"):
         estimate_frf(x, x, DT, resolution_hz=0.5)
     with pytest.raises(InsufficientDataError, match="segment"):
-        estimate_frf(x, x, DT, resolution_hz=1.5)
+        estimate_frf(x, x, DT, resolution_hz=1.1)
     with pytest.raises(InvalidSignalError, match="sample period"):
         estimate_frf(x, x, 0.0)

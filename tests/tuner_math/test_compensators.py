@@ -19,7 +19,7 @@ from tuner.errors import DesignError
 from tuner.loop import LoopStructure, SpeedGains
 from tuner.margins import max_relative_gain_p
 
-from .conftest import BELT
+from .conftest import BELT, STIFF
 
 T = 125e-6
 
@@ -162,3 +162,15 @@ def test_fir_on_the_soft_belt_with_load_feedback() -> None:
     fir = design_fir(BELT, loop).compensator
     assert fir.delay_samples == pytest.approx(BELT.t_osc_s / 2 / T)
     assert max_relative_gain_p(BELT, loop, fir) > 10 * max_relative_gain_p(BELT, loop)
+
+
+def test_robust_interpolated_delay_trades_nominal_for_worst_case() -> None:
+    loop = LoopStructure()
+    exact = design_fir(STIFF, loop)
+    robust = design_fir(STIFF, loop, robust=True)
+    assert robust.compensator.delay_samples > exact.compensator.delay_samples
+    first = robust.candidates[0]
+    assert first.delay_samples == pytest.approx(exact.compensator.delay_samples)
+    best = max(robust.candidates, key=lambda c: c.worst_case_gain)
+    assert best.worst_case_gain > 1.5 * first.worst_case_gain
+    assert robust.compensator.delay_samples == best.delay_samples

@@ -206,3 +206,19 @@ def test_margins_flag_an_unstable_loop(paper: TwoMassParams, motor_loop: LoopStr
     assert not m.meets(0.0, 0.0)
     assert any(c.margin < 0.0 for c in m.phase_crossings)
     assert margins(paper, motor_loop, SpeedGains.from_relative_gain(paper, 0.9)).closed_loop_stable
+
+
+def test_tuned_gain_criterion_prefers_a_damped_resonance(paper: TwoMassParams) -> None:
+    # The stability limit alone picks no compensator on the paper plant over
+    # +-5 %; at 8 dB / 45 deg held over that interval a compensator is better.
+    ci = (0.95 * paper.resonance_hz, 1.05 * paper.resonance_hz)
+    by_limit = choose_compensator("auto", paper, LoopStructure(), None, ci)
+    by_tuning = choose_compensator(
+        "auto", paper, LoopStructure(), None, ci, robust_fir=True, criterion="tuned_gain"
+    )
+    assert by_limit.compensator.kind == "none"
+    assert by_tuning.compensator.kind == "fir"
+    rows = {r.kind: r for r in by_tuning.table}
+    assert rows["fir"].tuned_relative_gain > 3 * rows["none"].tuned_relative_gain
+    assert rows["fir"].tuned_relative_gain > rows["notch"].tuned_relative_gain
+    assert "8 dB / 45 deg" in by_tuning.reason
