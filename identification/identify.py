@@ -12,6 +12,11 @@ resonance_ratio=None, resolution_hz=None, coherence_min=0.6) -> Identification``
 ``warnings``; shortcuts ``resonance_hz``, ``resonance_ci_hz``, ``zeta_p``,
 ``zeta_p_ci``, ``t_osc_s``, ``t_osc_ci_s``.
 
+Steps: Welch FRF (closed-loop aware) -> peaks and notches relative to the rigid
+body -> two-mass record fit searched around the dominant peak (or, without a
+convincing one, over the whole band: a mode narrower than the Welch bins shows
+no peak) -> Nyquist and coherence checks.
+
 Closed-loop data (``injected_nm`` differs from the torque demand) should come
 with ``speed_loop``: the fit then models the drive's PI between samples, which
 otherwise makes the mode look more damped and shifts its peak.
@@ -106,18 +111,6 @@ class Identification:
         return self.model.t_osc_ci_s
 
 
-def _search_range(
-    peak: Mode | None, notch: Mode | None, band: tuple[float, float]
-) -> tuple[float, float]:
-    if peak is not None:
-        # A running loop can shift the measured peak by tens of percent.
-        low, high = 0.7 * peak.frequency_hz, 1.3 * peak.frequency_hz
-    else:
-        assert notch is not None
-        low, high = 1.02 * notch.frequency_hz, 3.5 * notch.frequency_hz
-    return (max(low, band[0], 0.5), min(high, band[1]))
-
-
 def _convincing(model: TwoMassFit) -> bool:
     """Whether a mode found by a blind model search is real rather than fitted noise."""
     f_low, f_high = model.resonance_ci_hz
@@ -180,7 +173,8 @@ def identify(
     InsufficientDataError
         A record too short for the band or resolution.
     NoResonanceError
-        No resonance (nor antiresonance) with enough coherence in the band.
+        No resonance in the band: no Welch peak with enough coherence, and no mode
+        that a model search over the whole band can pin down.
     NyquistLimitError
         The resonance lies too close to the Nyquist frequency to be trusted.
     """
@@ -225,55 +219,59 @@ def identify(
     if peak is not None:
         below = [n for n in notches if n.frequency_hz < peak.frequency_hz]
         notch = max(below, key=lambda n: n.prominence_db) if below else None
-    elif notches:
-        notch = notches[0]
-        notes.append(
-            f"no clear resonance peak; searched above the antiresonance at "
-            f"{notch.frequency_hz:.4g} Hz"
-        )
     no_resonance = NoResonanceError(
         f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= "
         f"{coherence_min}: the axis looks rigid there (or excite more strongly)"
     )
-    # Without a peak or notch (a mode narrower than the Welch bins, or a weak one) the
-    # model search covers the whole band; the mode must then prove itself.
-    blind = peak is None and notch is None
-    search = (
-        _search_range(peak, notch, band)
-        if not blind
-        else (
-            max(2.0 * band[0], 2.0),
-            min(band[1], NYQUIST_FRACTION / dt),
-        )
-    )
+    # Without a peak (a mode narrower than the Welch bins, or a weak one) the model
+    # search covers the whole band; the mode must then prove itself.
+    blind = peak is None
+    blind_search = (max(2.0 * band[0], 5.0), min(band[1], NYQUIST_FRACTION / dt))
+    if peak is not None:
+        # A running loop can shift the measured peak by tens of percent.
+        low, high = 0.7 * peak.frequency_hz, 1.3 * peak.frequency_hz
+        search = (max(low, band[0], 0.5), min(high, band[1]))
+    else:
+        search = blind_search
     # Below the first notch or peak the axis moves as one rigid body.
     first = min((m.frequency_hz for m in (peak, notch) if m is not None), default=band[1])
-    rigid_band = (band[0], max(0.7 * first, band[0] + 3.0 * plant_frf.resolution_hz))
+    if blind and notches:
+        first = min(first, *(n.frequency_hz for n in notches))
+    # ... and well below the current-loop lag (5% of the sample rate).
+    top = min(0.7 * first, 0.05 / dt)
+    rigid_band = (band[0], max(top, band[0] + 3.0 * plant_frf.resolution_hz))
     try:
         j_total = rigid_body_inertia(plant_frf, band_hz=rigid_band, coherence_min=coherence_min)
     except NoResonanceError:
         j_total = rigid_body_inertia(plant_frf, band_hz=band, coherence_min=coherence_min)
-    centre = math.sqrt(search[0] * search[1]) if peak is None else peak.frequency_hz
-    guess = ModalGuess(
-        j_total=j_total,
-        resonance_hz=centre,
-        zeta_p=0.01,
-        resonance_ratio=resonance_ratio or math.sqrt(2.0),
-        search_hz=search,
-        antiresonance_hz=None if notch is None else notch.frequency_hz,
-    )
-    model = fit_two_mass_records(
-        u,
-        y,
-        dt,
-        initial=guess,
-        feedback=feedback,
-        injected_nm=d,
-        speed_loop=speed_loop if closed else None,
-        band_hz=(band[0], min(0.9 * 0.5 / dt, max(band[1], 0.45 / dt))),
-        lag_pole_rad_s=lag_pole_rad_s,
-        resonance_ratio=resonance_ratio or math.sqrt(2.0),
-    )
+
+    def fit(search_hz: tuple[float, float], antiresonance_hz: float | None) -> TwoMassFit:
+        guess = ModalGuess(
+            j_total=j_total,
+            resonance_hz=math.sqrt(search_hz[0] * search_hz[1]),
+            zeta_p=0.01,
+            resonance_ratio=resonance_ratio or math.sqrt(2.0),
+            search_hz=search_hz,
+            antiresonance_hz=antiresonance_hz,
+        )
+        return fit_two_mass_records(
+            u,
+            y,
+            dt,
+            initial=guess,
+            feedback=feedback,
+            injected_nm=d,
+            speed_loop=speed_loop if closed else None,
+            band_hz=(band[0], 0.45 / dt),
+            lag_pole_rad_s=lag_pole_rad_s,
+            resonance_ratio=resonance_ratio or math.sqrt(2.0),
+        )
+
+    model = fit(search, None if notch is None else notch.frequency_hz)
+    if not blind and not _convincing(model):
+        # The Welch peak misled the search (a spurious or loop-shifted peak): go blind.
+        blind = True
+        model = fit(blind_search, None)
     if blind and not _convincing(model):
         raise no_resonance
     if blind:

@@ -175,6 +175,14 @@ _BLOCK_SAMPLES = 16384
 #: At most this many blocks enter a record fit (evenly spread over a longer record).
 _MAX_BLOCKS = 24
 
+#: Standard deviation floors of the log parameters (model error, not noise).
+_MODEL_FLOOR = {
+    "ln_resonance_hz": 5e-5,
+    "ln_zeta_p": 0.01,
+    "ln_j_total": 0.005,
+    "ln_jl_over_jm": 0.005,
+}
+
 Residual = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 
 
@@ -385,7 +393,9 @@ class _Model:
 
 
 def _ci_log(value_log: float, var: float) -> tuple[float, float]:
-    half = _Z95 * math.sqrt(max(var, 0.0))
+    half = _Z95 * math.sqrt(max(var, 0.0)) if math.isfinite(var) else math.inf
+    if half > 300.0:  # no information at all
+        return (0.0, math.inf)
     return (math.exp(value_log - half), math.exp(value_log + half))
 
 
@@ -395,6 +405,12 @@ def _summarise(
     params = model.params(theta)
     idx = {name: i for i, name in enumerate(model.names)}
     warnings: list[str] = []
+    # What the data cannot show: the model itself (quantisation acting inside the loop,
+    # lags and clock only nominally known) is not better than these relative errors.
+    cov = cov.copy()
+    for name, floor in _MODEL_FLOOR.items():
+        if name in idx:
+            cov[idx[name], idx[name]] += floor**2
 
     def var(**grad: float) -> float:
         g = np.zeros(len(model.names))
@@ -562,7 +578,16 @@ def _solve(
         return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
 
     best: optimize.OptimizeResult | None = None
-    for theta in _starts(scan or fun, model, initial)[:max_starts]:
+    starts = _starts(scan or fun, model, initial)[:max_starts]
+    if starts and max_starts > 1:
+        # The damping valley is shallow where a speed loop masks the mode: also start
+        # the best point well below and above its damping.
+        i_zeta = model.names.index("ln_zeta_p")
+        for factor in (0.25, 4.0):
+            variant = starts[0].copy()
+            variant[i_zeta] += math.log(factor)
+            starts.append(variant)
+    for theta in starts:
         size = fun(theta).size
         result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=300)
         if np.any(result.x < low) or np.any(result.x > high) or result.cost >= 1e11:
@@ -577,6 +602,31 @@ def _solve(
     best.active_mask = np.zeros(low.size, dtype=int)
     best.jac = _central_jacobian(fun, best.x)
     return best
+
+
+def _noise_weight(fun: NDArray[np.float64], n_bins: int, n_blocks: int) -> NDArray[np.float64]:
+    """1 / (smoothed RMS residual) per bin, normalised to mean 1."""
+    r = fun.reshape(2 * n_bins, n_blocks)
+    power = 0.5 * np.mean(r[:n_bins] ** 2 + r[n_bins:] ** 2, axis=1)
+    width = max(9, n_bins // 50) | 1
+    kernel = np.ones(width) / width
+    padded = np.pad(power, width // 2, mode="edge")
+    smooth = np.convolve(padded, kernel, mode="valid")
+    weight = 1.0 / np.sqrt(np.maximum(smooth, 1e-12 * float(np.max(smooth))))
+    return np.asarray(weight / weight.mean(), dtype=np.float64)
+
+
+def _refine(
+    fun: Residual, model: _Model, initial: ModalGuess, theta: NDArray[np.float64]
+) -> optimize.OptimizeResult:
+    """A local fit from ``theta`` (no search), with the covariance Jacobian."""
+    result = optimize.least_squares(fun, theta, method="lm", x_scale=1.0, max_nfev=200)
+    low, high = model.bounds(initial)
+    if np.any(result.x < low) or np.any(result.x > high):
+        result = optimize.least_squares(fun, theta, method="lm", max_nfev=1)
+    result.active_mask = np.zeros(theta.size, dtype=int)
+    result.jac = _central_jacobian(fun, result.x)
+    return result
 
 
 def _central_jacobian(fun: Residual, theta: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -773,15 +823,21 @@ def fit_two_mass_records(
     xf, yf = xf / scale, yf / scale
     z_inv = np.exp(-2j * np.pi * freq * dt)
 
-    def projected(xs: NDArray[np.complex128], ys: NDArray[np.complex128]) -> Residual:
+    def projected(
+        xs: NDArray[np.complex128],
+        ys: NDArray[np.complex128],
+        weight: NDArray[np.float64] | None = None,
+    ) -> Residual:
+        w = np.ones(2 * freq.size) if weight is None else np.concatenate([weight, weight])
+
         def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
             g, den = model.response(theta, freq)
             err = ys - g[:, None] * xs
             # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
             a = np.polyval(den[::-1], z_inv)
             basis = z_inv[:, None] ** np.arange(den.size) / a[:, None]
-            q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]))
-            e = np.concatenate([err.real, err.imag])
+            q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w[:, None])
+            e = np.concatenate([err.real, err.imag]) * w[:, None]
             return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
 
         return residual
@@ -791,6 +847,11 @@ def fit_two_mass_records(
     long = xf.shape[1] > 4
     scan = projected(xf[:, :4], yf[:, :4]) if long else None
     result = _solve(residual, model, initial, scan, max_starts=1 if long else 2)
+    # Second pass weighted by the local residual level: the loop and the lags colour
+    # the noise, and equal weights would misstate the intervals.
+    weight = _noise_weight(result.fun, freq.size, xf.shape[1])
+    residual = projected(xf, yf, weight)
+    result = _refine(residual, model, initial, result.x)
     n_res = result.fun.size
     n_transient = model.response(result.x, freq[:1])[1].size * xb.shape[0]
     dof = n_res - len(model.names) - n_transient

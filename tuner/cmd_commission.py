@@ -321,6 +321,35 @@ def _show_verify(r: Mapping[str, Any]) -> None:
     emit_table(rows, "verify:")
 
 
+def design_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Options of the compensator design, shared by apply and tune."""
+    decorators = [
+        click.option(
+            "--notch-damping",
+            type=click.FloatRange(0.05, 1.0),
+            default=0.5,
+            show_default=True,
+            help="Pole damping of the notch.",
+        ),
+        click.option(
+            "--allowance",
+            type=click.FloatRange(0.0, 0.3),
+            default=session.DEFAULT_ALLOWANCE,
+            show_default=True,
+            help="How far the resonance may move in service (fraction); the design "
+            "must keep the margins over it.",
+        ),
+        click.option(
+            "--exact-fir",
+            is_flag=True,
+            help="FIR delay exactly T_osc/2 (the paper), not biased to the safe side.",
+        ),
+    ]
+    for decorator in reversed(decorators):
+        func = decorator(func)
+    return func
+
+
 # --- commands --------------------------------------------------------------------------
 
 

@@ -8,9 +8,12 @@ Public API (stable, used by :mod:`tuner.session`):
   realises ``delay_samples`` (fractional: linear interpolation between samples).
 * :class:`NotchCompensator` ``(k1..k5, frequency_hz, zeta_z, zeta_p, sample_period_s)`` -
   ``y[k] = K1 y[k-1] - K2 y[k-2] + K3 x[k] - K4 x[k-1] + K5 x[k-2]``.
-* ``design_fir(model_or_t_osc_s, loop, resonance_ci_hz=None, gains=None) -> FirDesign``
+* ``design_fir(model_or_t_osc_s, loop, resonance_ci_hz=None, gains=None, robust=False)
+  -> FirDesign``
 * ``design_notch(model, loop, zeta_p=0.5, fixed_point=None) -> NotchCompensator``
-* ``choose_compensator(mode, model, loop, gains, resonance_ci_hz, ..., criterion) -> Choice``
+* ``choose_compensator(mode, model, loop, gains=None, resonance_ci_hz=None,
+  notch_zeta_p=0.5, fixed_point=None, robust_fir=False, criterion="stable_gain") -> Choice``
+* :class:`FixedPointFormat` ``(word_bits=16, frac_bits=14)`` for the notch check.
 
 Every compensator has ``frequency_response(freq_hz, sample_period_s)`` and
 ``state_space(sample_period_s)`` (:class:`tuner.loop.Compensator`).

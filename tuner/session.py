@@ -359,6 +359,24 @@ def _ci(ident: Mapping[str, Any]) -> tuple[float, float] | None:
     return None
 
 
+#: How far the real resonance may move from the identified one in service (load,
+#: position, temperature, wear), as a fraction; the design must hold over it.
+DEFAULT_ALLOWANCE = 0.05
+
+
+def design_interval(ident: Mapping[str, Any], allowance: float) -> tuple[float, float]:
+    """The resonance interval a design must hold over, Hz.
+
+    The identification's 95 % interval is only the measurement's uncertainty
+    (often +-0.3 %); a compensator placed on it alone falls off its stability
+    cliff when the resonance moves a few per cent in service. So the interval
+    is widened to at least +-``allowance`` around the identified resonance.
+    """
+    f = float(ident["resonance_hz"])
+    lo, hi = _ci(ident) or (f, f)
+    return (min(lo, f * (1.0 - allowance)), max(hi, f * (1.0 + allowance)))
+
+
 def _same(old: float, new: float) -> bool:
     # REAL32 objects keep about 7 digits.
     return math.isclose(old, new, rel_tol=2e-6, abs_tol=1e-9)
@@ -385,18 +403,29 @@ def run_apply(
     store: bool = False,
     dry_run: bool = False,
     notch_zeta_p: float = 0.5,
+    allowance: float = DEFAULT_ALLOWANCE,
+    robust_fir: bool = True,
 ) -> dict[str, Any]:
-    """Design the compensator for the identified model and write it into the drive."""
+    """Design the compensator for the identified model and write it into the drive.
+
+    ``auto`` compares none, FIR and notch by the largest speed-loop gain that keeps
+    8 dB / 45 deg over the whole design interval (:func:`design_interval`): a bare
+    stability limit says nothing of how well the resonance is damped below it.
+    ``robust_fir`` biases the FIR delay to the safe side of its stability cliff.
+    """
     model = model_from_result(ident)
     loop = loop_structure(drive)
     gains = present_gains(drive)
+    interval = design_interval(ident, allowance)
     choice = choose_compensator(
-        mode,
+        mode,  # type: ignore[arg-type]  # click restricts it to the four modes
         model,
         loop,
         gains,
-        _ci(ident),  # type: ignore[arg-type]
+        interval,
         notch_zeta_p=notch_zeta_p,
+        robust_fir=robust_fir,
+        criterion="tuned_gain",
     )
     comp = choice.compensator
     wanted = compensator_writes(comp)
@@ -442,6 +471,8 @@ def run_apply(
         "stored": False,
         "dry_run": dry_run,
         "reason": choice.reason,
+        "design_interval_hz": list(interval),
+        "robust_fir": robust_fir,
         "comparison": [
             {
                 "compensator": r.kind,
@@ -700,13 +731,22 @@ def run_raise_gain(
     ident: Mapping[str, Any],
     opts: VerifyOptions,
     store: bool = False,
+    allowance: float = DEFAULT_ALLOWANCE,
 ) -> dict[str, Any]:
-    """Set the largest speed-loop gains that keep the margins, with the active compensator."""
+    """Set the largest speed-loop gains that keep the margins over the design interval,
+    with the active compensator."""
     model = model_from_result(ident)
     loop = loop_structure(drive)
     before = present_gains(drive)
     comp = active_compensator(drive, loop)
-    new = tune_gains(model, loop, comp, min_gm_db=opts.min_gm_db, min_pm_deg=opts.min_pm_deg)
+    new = tune_gains(
+        model,
+        loop,
+        comp,
+        min_gm_db=opts.min_gm_db,
+        min_pm_deg=opts.min_pm_deg,
+        resonance_ci_hz=design_interval(ident, allowance),
+    )
     bw_before = bandwidth(model, loop, before, comp)
     bw_after = bandwidth(model, loop, new, comp)
     backup = snapshot(drive)

@@ -67,11 +67,11 @@ def peak_pick(cap, seeds: int):
 
 
 def ringdown(params: TwoMassParams, duration_s: float, seeds: int, noise: float = 0.05):
-    """(resonance_hz, zeta) per seed from a torque pulse in the closed loop (measured speed)."""
-    kp, ki, _ = speed_loop_gains(params)
+    """(resonance_hz, zeta) per seed from a torque pulse in torque mode (open loop; a running
+    speed loop would move the mode it rings with), measured speed, quantised and noisy."""
     n_pre = 50
-    shot = pulse(3.0, DT, duration_s + n_pre * DT, 0.002, delay_s=n_pre * DT)
-    cap = simulate(params, shot.samples, seeds=seeds, gains=(kp, ki), noise_rad_s=noise, seed=5)
+    shot = pulse(1.0, DT, duration_s + n_pre * DT, 0.002, delay_s=n_pre * DT)
+    cap = simulate(params, shot.samples, seeds=seeds, closed_loop=False, noise_rad_s=noise, seed=5)
     out = []
     for s in range(seeds):
         try:
@@ -123,7 +123,9 @@ def test_accuracy_matrix() -> None:
 def test_error_against_length_and_noise() -> None:
     seeds = 3
     p = plant(156.0, 0.0056, 1.41)
-    print("\nplant 156 Hz, zeta 0.0056, Rr 1.41; median |error| over 3 seeds, % (f / zeta)")
+    print("\nplant 156 Hz, zeta 0.0056, Rr 1.41; median |error| over 3 seeds, % (f / zeta);")
+    print("model fit and FRF peak: closed loop, PRBS 1 N m; ring-down: 1 N m x 2 ms pulse in")
+    print("torque mode. nan: every seed refused (too short / too noisy)")
     print(" length_s | model fit      | FRF peak       | ring-down")
     for duration in (0.5, 1.0, 2.0, 4.0, 8.0):
         fits, cap = model_fit(p, duration, seeds)

@@ -4,12 +4,13 @@ Run: ``pytest tests/benchmarks/bench_margins.py -o python_files='bench_*.py' -s`
 
 Prints, for the paper plant (157.6 Hz), the soft belt (40 Hz, Jl/Jm = 4) and
 the stiff coupling (300 Hz), motor- and load-side feedback, and each
-compensator (none, FIR with the interpolated delay T_osc/2, FIR with the
-whole-sample delay design_fir picks for a rounding drive, matched notch with
-pole damping 0.5): the largest stable relative gain G of a P controller at
-the identified resonance, its worst case over -10..+10 % and -25..+25 % of
-the real resonance, and the speed-loop gain and bandwidth tune_gains finds
-for GM >= 8 dB, PM >= 45 deg. Also the time one stability limit takes.
+compensator (none, FIR with the interpolated delay T_osc/2, the robust
+interpolated FIR of design_fir(robust=True), FIR with the whole-sample delay
+design_fir picks for a rounding drive, matched notch with pole damping 0.5):
+the largest stable relative gain G of a P controller at the identified
+resonance, its worst case over -10..+10 % and -25..+25 % of the real
+resonance, and the speed-loop gain and bandwidth tune_gains finds for
+GM >= 8 dB, PM >= 45 deg. Also the time one stability limit takes.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def _compensators(model: TwoMassParams, loop: LoopStructure) -> dict[str, Compen
     return {
         "none": None,
         "fir interp": design_fir(model, loop).compensator,
+        "fir robust": design_fir(model, loop, robust=True).compensator,
         f"fir n={whole.compensator.delay_samples:.0f}": whole.compensator,
         "notch 0.5": design_notch(model, loop, zeta_p=0.5),
     }

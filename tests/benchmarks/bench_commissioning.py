@@ -1,0 +1,85 @@
+"""Wall time of the main job and of an offline identification of one hour of data.
+
+Run: pytest tests/benchmarks/bench_commissioning.py -o python_files='bench_*.py' -s
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from drivers.capture import Capture
+from drivers.cia402 import open_drive
+from tuner import analysis
+from tuner.archive import RunWriter
+from tuner.session import IdentifyOptions, capture_arrays, make_excitation
+
+TUNE_TARGET_S = 20.0
+
+
+def test_tune_sim_wall_time(tmp_path: Path) -> None:
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "tuner", "tune", "--sim", "--json",
+         "--archive", str(tmp_path / "runs")],
+        capture_output=True, text=True, timeout=600,
+    )
+    wall_s = time.perf_counter() - start
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    print(f"\nservotune tune --sim: {wall_s:.1f} s wall (target < {TUNE_TARGET_S:.0f} s); "
+          f"resonance {out['identify']['resonance_hz']:.2f} Hz, "
+          f"compensator {out['apply']['compensator']}, passed {out['verify']['passed']}")
+    assert wall_s < TUNE_TARGET_S
+
+
+def _hour_capture(tmp_path: Path) -> Path:
+    """A one-hour 1 kHz capture: 60 s of PRBS-excited speed loop on the virtual drive, tiled."""
+    opts = IdentifyOptions(duration_s=60.0)
+    with open_drive(sim=True) as drive:
+        period = drive.sample_period_s
+        signal = make_excitation(opts, period, 0.05 * drive.rated_torque_nm)
+        with drive.experiment("velocity") as ex:
+            minute = ex.run(target_velocity_rad_s=2.0, torque_offset_nm=signal)
+    arrays = capture_arrays(minute)
+    tiled = {k: np.tile(v, 60) for k, v in arrays.items()}
+    tiled["t_s"] = np.arange(tiled["t_s"].size) * period
+    with RunWriter.create(tmp_path / "runs", "identify", 1, ["bench"]) as run:
+        run.write_capture("identify", tiled, period,
+                          meta={"settle_samples": 0, "feedback": "motor", "open_loop": False})
+        return run.path
+
+
+def test_identify_from_run_on_one_hour_of_data(tmp_path: Path) -> None:
+    path = _hour_capture(tmp_path)
+    size_mb = path.stat().st_size / 1e6
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "tuner", "identify", "--from-run", str(path), "--json",
+         "--archive", str(tmp_path / "runs")],
+        capture_output=True, text=True, timeout=900,
+    )
+    wall_s = time.perf_counter() - start
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    print(f"\nidentify --from-run, 1 h of 1 kHz data ({size_mb:.0f} MB run file): "
+          f"{wall_s:.1f} s wall; resonance {out['resonance_hz']:.3f} Hz")
+    # The analysis alone, in this process, with its peak memory.
+    from tuner.archive_read import read_run
+
+    cap = read_run(path).captures["identify"]
+    capture = Capture.from_dict({**cap.signals, "sample_period_s": cap.sample_period_s,
+                                 "mode": "velocity"})
+    tracemalloc.start()
+    start = time.perf_counter()
+    analysis.identify_records([capture], feedback="motor")
+    analysis_s = time.perf_counter() - start
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    print(f"identification of 1 h in-process: {analysis_s:.1f} s, peak {peak / 1e6:.0f} MB")
