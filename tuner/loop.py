@@ -32,6 +32,7 @@ The loop (the virtual drive implements exactly this, issue 3)::
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import Any, Literal, Protocol
@@ -208,8 +209,13 @@ def plant_state_space(model: TwoMassParams, loop: LoopStructure) -> StateSpace:
     return A, B, C, np.zeros((1, 1))
 
 
+@functools.lru_cache(maxsize=256)
 def discrete_plant(model: TwoMassParams, loop: LoopStructure) -> StateSpace:
-    """ZOH{lag(s) * plant(s)} at the control period (exact, by the matrix exponential)."""
+    """ZOH{lag(s) * plant(s)} at the control period (exact, by the matrix exponential).
+
+    Cached: gain scans and compensator comparisons reuse one model many times.
+    The arrays are read-only.
+    """
     if loop.is_continuous:
         raise DesignError("discrete_plant needs a control period > 0")
     A, B, C, D = plant_state_space(model, loop)
@@ -218,7 +224,10 @@ def discrete_plant(model: TwoMassParams, loop: LoopStructure) -> StateSpace:
     aug[:n, :n] = A
     aug[:n, n:] = B
     phi = scipy.linalg.expm(aug * loop.control_period_s)
-    return phi[:n, :n], phi[:n, n:], C, D
+    out = (phi[:n, :n].copy(), phi[:n, n:].copy(), C, D)
+    for array in out:
+        array.setflags(write=False)
+    return out
 
 
 def series(first: StateSpace, second: StateSpace) -> StateSpace:

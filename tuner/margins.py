@@ -44,6 +44,7 @@ Definitions
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -204,6 +205,20 @@ def frequency_grid(model: TwoMassParams, loop: LoopStructure) -> FloatArray:
     return np.logspace(math.log10(f_lo), math.log10(f_hi), n)
 
 
+@functools.lru_cache(maxsize=256)
+def _plant_on_grid(model: TwoMassParams, loop: LoopStructure) -> tuple[FloatArray, ComplexArray]:
+    """The grid of :func:`frequency_grid` and the plant's response on it (read-only, cached).
+
+    The plant depends on the model and loop only, not on the gains or the
+    compensator a scan varies.
+    """
+    f = frequency_grid(model, loop)
+    plant = open_loop(model, loop, SpeedGains(kp=1.0)).plant_response(f)
+    f.setflags(write=False)
+    plant.setflags(write=False)
+    return f, plant
+
+
 def _scalar(loop_fn: OpenLoop, f: float) -> complex:
     return complex(loop_fn(np.array([f]))[0])
 
@@ -235,8 +250,8 @@ def _model_crossings(
     ol: OpenLoop, with_gain_crossings: bool = True
 ) -> tuple[list[Crossing], list[Crossing]]:
     """All phase and gain crossings of a model loop, refined by root finding."""
-    f = frequency_grid(ol.model, ol.loop)
-    L = ol(f)
+    f, plant = _plant_on_grid(ol.model, ol.loop)
+    L = ol.controller_response(f) * plant
     phase: list[Crossing] = []
     gain: list[Crossing] = []
     im = L.imag
