@@ -38,11 +38,24 @@ class SpeedLoop:
         Integral gain Ki, N m/rad.
     control_period_s : float
         Period the controller runs at inside the drive, s.
+    compensator_num, compensator_den : tuple of float
+        The drive's series compensator on the PI output, b0 + b1 z^-1 + ... over
+        1 + a1 z^-1 + ... at the control period (FIR taps, or a notch's
+        (K3, -K4, K5) over (1, -K1, K2)); ``(1.0,)``/``(1.0,)`` for none. A
+        compensator active during the experiment is part of the loop the fit
+        models, like the PI.
     """
 
     kp_nm_s_rad: float
     ki_nm_rad: float
     control_period_s: float = 125e-6
+    compensator_num: tuple[float, ...] = (1.0,)
+    compensator_den: tuple[float, ...] = (1.0,)
+
+    @property
+    def has_compensator(self) -> bool:
+        """True unless the series stage is the identity."""
+        return tuple(self.compensator_num) != (1.0,) or tuple(self.compensator_den) != (1.0,)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.kp_nm_s_rad) and self.kp_nm_s_rad >= 0.0):
@@ -51,6 +64,8 @@ class SpeedLoop:
             raise ValueError(f"ki must be non-negative, got {self.ki_nm_rad!r}")
         if not (math.isfinite(self.control_period_s) and self.control_period_s > 0.0):
             raise ValueError(f"control period must be positive, got {self.control_period_s!r}")
+        if not self.compensator_num or not self.compensator_den or self.compensator_den[0] == 0:
+            raise ValueError("the compensator needs a numerator and a monic-able denominator")
 
 
 def plant_tf(
@@ -88,6 +103,23 @@ def direct_response(
     return np.asarray(h, dtype=np.complex128), np.asarray(dend, dtype=np.float64)
 
 
+def _compensator_ss(loop: SpeedLoop) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """State space (A, B, C, D) of the series compensator at the control period."""
+    if not loop.has_compensator:
+        return np.zeros((0, 0)), np.zeros(0), np.zeros(0), 1.0
+    b = np.asarray(loop.compensator_num, dtype=float)
+    a = np.asarray(loop.compensator_den, dtype=float)
+    b, a = b / a[0], a / a[0]
+    order = max(b.size, a.size) - 1
+    if order == 0:
+        return np.zeros((0, 0)), np.zeros(0), np.zeros(0), float(b[0])
+    # Coefficients in z^-1, padded to one length, are the same polynomials in z.
+    num = np.pad(b, (0, order + 1 - b.size))
+    den = np.pad(a, (0, order + 1 - a.size))
+    ac, bc, cc, dc = sps.tf2ss(num, den)
+    return ac, bc[:, 0], cc[0], float(dc[0, 0])
+
+
 def lifted_response(
     num: FloatArray,
     den: FloatArray,
@@ -114,23 +146,42 @@ def lifted_response(
     ad, bd = e[:n, :n], e[:n, n]
     c = c[0]
     kp, ki_t = loop.kp_nm_s_rad, loop.ki_nm_rad * h
-    # State [x, s]: s is the integral sum of the incremental PI; err = -c x.
-    m = np.zeros((n + 1, n + 1))
-    m[:n, :n] = ad - np.outer(bd, (kp + ki_t) * c)
-    m[:n, n] = bd
-    m[n, :n] = -ki_t * c
-    m[n, n] = 1.0
-    nd = np.concatenate([bd, [0.0]])
-    phi = np.eye(n + 1)
-    gamma = np.zeros(n + 1)
+    ac, bc, cc, dc = _compensator_ss(loop)
+    q = ac.shape[0]
+    # State [x, q, s]: plant, compensator, integral sum of the incremental PI.
+    # PI output v = -(kp + ki T) c x + s; torque u = cc q + dc v + d; err = -c x.
+    kc = (kp + ki_t) * c
+    m = np.zeros((n + q + 1, n + q + 1))
+    m[:n, :n] = ad - dc * np.outer(bd, kc)
+    m[:n, n : n + q] = np.outer(bd, cc)
+    m[:n, -1] = dc * bd
+    m[n : n + q, :n] = -np.outer(bc, kc)
+    m[n : n + q, n : n + q] = ac
+    m[n : n + q, -1] = bc
+    m[-1, :n] = -ki_t * c
+    m[-1, -1] = 1.0
+    nd = np.concatenate([bd, np.zeros(q + 1)])
+    phi = np.eye(n + q + 1)
+    gamma = np.zeros(n + q + 1)
     for _ in range(sub):
         gamma = m @ gamma + nd
         phi = m @ phi
-    c_y = np.concatenate([c, [0.0]])
-    c_u = np.concatenate([-(kp + ki_t) * c, [1.0]])
+    c_y = np.concatenate([c, np.zeros(q + 1)])
+    c_u = np.concatenate([-dc * kc, cc, [dc]])
+    z = np.exp(2j * math.pi * freq_hz * sample_period_s)
+    if q:
+        # A delay line makes phi defective (nilpotent blocks): solve instead of diagonalising.
+        size = n + q + 1
+        mats = z[:, None, None] * np.eye(size)[None] - phi[None]
+        x = np.linalg.solve(mats, np.broadcast_to(gamma.astype(complex), (z.size, size))[..., None])
+        x = x[..., 0]
+        return (
+            np.asarray(x @ c_y, dtype=np.complex128),
+            np.asarray(x @ c_u + 1.0, dtype=np.complex128),
+            np.asarray(np.real(np.poly(phi)), dtype=np.float64),
+        )
     lam, vec = np.linalg.eig(phi)
     w = np.linalg.solve(vec, gamma.astype(complex))
-    z = np.exp(2j * math.pi * freq_hz * sample_period_s)
     inv = 1.0 / (z[:, None] - lam[None, :])
     t_dy = inv @ ((c_y @ vec) * w)
     t_du = inv @ ((c_u @ vec) * w) + 1.0

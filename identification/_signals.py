@@ -60,11 +60,3 @@ def check_not_saturated(signal: FloatArray, name: str, max_fraction: float = 0.0
             f"{name} sits at its limit in {at_limit} of {signal.size} samples (saturated); "
             "reduce the excitation amplitude"
         )
-
-
-def detrend_linear(signal: FloatArray) -> FloatArray:
-    """``signal`` minus its least-squares straight line (removes setpoint speed and drift)."""
-    n = signal.size
-    t = np.arange(n, dtype=np.float64) - 0.5 * (n - 1)
-    slope = float(np.dot(t, signal - signal.mean()) / np.dot(t, t))
-    return np.asarray(signal - signal.mean() - slope * t, dtype=np.float64)

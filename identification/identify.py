@@ -111,6 +111,17 @@ class Identification:
         return self.model.t_osc_ci_s
 
 
+def _line_spectrum(excitation: np.ndarray) -> bool:
+    """Whether the excitation repeats itself within the record (a multisine, a short PRBS)."""
+    x = excitation - excitation.mean()
+    n = x.size
+    spec = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(np.abs(spec) ** 2)[: n // 2 + 1]
+    overlap = n - np.arange(n // 2 + 1)
+    normalised = acf / (overlap * float(np.mean(x**2)))
+    return bool(n >= 64 and np.max(normalised[32:]) > 0.95)
+
+
 def _convincing(model: TwoMassFit) -> bool:
     """Whether a mode found by a blind model search is real rather than fitted noise."""
     f_low, f_high = model.resonance_ci_hz
@@ -198,6 +209,11 @@ def identify(
             )
     else:
         plant_frf, open_loop = estimate_frf(u, y, dt, resolution_hz=resolution_hz), None
+    if _line_spectrum(d if closed and d is not None else u):
+        notes.append(
+            "periodic excitation: the quantised speed repeats with it, so the damping interval "
+            "may be too narrow; prefer a PRBS longer than the record or a chirp"
+        )
     try:
         modes = find_resonances(plant_frf, band_hz=band, coherence_min=coherence_min)
     except NoResonanceError:

@@ -16,17 +16,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from drivers.capture import Capture
-from identification._models import SpeedLoop
 from identification.csvdata import read_capture_csv
 from identification.errors import IdentificationError, NoResonanceError
-from identification.frf import Frf, closed_loop_frf, estimate_frf
-from identification.resonance import (
-    find_antiresonances,
-    find_resonances,
-    fit_ringdown,
-    rigid_body_inertia,
-)
-from identification.twomass import ModalGuess, TwoMassParams, fit_two_mass_records
+from identification.frf import Frf, closed_loop_frf
+from identification.identify import identify
+from identification.resonance import fit_ringdown
+from identification.twomass import SpeedLoop, TwoMassParams
+from tuner.compensators import FirCompensator, NotchCompensator
 from tuner.loop import Compensator, LoopStructure, SpeedGains, open_loop
 from tuner.margins import margins_from_frf
 from tuner.metrics import deembed_open_loop
@@ -100,6 +96,89 @@ def _fill(x: np.ndarray, ok: np.ndarray) -> np.ndarray:
     np.maximum.accumulate(idx, out=idx)
     out = np.asarray(x, dtype=float)[idx]
     return np.nan_to_num(out)
+
+
+def model_as_measured(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    comp: Compensator,
+    freq_hz: ArrayLike,
+    sample_period_s: float,
+) -> np.ndarray:
+    """The open loop the host measures of the model: L_m = S_dd/S_du - 1 at the SYNC period.
+
+    The drive runs the loop r = sample_period / control_period times faster; the
+    host holds the injected torque for r control periods and reads every r-th
+    torque demand, so the measured sensitivity is the average of the r aliases
+    S(f_m) H(f_m) / r, with H the r-sample hold (exact, no approximation).
+    """
+    f = np.asarray(freq_hz, dtype=float)
+    r = max(1, round(sample_period_s / loop.control_period_s))
+    ol = open_loop(model, loop, gains, comp)
+    taps = np.arange(r)
+    sens = np.zeros(f.size, dtype=complex)
+    for m in range(r):
+        fm = f + m / sample_period_s
+        hold = np.exp(-2j * math.pi * np.outer(fm, taps) * loop.control_period_s).sum(axis=1)
+        sens += hold / (1.0 + ol(fm)) / r
+    return np.asarray(1.0 / sens - 1.0, dtype=np.complex128)
+
+
+def model_agreement(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    comp: Compensator,
+    measured: Mapping[str, Any],
+    sample_period_s: float,
+) -> dict[str, float]:
+    """Margins of the model seen the way the host sees the drive, for a like-for-like check.
+
+    The model's as-measured loop (:func:`model_as_measured`) goes through the same
+    hold correction and coherence mask as the measurement, so a difference in the
+    margins is a difference between model and drive, not a sampling artefact.
+    """
+    freq, _, coherence = frf_from_dict(measured["frf"])
+    predicted = deembed_open_loop(
+        freq, model_as_measured(model, loop, gains, comp, freq, sample_period_s), sample_period_s
+    )
+    usable = freq <= 0.8 * 0.5 / sample_period_s
+    mask = np.where(usable, coherence if coherence is not None else 1.0, 0.0)
+    m = margins_from_frf(freq, predicted, mask, OPEN_LOOP_COHERENCE_MIN)
+    return {
+        "gain_margin_db": m.gain_margin_db,
+        "gain_margin_hz": m.gm_freq_hz,
+        "phase_margin_deg": m.phase_margin_deg,
+        "phase_margin_hz": m.pm_freq_hz,
+    }
+
+
+def speed_quantum(speed_rad_s: ArrayLike) -> float | None:
+    """The speed sensor's resolution as seen in the data, rad/s (None if not on a lattice).
+
+    A drive reports speed in steps of its sensor's resolution; the host learns it
+    from the values, not from the drive's configuration.
+    """
+    y = np.asarray(speed_rad_s, dtype=float)
+    levels = np.unique(np.round(y[np.isfinite(y)], 9))
+    if levels.size < 3:
+        return None
+    steps = np.diff(levels)
+    q = float(np.min(steps))
+    if q <= 0.0 or np.any(np.abs(steps / q - np.round(steps / q)) > 0.02):
+        return None
+    return q
+
+
+def band_rms(signal: ArrayLike, sample_period_s: float, band_hz: tuple[float, float]) -> float:
+    """RMS of the part of ``signal`` inside ``band_hz`` (mean removed), signal unit."""
+    x = np.asarray(signal, dtype=float)
+    x = x[np.isfinite(x)]
+    spectrum = np.fft.rfft(x - x.mean())
+    freq = np.fft.rfftfreq(x.size, sample_period_s)
+    keep = (freq >= band_hz[0]) & (freq <= band_hz[1])
+    return float(math.sqrt(2.0 * np.sum(np.abs(spectrum[keep]) ** 2)) / x.size)
 
 
 def margins_agree(model_db: float, measured_db: float, tolerance_db: float) -> bool:
@@ -192,6 +271,18 @@ def _records(records: list[Capture], skip: int) -> tuple[np.ndarray, np.ndarray,
     return d, u, y, records[0].sample_period_s
 
 
+def compensator_coefficients(
+    comp: Compensator | None,
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """A compensator as (numerator, denominator) in z^-1 at the control period."""
+    if isinstance(comp, FirCompensator):
+        return tuple(float(x) for x in comp.taps()), (1.0,)
+    if isinstance(comp, NotchCompensator):
+        k1, k2, k3, k4, k5 = comp.coefficients
+        return (k3, -k4, k5), (1.0, -k1, k2)
+    return (1.0,), (1.0,)
+
+
 def identify_records(
     records: list[Capture],
     *,
@@ -202,6 +293,7 @@ def identify_records(
     excitation: str | None = None,
     gains: SpeedGains | None = None,
     loop: LoopStructure | None = None,
+    compensator: Compensator | None = None,
 ) -> dict[str, Any]:
     """Resonance, modes and two-mass model of one or more excitation records.
 
@@ -217,56 +309,37 @@ def identify_records(
         Torque-mode records (the torque demand is the excitation).
     excitation : str, optional
         Kind of excitation; a ``"step"`` also gets a ring-down fit.
-    gains, loop : optional
-        The speed loop during the experiment (closed loop: the fit models it).
+    gains, loop, compensator : optional
+        The speed loop during the experiment and the series compensator active
+        in it (closed loop: the fit models them).
     """
     d, u, y, period = _records(records, skip)
-    frf = estimate_frf(u, y, period) if open_loop else closed_loop_frf(d, u, y, period).plant
-    try:
-        modes = find_resonances(frf, band_hz=band_hz)
-    except NoResonanceError:
-        lo, hi = band_hz or (float(frf.freq_hz[0]), float(frf.freq_hz[-1]))
-        raise NoResonanceError(
-            f"no resonance between {lo:.0f} and {hi:.0f} Hz: the axis looks rigid in that band "
-            "(nothing to compensate), or excite more strongly (--amplitude) or longer "
-            "(--duration)"
-        ) from None
-    try:
-        antis = find_antiresonances(frf, band_hz=band_hz)
-    except IdentificationError:
-        antis = []
-    dominant = modes[0]
-    j_total = rigid_body_inertia(frf)
-    ratio = math.sqrt(2.0)
-    below = [a for a in antis if a.frequency_hz < dominant.frequency_hz]
-    if feedback == "motor" and below:
-        ratio = max(1.02, dominant.frequency_hz / below[0].frequency_hz)
-    guess = ModalGuess(
-        j_total=j_total,
-        resonance_hz=dominant.frequency_hz,
-        zeta_p=min(max(dominant.zeta, 0.002), 0.2),
-        resonance_ratio=ratio,
-    )
     speed_loop = None
-    lag = None
-    if loop is not None:
-        lag = loop.current_loop_pole_rad_s
-        if gains is not None and not open_loop:
-            speed_loop = SpeedLoop(gains.kp, gains.ki, loop.control_period_s)
-    fit = fit_two_mass_records(
-        u,
-        y,
-        period,
-        initial=guess,
-        feedback=feedback,
-        injected_nm=None if open_loop else d,
-        speed_loop=speed_loop,
-        band_hz=band_hz,
-        lag_pole_rad_s=lag,
-    )
+    if loop is not None and gains is not None and not open_loop:
+        num, den = compensator_coefficients(compensator)
+        speed_loop = SpeedLoop(
+            gains.kp, gains.ki, loop.control_period_s, compensator_num=num, compensator_den=den
+        )
+    try:
+        found = identify(
+            u,
+            y,
+            period,
+            injected_nm=None if open_loop else d,
+            feedback=feedback,
+            speed_loop=speed_loop,
+            band_hz=band_hz,
+            lag_pole_rad_s=loop.current_loop_pole_rad_s if loop is not None else None,
+        )
+    except NoResonanceError as exc:
+        raise NoResonanceError(
+            f"{exc}: the axis looks rigid there (nothing to compensate), or excite more "
+            "strongly (--amplitude) or longer (--duration)"
+        ) from None
+    fit = found.model
     p = fit.params
-    warnings = list(fit.warnings)
-    i_peak = int(np.argmin(np.abs(frf.freq_hz - fit.resonance_hz)))
+    frf = found.plant_frf
+    warnings = list(found.warnings)
     result: dict[str, Any] = {
         "resonance_hz": fit.resonance_hz,
         "resonance_ci_hz": list(fit.resonance_ci_hz),
@@ -277,7 +350,7 @@ def identify_records(
         "t_osc_s": fit.t_osc_s,
         "t_osc_ci_s": list(fit.t_osc_ci_s),
         "resonance_ratio": fit.resonance_ratio,
-        "coherence": float(frf.coherence[i_peak]),
+        "coherence": found.coherence_at_resonance,
         "modes": [
             {
                 "hz": m.frequency_hz,
@@ -285,20 +358,21 @@ def identify_records(
                 "prominence_db": m.prominence_db,
                 "damping_resolved": m.damping_resolved,
             }
-            for m in modes
+            for m in found.modes
         ],
-        "antiresonances": [{"hz": m.frequency_hz, "damping": m.zeta} for m in antis],
+        "antiresonances": [{"hz": m.frequency_hz, "damping": m.zeta} for m in found.antiresonances],
         "model": {"jm": p.jm, "jl": p.jl, "ks": p.ks, "kv": p.kv},
         "j_total": fit.j_total,
         "delay_s": fit.delay_s,
         "feedback": feedback,
+        "closed_loop": found.closed_loop,
         "sample_period_s": period,
         "samples": int(d.size),
         "frf": frf_of(frf),
         "model_frf": frf_dict(frf.freq_hz, fit.response(frf.freq_hz)),
         "warnings": warnings,
     }
-    if excitation == "step" and not open_loop:
+    if excitation == "step":
         try:
             ring = fit_ringdown(y, period, band_hz=band_hz)
             result["ringdown"] = {

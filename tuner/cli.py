@@ -5,6 +5,11 @@ library and print. Errors are mapped to exit codes in :mod:`tuner.errors`.
 from __future__ import annotations
 
 import os
+
+# The identification fits do thousands of tiny matrix operations: a multi-threaded
+# BLAS makes each of them many times slower. Set before numpy is first imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import signal
 import sys
 import traceback

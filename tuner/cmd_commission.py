@@ -316,6 +316,8 @@ def _show_verify(r: Mapping[str, Any]) -> None:
                 f"residual {r['load_step']['residual_amplitude']:.3g} rad/s",
             )
         )
+    for w in r.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
     failed = [k for k, ok in r["checks"].items() if not ok]
     rows.append(("result", "PASSED" if r["passed"] else "FAILED: " + ", ".join(failed)))
     emit_table(rows, "verify:")

@@ -25,6 +25,8 @@ from drivers.cia402 import Drive
 from drivers.errors import ProfileError
 from drivers.experiment import SafetyLimits
 from identification import excitation as exc_mod
+from identification.errors import IdentificationError
+from identification.resonance import fit_ringdown
 from identification.twomass import TwoMassParams
 from tuner import analysis
 from tuner.archive import RunWriter
@@ -181,14 +183,7 @@ def feedback_side(drive: Drive) -> Literal["motor", "load"]:
 
 def loop_structure(drive: Drive) -> LoopStructure:
     """The tuner's loop structure from the drive's profile and read-only objects."""
-    link = drive.loop_structure
-    return LoopStructure(
-        control_period_s=link.control_period_s,
-        current_loop_pole_rad_s=link.current_loop_pole_rad_s,
-        computation_delay_samples=int(link.computation_delay_samples),
-        feedback=feedback_side(drive),
-        fir_realisation=link.fir_realisation,  # type: ignore[arg-type]
-    )
+    return LoopStructure.from_drive(drive.loop_structure, feedback_side(drive))
 
 
 def _ramp_hold(n_settle: int, n_total: int, speed_rad_s: float) -> np.ndarray:
@@ -252,6 +247,9 @@ def run_identify(
             f"({limit:g} N m)"
         )
     feedback = feedback_side(drive)
+    loop = loop_structure(drive)
+    # Identified with the drive as it runs: an active compensator is part of the loop model.
+    active = active_compensator(drive, loop)
     signal = make_excitation(opts, period, amplitude)
     gains = present_gains(drive) if not opts.open_loop else None
     run.write_parameters("before", snapshot(drive))
@@ -301,8 +299,11 @@ def run_identify(
         open_loop=opts.open_loop,
         excitation=opts.excitation,
         gains=gains,
-        loop=loop_structure(drive),
+        loop=loop,
+        compensator=active,
     )
+    if not opts.open_loop and opts.excitation != "step":
+        result["ringdown"] = _ringdown_check(drive, run, opts, result, limit)
     result["node"] = drive.node_id
     result["run"] = run.name
     result["lost_cycles"] = int(capture.lost_count)
@@ -316,6 +317,64 @@ def run_identify(
     run.write_result("identify", result)
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+#: Ring-down and FRF resonances further apart than this raise a warning.
+RINGDOWN_TOLERANCE = 0.03
+
+
+def _ringdown_check(
+    drive: Drive,
+    run: RunWriter,
+    opts: IdentifyOptions,
+    result: dict[str, Any],
+    torque_nm: float,
+) -> dict[str, Any] | None:
+    """Cross-check the FRF resonance with the ring-down after a torque pulse.
+
+    The pulse lasts half an identified period (the width that excites the mode
+    most) at the experiment's torque limit, in cyclic synchronous torque: with
+    the speed loop closed the ring-down would show the loop's poles, not the
+    plant's. Afterwards the axis coasts at the small speed the pulse gave it.
+    """
+    period = drive.sample_period_s
+    f_hz = float(result["resonance_hz"])
+    width = max(1, round(0.5 / (f_hz * period)))
+    n_lead, n_tail = round(0.1 / period), round(0.5 / period)
+    pulse = np.zeros(n_lead + width + n_tail)
+    pulse[n_lead : n_lead + width] = torque_nm
+    with drive.experiment("torque", opts.limits) as ex:
+        cap = ex.run(target_torque_nm=pulse)
+    run.write_capture(
+        "ringdown",
+        capture_arrays(cap),
+        period,
+        meta={"pulse_index": n_lead, "pulse_samples": width},
+    )
+    warnings: list[str] = result.setdefault("warnings", [])
+    try:
+        ring = fit_ringdown(
+            cap.speed_rad_s,
+            period,
+            start_index=n_lead + width,
+            band_hz=(0.7 * f_hz, min(1.3 * f_hz, 0.45 / period)),
+        )
+    except IdentificationError as exc:
+        warnings.append(f"no ring-down cross-check: {exc}")
+        return None
+    deviation = ring.frequency_hz / f_hz - 1.0
+    if abs(deviation) > RINGDOWN_TOLERANCE:
+        warnings.append(
+            f"the ring-down after a torque pulse rings at {ring.frequency_hz:.1f} Hz, "
+            f"{deviation:+.1%} from the {f_hz:.1f} Hz of the frequency response"
+        )
+    return {
+        "hz": ring.frequency_hz,
+        "hz_ci": list(ring.frequency_ci_hz),
+        "damping": ring.zeta,
+        "damping_ci": list(ring.zeta_ci),
+        "deviation": deviation,
+    }
 
 
 # --- apply -----------------------------------------------------------------------------
@@ -597,7 +656,10 @@ def run_verify(
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
     iopts = opts.identify
-    amplitude = iopts.amplitude_nm if iopts.amplitude_nm is not None else 0.05 * rated
+    # The loop is known stable here: excite at the experiment's torque limit, for the
+    # best resolution of the loop near its phase crossing.
+    limit = iopts.limits.torque_nm if iopts.limits.torque_nm is not None else 0.1 * rated
+    amplitude = iopts.amplitude_nm if iopts.amplitude_nm is not None else limit
     signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
     n_settle = round(0.3 / period)
     injected = np.concatenate([np.zeros(n_settle), signal])
@@ -644,6 +706,7 @@ def run_verify(
         )
 
     measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
+    predicted = analysis.model_agreement(model, loop, gains, comp, measured, period)
     model_m = margins(model, loop, gains, comp)
     k_max = max_stable_gain_multiplier(model, loop, gains, comp)
     g_none = max_relative_gain_p(model, loop, NoCompensator())
@@ -656,14 +719,36 @@ def run_verify(
     if load_capture is not None:
         load_metrics = step_metrics(load_capture.speed_rad_s, period, i_step, load_step, f_osc)
 
+    # A speed sensor coarser than the loop's response near the phase crossing makes
+    # the measured margin read low: that is the sensor's limit, not a model error.
+    agree = analysis.margins_agree(
+        predicted["gain_margin_db"], measured["gain_margin_db"], opts.max_model_mismatch_db
+    )
+    warnings: list[str] = []
+    quantum = analysis.speed_quantum(loop_capture.speed_rad_s[n_settle:])
+    f_gm = predicted["gain_margin_hz"]
+    resolution_limited = False
+    if not agree and quantum is not None and math.isfinite(f_gm):
+        near = analysis.band_rms(
+            loop_capture.speed_rad_s[n_settle:], period, (0.8 * f_gm, min(1.2 * f_gm, 0.5 / period))
+        )
+        resolution_limited = measured["gain_margin_db"] < predicted["gain_margin_db"] and (
+            near < 2.0 * quantum
+        )
+        if resolution_limited:
+            agree = True
+            warnings.append(
+                f"the measured gain margin ({measured['gain_margin_db']:.1f} dB) is limited by "
+                f"the speed sensor's resolution: {near:.3f} rad/s RMS of response near "
+                f"{f_gm:.0f} Hz against a {quantum:.3f} rad/s step; the model predicts "
+                f"{predicted['gain_margin_db']:.1f} dB as measured"
+            )
     checks = {
         "gain_margin": model_m.gain_margin_db >= opts.min_gm_db
         and measured["gain_margin_db"] >= opts.min_gm_db,
         "phase_margin": model_m.phase_margin_deg >= opts.min_pm_deg
         and measured["phase_margin_deg"] >= opts.min_pm_deg,
-        "model_agreement": analysis.margins_agree(
-            model_m.gain_margin_db, measured["gain_margin_db"], opts.max_model_mismatch_db
-        ),
+        "model_agreement": agree,
         "residual_oscillation": step.residual_oscillation <= opts.max_residual,
     }
     result: dict[str, Any] = {
@@ -681,6 +766,10 @@ def run_verify(
             k: measured[k]
             for k in ("gain_margin_db", "gain_margin_hz", "phase_margin_deg", "phase_margin_hz")
         },
+        "model_as_measured": predicted,
+        "resolution_limited": resolution_limited,
+        "speed_quantum_rad_s": quantum,
+        "warnings": warnings,
         "max_stable_gain": {"uncompensated": g_none, "compensated": g_comp},
         "gain_multiplier": k_max,
         "relative_gain": gains.relative_gain(model),

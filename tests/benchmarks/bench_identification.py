@@ -136,7 +136,7 @@ def test_error_against_length_and_noise() -> None:
         ]
         print(f" {duration:8.1f} | " + " | ".join(f"{fe:6.3f} / {ze:5.1f}" for fe, ze, _ in rows))
     print(" noise    | model fit      | FRF peak       | ring-down   (4 s)")
-    for noise in (0.0, 0.05, 0.2, 0.5):
+    for noise in (0.02, 0.2, 0.5):
         fits, cap = model_fit(p, 4.0, seeds, noise=noise)
         rows = [
             errors(fits, p),

@@ -63,7 +63,9 @@ def test_identify_apply_verify_as_separate_commands_share_the_stored_state(
     assert applied.code == 0, applied.err
     a = applied.json()
     assert a["compensator"] == "fir" and a["stored"] is True
-    assert a["fir_delay_s"] == pytest.approx(0.5 / ident.json()["resonance_hz"], rel=0.05)
+    # The robust FIR sits on the safe side of T_osc/2: longer for a motor-side sensor.
+    half_period_s = 0.5 / ident.json()["resonance_hz"]
+    assert 1.0 <= a["fir_delay_s"] / half_period_s <= 1.16
     verified = cli("verify", "--sim", "--json")
     assert verified.code in (0, 1), verified.err
     assert verified.json()["compensator"] == "fir"

@@ -7,7 +7,6 @@ interrupt tests, a subprocess). Timing is real: a fixed 1 ms SYNC period.
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -21,86 +20,27 @@ import pytest
 
 from drivers.cia402 import connect_drive, open_drive
 from drivers.errors import ExperimentError
+from tests.processes import free_port, start_remote_server, start_sim, stop
 
 from .conftest import Recorder, drop_frames
 
 NODE = 2
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_port(port: int, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), 0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise RuntimeError(f"can_remote did not listen on 127.0.0.1:{port}")
-
-
 @pytest.fixture(scope="module")
 def remote_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A can_remote server and ``servotune sim`` on it; yields the channel URL."""
-    port = _free_port()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "can_remote",
-            "--interface",
-            "virtual",
-            "--channel",
-            "0",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    port = free_port()
+    server = start_remote_server(port)
     node = None
     try:
-        _wait_port(port)
         url = f"ws://127.0.0.1:{port}/"
         state = tmp_path_factory.mktemp("remote") / "drive.json"
-        node = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "tuner",
-                "sim",
-                "-i",
-                "remote",
-                "-c",
-                url,
-                "-n",
-                str(NODE),
-                "--state-file",
-                str(state),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        assert node.stdout is not None
-        assert "servotune sim: node" in node.stdout.readline()
+        node = start_sim(url, NODE, state)
         yield url
     finally:
-        for proc in (node, server):
-            if proc is not None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+        stop(node)
+        stop(server)
 
 
 def test_connect_and_parameter_access(remote_url: str) -> None:

@@ -13,7 +13,7 @@ from identification.errors import (
     NoResonanceError,
     NyquistLimitError,
 )
-from identification.excitation import prbs
+from identification.excitation import multisine, prbs
 from identification.identify import identify
 from identification.twomass import SpeedLoop, TwoMassParams
 from tests.identification.plant_sim import plant, simulate, speed_loop_gains
@@ -67,6 +67,7 @@ def test_intervals_cover_the_truth_in_most_seeds() -> None:
     z_cov = sum(r.zeta_p_ci[0] <= truth.zeta_p <= r.zeta_p_ci[1] for r in results)
     assert f_cov >= 7
     assert z_cov >= 7
+    assert not any("periodic" in w for r in results for w in r.warnings)
 
 
 def test_closed_loop_without_the_gains_warns_about_damping() -> None:
@@ -121,3 +122,20 @@ def test_bad_signals_are_refused_with_a_clear_error() -> None:
         identify(clipped, speed, DT)
     with pytest.raises(InsufficientDataError):
         identify(torque[:10], speed[:10], DT)
+
+
+def test_a_periodic_excitation_is_flagged_for_its_damping_interval() -> None:
+    params = plant(100.0, 0.01, 2.0)
+    kp, ki, _ = speed_loop_gains(params)
+    periodic = multisine(1.0, DT, (1.0, 450.0), period_s=1.0, periods=2)
+    cap = simulate(params, periodic.samples, gains=(kp, ki), seed=3)
+    result = identify(
+        cap.torque_nm[:, 0],
+        cap.speed_rad_s[:, 0],
+        DT,
+        injected_nm=cap.injected_nm[:, 0],
+        speed_loop=SpeedLoop(kp, ki),
+        lag_pole_rad_s=LAG,
+    )
+    assert result.resonance_hz == pytest.approx(100.0, rel=0.003)
+    assert any("periodic excitation" in w for w in result.warnings)
