@@ -283,6 +283,58 @@ def compensator_coefficients(
     return (1.0,), (1.0,)
 
 
+def loop_meta(
+    *,
+    excitation: str,
+    amplitude_nm: float,
+    open_loop: bool,
+    settle_samples: int,
+    feedback: str,
+    gains: SpeedGains | None,
+    loop: LoopStructure,
+    compensator: Compensator | None,
+) -> dict[str, Any]:
+    """What an identification capture's metadata records of the loop it ran in,
+    so that ``identify --from-run`` models the same loop."""
+    num, den = compensator_coefficients(compensator)
+    return {
+        "excitation": excitation,
+        "amplitude_nm": amplitude_nm,
+        "open_loop": open_loop,
+        "settle_samples": settle_samples,
+        "feedback": feedback,
+        "gains": None if gains is None else {"kp": gains.kp, "ki": gains.ki},
+        "loop": {
+            "control_period_s": loop.control_period_s,
+            "current_loop_pole_rad_s": loop.current_loop_pole_rad_s,
+            "computation_delay_samples": loop.computation_delay_samples,
+            "fir_realisation": loop.fir_realisation,
+        },
+        "compensator": {
+            "kind": compensator.kind if compensator is not None else "none",
+            "num": list(num),
+            "den": list(den),
+        },
+    }
+
+
+def loop_from_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """Keyword arguments of :func:`identify_records` from :func:`loop_meta`'s record."""
+    out: dict[str, Any] = {
+        "feedback": str(meta.get("feedback", "motor")),
+        "open_loop": bool(meta.get("open_loop", False)),
+        "skip": int(meta.get("settle_samples", 0)),
+    }
+    if meta.get("loop"):
+        out["loop"] = LoopStructure(**{**meta["loop"], "feedback": out["feedback"]})
+    if meta.get("gains"):
+        out["gains"] = SpeedGains(kp=meta["gains"]["kp"], ki=meta["gains"]["ki"])
+    comp = meta.get("compensator") or {}
+    if comp.get("num"):
+        out["coefficients"] = (tuple(comp["num"]), tuple(comp["den"]))
+    return out
+
+
 def identify_records(
     records: list[Capture],
     *,
@@ -294,6 +346,7 @@ def identify_records(
     gains: SpeedGains | None = None,
     loop: LoopStructure | None = None,
     compensator: Compensator | None = None,
+    coefficients: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
 ) -> dict[str, Any]:
     """Resonance, modes and two-mass model of one or more excitation records.
 
@@ -312,11 +365,13 @@ def identify_records(
     gains, loop, compensator : optional
         The speed loop during the experiment and the series compensator active
         in it (closed loop: the fit models them).
+    coefficients : (num, den), optional
+        The compensator as z^-1 coefficients instead of ``compensator`` (recorded runs).
     """
     d, u, y, period = _records(records, skip)
     speed_loop = None
     if loop is not None and gains is not None and not open_loop:
-        num, den = compensator_coefficients(compensator)
+        num, den = coefficients or compensator_coefficients(compensator)
         speed_loop = SpeedLoop(
             gains.kp, gains.ki, loop.control_period_s, compensator_num=num, compensator_den=den
         )

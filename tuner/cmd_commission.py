@@ -476,20 +476,19 @@ def _identify_offline(
                 "mode": "torque" if cap.meta.get("open_loop") else "velocity",
             }
         )
-        skip = int(cap.meta.get("settle_samples", 0))
-        feedback = str(cap.meta.get("feedback", feedback))
         node = source.node if source.node is not None else node
-        open_loop = bool(cap.meta.get("open_loop", False))
         records = [capture]
+        recorded = analysis.loop_from_meta(cap.meta)
     else:
         records = [analysis.capture_from_csv(path, **csv_columns) for path in from_csv]
-        skip = 0
         # Without an injected-torque column the torque demand itself is the excitation.
-        open_loop = csv_columns.get("injected_column") is None
+        recorded = {
+            "feedback": feedback,
+            "skip": 0,
+            "open_loop": csv_columns.get("injected_column") is None,
+        }
     with RunWriter.create(archive, "identify", node, sys.argv) as run:
-        result = analysis.identify_records(
-            records, skip=skip, feedback=feedback, band_hz=opts.band_hz, open_loop=open_loop
-        )
+        result = analysis.identify_records(records, band_hz=opts.band_hz, **recorded)
         result.update(
             {"node": node, "run": run.name, "source": from_run or [str(p) for p in from_csv]}
         )

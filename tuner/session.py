@@ -283,13 +283,16 @@ def run_identify(
         "identify",
         capture_arrays(capture),
         period,
-        meta={
-            "excitation": opts.excitation,
-            "amplitude_nm": amplitude,
-            "open_loop": opts.open_loop,
-            "settle_samples": n_settle,
-            "feedback": feedback,
-        },
+        meta=analysis.loop_meta(
+            excitation=opts.excitation,
+            amplitude_nm=amplitude,
+            open_loop=opts.open_loop,
+            settle_samples=n_settle,
+            feedback=feedback,
+            gains=gains,
+            loop=loop,
+            compensator=active,
+        ),
     )
     result = analysis.identify_records(
         [capture],

@@ -61,18 +61,18 @@ def test_truncated_run_file_is_refused_until_recovered(cli: CliRunner, archive: 
     (path,) = archive.glob("*-identify-*.mcap")
     data = path.read_bytes()
     cut = archive / "cut.mcap"
-    cut.write_bytes(data[: len(data) * 2 // 3])
+    cut.write_bytes(data[: len(data) * 19 // 20])  # a run killed before its end
     refused = cli("identify", "--from-run", str(cut))
     assert refused.code == 2
     assert "recover" in one_line_error(refused.err)
     recovered = cli("runs", "recover", str(cut))
     assert recovered.code == 0, recovered.err
-    fixed = next(archive.glob("cut-recovered*.mcap"))
+    (fixed,) = archive.glob("cut-recovered*.mcap")
     again = cli("identify", "--from-run", str(fixed), "--json")
-    # The capture is in the first chunks: it survives the cut (or the run says it lacks one).
-    assert again.code in (0, 2)
-    if again.code == 0:
-        assert again.json()["resonance_hz"] == pytest.approx(first.json()["resonance_hz"], rel=1e-9)
+    assert again.code == 0, again.err
+    # The same samples and the same recorded loop give the same answer.
+    assert again.json()["resonance_hz"] == pytest.approx(first.json()["resonance_hz"], rel=1e-9)
+    assert again.json()["damping"] == pytest.approx(first.json()["damping"], rel=1e-9)
 
 
 def test_rigid_plant_reports_no_resonance(cli: CliRunner, tmp_path: Path) -> None:

@@ -30,7 +30,7 @@ def remote(tmp_path: Path) -> Iterator[tuple[str, Path]]:
 
 
 def bus_args(url: str, node: int = NODE) -> list[str]:
-    return ["--interface", "remote", "--channel", url, "--node", str(node)]
+    return ["--interface", "remote", "--channel", url, "--node", str(node), "--profile", "virtual"]
 
 
 def test_three_commands_then_status_after_a_restart(
