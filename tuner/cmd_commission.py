@@ -715,13 +715,17 @@ def tune(
                 [
                     (
                         "before",
-                        f"Kp {rg['before']['kp']:.4g}, G {rg['before']['relative_gain']:.3g}, "
-                        f"bandwidth {fmt(rg['before']['bandwidth_hz'], '.1f', 'Hz')}",
+                        f"Kp {rg['before']['kp']:.4g}, G "
+                        f"{rg['before']['relative_gain']:.3g}, bandwidth "
+                        f"{fmt(rg['before']['bandwidth_hz'], '.1f', 'Hz')}",
                     ),
                     (
                         "after",
                         f"Kp {rg['after']['kp']:.4g}, G {rg['after']['relative_gain']:.3g}, "
-                        f"bandwidth {fmt(rg['after']['bandwidth_hz'], '.1f', 'Hz')}",
+                        f"bandwidth {fmt(rg['after']['bandwidth_hz'], '.1f', 'Hz')}"
+                        if rg["raised"]
+                        else f"not raised: the present gains already use the margins "
+                        f"(x{rg['multiplier']:.2f} possible)",
                     ),
                 ],
                 "raise gain:",

@@ -167,3 +167,65 @@ def gain_report(
         max_gain_multiplier=max_stable_gain_multiplier(model, loop, gains, compensator),
         bandwidth=bandwidth(model, loop, gains, compensator),
     )
+
+
+def largest_gain_multiplier(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    compensator: Compensator | None = None,
+    min_gm_db: float = 8.0,
+    min_pm_deg: float = 45.0,
+    resonance_ci_hz: tuple[float, float] | None = None,
+    ci_points: int = 5,
+    k_max: float = 50.0,
+) -> float:
+    """The largest k such that ``gains.scaled(k)`` keeps the margins over the interval.
+
+    Kp and Ki scale together, so the PI zero the drive was set up with stays
+    where it is (the paper's "relative gain"). 0 when even tiny gains fail.
+
+    Parameters
+    ----------
+    resonance_ci_hz : (float, float), optional
+        The margins must hold for a real resonance anywhere in this interval, Hz
+        (checked at ``ci_points`` evenly spaced points).
+    k_max : float
+        Largest multiplier considered.
+    """
+    if resonance_ci_hz is None:
+        shifts = [0.0]
+    else:
+        f0 = model.resonance_hz
+        shifts = [
+            f / f0 - 1.0
+            for f in np.linspace(resonance_ci_hz[0], resonance_ci_hz[1], max(2, ci_points))
+        ]
+        shifts.append(0.0)
+    plants = [detuned(model, sh) if sh else model for sh in shifts]
+
+    def acceptable(k: float) -> bool:
+        g = gains.scaled(k)
+        for plant in plants:
+            m = margins(plant, loop, g, compensator)
+            if m.closed_loop_stable is False or not m.meets(min_gm_db, min_pm_deg):
+                return False
+        return True
+
+    # Scan upwards in log steps (stability regions need not be connected), then bisect.
+    grid = np.geomspace(1e-3, k_max, 8 * int(math.log10(k_max / 1e-3)) + 1)
+    best = 0.0
+    upper = None
+    for k in grid:
+        if acceptable(float(k)):
+            best = float(k)
+        elif best > 0.0:
+            upper = float(k)
+            break
+    if best == 0.0 or upper is None:
+        return best
+    lo, hi = best, upper
+    for _ in range(_BISECTION_STEPS):
+        mid = math.sqrt(lo * hi)
+        lo, hi = (mid, hi) if acceptable(mid) else (lo, mid)
+    return lo

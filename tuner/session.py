@@ -37,7 +37,7 @@ from tuner.compensators import (
     choose_compensator,
 )
 from tuner.errors import DesignError, InputError, TuningError
-from tuner.gains import tune_gains
+from tuner.gains import largest_gain_multiplier
 from tuner.loop import Compensator, LoopStructure, SpeedGains
 from tuner.margins import (
     bandwidth,
@@ -817,6 +817,12 @@ def run_verify(
 # --- tune ------------------------------------------------------------------------------
 
 
+#: Headroom the gain design keeps above the pass limits, so that a measurement's
+#: scatter does not turn a loop designed exactly onto the limit into a failure.
+GAIN_HEADROOM_DB = 1.0
+GAIN_HEADROOM_DEG = 3.0
+
+
 def run_raise_gain(
     drive: Drive,
     run: RunWriter,
@@ -825,30 +831,38 @@ def run_raise_gain(
     store: bool = False,
     allowance: float = DEFAULT_ALLOWANCE,
 ) -> dict[str, Any]:
-    """Set the largest speed-loop gains that keep the margins over the design interval,
-    with the active compensator."""
+    """Raise the speed-loop gains as far as the margins allow, with the active compensator.
+
+    Kp and Ki scale together (the drive's PI zero stays), the margins must hold over
+    the design interval with a little headroom, and the gains are never lowered:
+    present gains already at the limit are left as they are, and said so.
+    """
     model = model_from_result(ident)
     loop = loop_structure(drive)
     before = present_gains(drive)
     comp = active_compensator(drive, loop)
-    new = tune_gains(
+    k = largest_gain_multiplier(
         model,
         loop,
+        before,
         comp,
-        min_gm_db=opts.min_gm_db,
-        min_pm_deg=opts.min_pm_deg,
+        min_gm_db=opts.min_gm_db + GAIN_HEADROOM_DB,
+        min_pm_deg=opts.min_pm_deg + GAIN_HEADROOM_DEG,
         resonance_ci_hz=design_interval(ident, allowance),
     )
+    raised = k > 1.0
+    new = before.scaled(k) if raised else before
     bw_before = bandwidth(model, loop, before, comp)
     bw_after = bandwidth(model, loop, new, comp)
-    backup = snapshot(drive)
-    try:
-        write_parameters(drive, {"speed_kp": new.kp, "speed_ki": new.ki})
-        if store:
-            drive.store_parameters()
-    except BaseException:
-        restore_parameters(drive, backup, ["speed_kp", "speed_ki"])
-        raise
+    if raised:
+        backup = snapshot(drive)
+        try:
+            write_parameters(drive, {"speed_kp": new.kp, "speed_ki": new.ki})
+            if store:
+                drive.store_parameters()
+        except BaseException:
+            restore_parameters(drive, backup, ["speed_kp", "speed_ki"])
+            raise
     result = {
         "before": {
             "kp": before.kp,
@@ -864,7 +878,9 @@ def run_raise_gain(
             "bandwidth_hz": bw_after.closed_loop_3db_hz,
             "crossover_hz": bw_after.crossover_hz,
         },
-        "stored": store,
+        "multiplier": k,
+        "raised": raised,
+        "stored": store and raised,
     }
     run.write_result("raise_gain", result)
     return result

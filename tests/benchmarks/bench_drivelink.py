@@ -6,9 +6,6 @@ Run: ``pytest tests/benchmarks/bench_drivelink.py -o python_files='bench_*.py' -
 
 from __future__ import annotations
 
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 
@@ -17,7 +14,7 @@ import pytest
 
 from drivers.cia402 import open_drive
 from drivers.errors import DriveError
-from tests.drivers.test_remote import _free_port, _wait_port
+from tests.processes import free_port, start_remote_server, start_sim, stop
 
 NODE = 1
 SDO_READS = 2000
@@ -30,43 +27,15 @@ CLEAN_LOST_FRACTION = 0.001
 
 @pytest.fixture(scope="module")
 def remote_url() -> Iterator[str]:
-    port = _free_port()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "can_remote",
-            "--interface",
-            "virtual",
-            "--channel",
-            "0",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    url = f"ws://127.0.0.1:{port}/"
+    port = free_port()
+    server = start_remote_server(port)
     node = None
     try:
-        _wait_port(port)
-        node = subprocess.Popen(
-            [sys.executable, "-m", "tuner", "sim", "-i", "remote", "-c", url, "-n", str(NODE)],
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        assert node.stdout is not None and "servotune sim" in node.stdout.readline()
-        yield url
+        node = start_sim(f"ws://127.0.0.1:{port}/", NODE)
+        yield f"ws://127.0.0.1:{port}/"
     finally:
-        for proc in (node, server):
-            if proc is not None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        stop(node)
+        stop(server)
 
 
 def _sdo_rate(drive_kwargs: dict[str, object]) -> float:

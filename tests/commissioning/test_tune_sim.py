@@ -80,3 +80,31 @@ def test_every_shipped_plant_is_identified_and_verified(cli: CliRunner, plant: s
     truth = TwoMassParams(cfg["jm"], cfg["jl"], cfg["ks"], cfg["kv"]).resonance_hz
     assert out["identify"]["resonance_hz"] == pytest.approx(truth, rel=0.005)
     assert out["verify"]["passed"] is True
+
+
+def test_raise_gain_then_report_then_revert(cli: CliRunner, archive: Path, tmp_path: Path) -> None:
+    # The paper's bench as delivered with cautious gains (G = 0.14).
+    plant = tmp_path / "cautious.toml"
+    plant.write_text((PLANTS / "paper.toml").read_text() + "speed_kp = 0.2\nspeed_ki = 2.0\n")
+    sim = ["--sim", "--sim-plant", str(plant)]
+    tuned = cli("tune", *sim, "--raise-gain", "--store", "--json")
+    assert tuned.code == 0, tuned.err
+    out = tuned.json()
+    before, after = out["raise_gain"]["before"], out["raise_gain"]["after"]
+    assert out["raise_gain"]["raised"] is True
+    assert after["kp"] > 1.5 * before["kp"]
+    assert after["bandwidth_hz"] > before["bandwidth_hz"]
+    assert out["verify"]["passed"] is True
+    assert out["verify"]["gains"]["kp"] == pytest.approx(after["kp"], rel=1e-6)
+    # The report of that run has the measured FRF, the loop and the steps.
+    html = tmp_path / "report.html"
+    reported = cli("report", "latest", "--out", str(html))
+    assert reported.code == 0, reported.err
+    page = html.read_text()
+    assert page.count("data:image/png;base64,") >= 3
+    # Revert restores what apply backed up: no compensator, as the drive came.
+    reverted = cli("apply", *sim, "--revert", "--store", "--json")
+    assert reverted.code == 0, reverted.err
+    assert reverted.json()["restored"]["compensator_type"] == 0
+    refused = cli("verify", *sim)
+    assert refused.code == 2  # nothing applied any more
