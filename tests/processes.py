@@ -51,27 +51,14 @@ def start_remote_server(port: int) -> subprocess.Popen[bytes]:
     return proc
 
 
-def start_sim(url: str, node: int, state_file: Path, *extra: str) -> subprocess.Popen[str]:
+def start_sim(
+    url: str, node: int, state_file: Path | None = None, *extra: str
+) -> subprocess.Popen[str]:
     """``servotune sim`` on the remote bus; returns once it reports its address."""
+    state = ["--state-file", str(state_file)] if state_file is not None else []
+    argv = [sys.executable, "-m", "tuner", "sim", "-i", "remote", "-c", url, "-n", str(node)]
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "tuner",
-            "sim",
-            "-i",
-            "remote",
-            "-c",
-            url,
-            "-n",
-            str(node),
-            "--state-file",
-            str(state_file),
-            *extra,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+        [*argv, *state, *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
     assert proc.stdout is not None
     line = proc.stdout.readline()

@@ -375,6 +375,9 @@ def identify_records(
         speed_loop = SpeedLoop(
             gains.kp, gains.ki, loop.control_period_s, compensator_num=num, compensator_den=den
         )
+    # Welch takes quarter-record segments by default; a long record would give
+    # hundreds of thousands of bins. 0.1 Hz resolves every mode the fit needs a start for.
+    resolution_hz = 0.1 if d.size * period > 40.0 else None
     try:
         found = identify(
             u,
@@ -382,6 +385,7 @@ def identify_records(
             period,
             injected_nm=None if open_loop else d,
             feedback=feedback,
+            resolution_hz=resolution_hz,
             speed_loop=speed_loop,
             band_hz=band_hz,
             lag_pole_rad_s=loop.current_loop_pole_rad_s if loop is not None else None,
