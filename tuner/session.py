@@ -24,6 +24,7 @@ from drivers.capture import Capture
 from drivers.cia402 import Drive
 from drivers.errors import ProfileError
 from drivers.experiment import SafetyLimits
+from drivers.profile import COMPENSATOR_PARAMETERS
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
@@ -57,21 +58,10 @@ DETUNING_SHIFTS = tuple(round(x, 2) for x in np.arange(-0.25, 0.2501, 0.05))
 SNAPSHOT_NAMES = (
     "speed_kp",
     "speed_ki",
-    "compensator_type",
-    "fir_delay_s",
-    "fir_w0",
-    "fir_w1",
-    "notch_k1",
-    "notch_k2",
-    "notch_k3",
-    "notch_k4",
-    "notch_k5",
-    "notch_frequency_hz",
-    "notch_zeta_z",
-    "notch_zeta_p",
+    *COMPENSATOR_PARAMETERS,
     "feedback_side",
     "cycle_period_s",
-    "max_torque",
+    "max_torque_nm",
 )
 
 

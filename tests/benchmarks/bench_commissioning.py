@@ -17,6 +17,7 @@ import pytest
 
 from drivers.capture import Capture
 from drivers.cia402 import open_drive
+from drivers.experiment import SafetyLimits
 from identification.excitation import prbs
 from tuner import analysis
 from tuner.archive import RunWriter
@@ -62,8 +63,9 @@ def _hour_capture(tmp_path: Path) -> Path:
         period = drive.sample_period_s
         one = prbs(0.05 * drive.rated_torque_nm, period, order=13, seed=1).samples
         signal = np.tile(one, 2)
-        with drive.experiment("velocity") as ex:
-            record = ex.run(target_velocity_rad_s=5.0, torque_offset_nm=signal)
+        # 16 s in one direction would leave a real axis's travel window; this one has none.
+        with drive.experiment("velocity", SafetyLimits(travel_rad=None)) as ex:
+            record = ex.run(target_velocity_rad_s=2.0, torque_offset_nm=signal)
     arrays = {k: v[period_samples:] for k, v in capture_arrays(record).items()}
     reps = int(np.ceil(3600.0 / (period_samples * period)))
     tiled = {k: np.tile(v, reps) for k, v in arrays.items()}

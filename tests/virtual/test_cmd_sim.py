@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -17,26 +16,11 @@ import click
 import pytest
 
 from drivers.virtual.node import EDS_PATH
+from tests.processes import free_port, start_remote_server
 from tuner.cli import run
 from tuner.cmd_sim import sim
 
 NODE_ID = 3
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def wait_for_port(port: int, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-            if sock.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise AssertionError(f"can_remote did not listen on port {port}")
 
 
 def stop(proc: subprocess.Popen[str] | subprocess.Popen[bytes]) -> None:
@@ -52,26 +36,8 @@ def stop(proc: subprocess.Popen[str] | subprocess.Popen[bytes]) -> None:
 @pytest.fixture
 def remote_url() -> Iterator[str]:
     port = free_port()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "can_remote",
-            "--interface",
-            "virtual",
-            "--channel",
-            "0",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
+    server = start_remote_server(port)
     try:
-        wait_for_port(port)
         yield f"ws://127.0.0.1:{port}/"
     finally:
         stop(server)
