@@ -88,6 +88,18 @@ class Frf:
         """Unwrapped phase, degrees."""
         return np.asarray(np.degrees(np.unwrap(np.angle(self.value))))
 
+    def phase_near(self, reference: Frf | None) -> np.ndarray:
+        """Phase in degrees within 180 deg of a reference curve's phase.
+
+        Unwrapping noisy measured bins through a response's zeros can slip by
+        360 deg; drawn beside a model, each bin takes the turn nearest to it.
+        """
+        if reference is None:
+            return self.phase_deg
+        ref = np.interp(self.freq_hz, reference.freq_hz, reference.phase_deg)
+        raw = np.degrees(np.angle(self.value))
+        return np.asarray(ref + (raw - ref + 180.0) % 360.0 - 180.0)
+
 
 def _figure_class() -> type[Figure]:
     try:
@@ -212,8 +224,8 @@ def _plot_identify(figure: type[Figure], identify: Mapping[str, Any]) -> Plot | 
     fig = figure(figsize=_FIG_SIZE_IN, layout="constrained")
     mag_ax, ph_ax, coh_ax = _bode_axes(fig, measured.coherence is not None)
     mag_ax.plot(measured.freq_hz, measured.magnitude_db, ".", ms=2.5, label="measured")
-    ph_ax.plot(measured.freq_hz, measured.phase_deg, ".", ms=2.5)
     model = model_frf(identify, measured.freq_hz)
+    ph_ax.plot(measured.freq_hz, measured.phase_near(model), ".", ms=2.5)
     if model is not None:
         mag_ax.plot(model.freq_hz, model.magnitude_db, "-", lw=1.5, label="fitted model")
         ph_ax.plot(model.freq_hz, model.phase_deg, "-", lw=1.5)
@@ -309,7 +321,7 @@ def _plot_loop(figure: type[Figure], verify: Mapping[str, Any]) -> Plot | None:
             color="tab:blue",
             label="measured, compensated",
         )
-        ph_ax.plot(measured.freq_hz, measured.phase_deg, ".", ms=2.5, color="tab:blue")
+        ph_ax.plot(measured.freq_hz, measured.phase_near(model), ".", ms=2.5, color="tab:blue")
         if coh_ax is not None and measured.coherence is not None:
             coh_ax.plot(measured.freq_hz, measured.coherence, "-", lw=1.0, color="tab:green")
             coh_ax.set_ylim(0.0, 1.05)
