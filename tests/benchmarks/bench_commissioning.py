@@ -19,7 +19,7 @@ from drivers.capture import Capture
 from drivers.cia402 import open_drive
 from drivers.experiment import SafetyLimits
 from identification.excitation import prbs
-from tuner import analysis
+from tuner import analysis, session
 from tuner.archive import RunWriter
 from tuner.session import capture_arrays
 
@@ -66,6 +66,17 @@ def _hour_capture(tmp_path: Path) -> Path:
         # 16 s in one direction would leave a real axis's travel window; this one has none.
         with drive.experiment("velocity", SafetyLimits(travel_rad=None)) as ex:
             record = ex.run(target_velocity_rad_s=2.0, torque_offset_nm=signal)
+        # The loop the capture ran in, recorded as identify does: the fit models it.
+        meta = analysis.loop_meta(
+            excitation="prbs",
+            amplitude_nm=0.05 * drive.rated_torque_nm,
+            open_loop=False,
+            settle_samples=0,
+            feedback="motor",
+            gains=session.present_gains(drive),
+            loop=session.loop_structure(drive),
+            compensator=None,
+        )
     arrays = {k: v[period_samples:] for k, v in capture_arrays(record).items()}
     reps = int(np.ceil(3600.0 / (period_samples * period)))
     tiled = {k: np.tile(v, reps) for k, v in arrays.items()}
@@ -75,7 +86,7 @@ def _hour_capture(tmp_path: Path) -> Path:
             "identify",
             tiled,
             period,
-            meta={"settle_samples": 0, "feedback": "motor", "open_loop": False},
+            meta=meta,
         )
         return run.path
 
@@ -117,7 +128,7 @@ def test_identify_from_run_on_one_hour_of_data(tmp_path: Path) -> None:
     )
     tracemalloc.start()
     start = time.perf_counter()
-    analysis.identify_records([capture], feedback="motor")
+    analysis.identify_records([capture], **analysis.loop_from_meta(cap.meta))
     analysis_s = time.perf_counter() - start
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
