@@ -1,0 +1,87 @@
+"""The same drive link over a real SocketCAN channel (e.g. ``vcan0`` on a Linux box).
+
+Runs only when ``SERVOTUNE_TEST_CAN`` names a channel, as python-can's own
+socketcan tests do; this machine has no kernel CAN, so it skips here.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.cia402 import open_drive
+from tests.processes import stop
+from tuner.cli import run
+
+CHANNEL = os.environ.get("SERVOTUNE_TEST_CAN")
+NODE = 4
+
+pytestmark = pytest.mark.skipif(
+    not CHANNEL, reason="set SERVOTUNE_TEST_CAN to a SocketCAN channel (e.g. vcan0)"
+)
+
+
+@pytest.fixture
+def sim_on_socketcan(tmp_path: Path) -> Iterator[str]:
+    assert CHANNEL is not None
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tuner",
+            "sim",
+            "-i",
+            "socketcan",
+            "-c",
+            CHANNEL,
+            "-n",
+            str(NODE),
+            "--state-file",
+            str(tmp_path / "flash.json"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    assert proc.stdout is not None
+    assert "servotune sim: node" in proc.stdout.readline()
+    try:
+        yield CHANNEL
+    finally:
+        stop(proc)
+
+
+def test_fixed_period_experiment_over_socketcan(sim_on_socketcan: str) -> None:
+    with open_drive(
+        interface="socketcan", channel=sim_on_socketcan, node=NODE, profile="virtual"
+    ) as drive:
+        assert drive.identity.device_type & 0xFFFF == 402
+        with drive.experiment("velocity") as ex:
+            capture = ex.run(target_velocity_rad_s=np.full(1000, 2.0))
+    assert capture.lost_fraction < 0.01
+    assert np.nanmean(capture.speed_rad_s[-200:]) == pytest.approx(2.0, abs=0.3)
+
+
+def test_tune_over_socketcan(sim_on_socketcan: str, tmp_path: Path) -> None:
+    code = run(
+        [
+            "tune",
+            "-i",
+            "socketcan",
+            "-c",
+            sim_on_socketcan,
+            "-n",
+            str(NODE),
+            "--profile",
+            "virtual",
+            "--archive",
+            str(tmp_path / "runs"),
+        ]
+    )
+    assert code == 0
