@@ -375,9 +375,12 @@ def identify_records(
         speed_loop = SpeedLoop(
             gains.kp, gains.ki, loop.control_period_s, compensator_num=num, compensator_den=den
         )
-    # Welch takes quarter-record segments by default; a long record would give
-    # hundreds of thousands of bins. 0.1 Hz resolves every mode the fit needs a start for.
-    resolution_hz = 0.1 if d.size * period > 40.0 else None
+    # Welch takes quarter-record segments by default: a long record would give hundreds
+    # of thousands of bins. The Welch FRF only seeds the fit (which uses the record's own
+    # DFT) and draws the plots; 1 Hz, as for a 4 s record, resolves every mode's start and
+    # keeps each bin excited by a periodic excitation (measured: 0.1-0.25 Hz bins of a
+    # tiled PRBS hour seeded the fit at the wrong mode).
+    resolution_hz = 1.0 if d.size * period > 8.0 else None
     try:
         found = identify(
             u,
