@@ -15,7 +15,7 @@ import click
 from drivers.capture import Capture
 from drivers.cia402 import Drive, open_drive
 from drivers.experiment import SafetyLimits
-from tuner import analysis, session
+from tuner import analysis, applying, drive_state, session, verifying
 from tuner.archive import RunWriter, archive_option
 from tuner.archive_read import newest_run, read_run, resolve_run
 from tuner.errors import EXIT_VERIFICATION_FAILED, InputError
@@ -77,7 +77,7 @@ def drive_run(command: str, bus: BusOptions, archive: Path) -> Iterator[tuple[Dr
         RunWriter.create(archive, command, bus.node, sys.argv) as run,
     ):
         frames.attach(run)
-        run.write_identity(session.identity_dict(drive))
+        run.write_identity(drive_state.identity_dict(drive))
         yield drive, run
 
 
@@ -545,7 +545,7 @@ def apply(
             source_path = source.path
         apply_run = read_run(source_path)
         with drive_run("apply", bus, archive) as (drive, run):
-            result = session.run_revert(drive, run, apply_run)
+            result = applying.run_revert(drive, run, apply_run)
             if store:
                 drive.store_parameters()
         if as_json:
@@ -557,7 +557,7 @@ def apply(
         return 0
     ident = _newest_identification(archive, bus.node, from_run)
     with drive_run("apply", bus, archive) as (drive, run):
-        result = session.run_apply(
+        result = applying.run_apply(
             drive,
             run,
             ident,
@@ -647,7 +647,7 @@ def verify(
     progress = _Progress(not as_json)
     try:
         with drive_run("verify", bus, archive) as (drive, run):
-            result = session.run_verify(drive, run, ident, opts, progress)
+            result = verifying.run_verify(drive, run, ident, opts, progress)
             code = 0 if result["passed"] else EXIT_VERIFICATION_FAILED
             run.close("ok" if code == 0 else "failed", code)
     finally:
@@ -692,14 +692,14 @@ def tune(
     try:
         with drive_run("tune", bus, archive) as (drive, run):
             out["identify"] = session.run_identify(drive, run, iopts, progress)
-            out["apply"] = session.run_apply(
+            out["apply"] = applying.run_apply(
                 drive, run, out["identify"], mode=compensator, store=store
             )
             if raise_gain:
-                out["raise_gain"] = session.run_raise_gain(
+                out["raise_gain"] = applying.run_raise_gain(
                     drive, run, out["identify"], opts, store=store
                 )
-            out["verify"] = session.run_verify(drive, run, out["identify"], opts, progress)
+            out["verify"] = verifying.run_verify(drive, run, out["identify"], opts, progress)
             code = 0 if out["verify"]["passed"] else EXIT_VERIFICATION_FAILED
             run.close("ok" if code == 0 else "failed", code)
     finally:

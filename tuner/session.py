@@ -1,4 +1,8 @@
-"""The commissioning procedures: identify, apply, verify, tune, over one drive.
+"""The commissioning procedures over one drive: options, excitation, and identify.
+
+``apply`` and ``--raise-gain`` live in :mod:`tuner.applying`, ``verify`` in
+:mod:`tuner.verifying`, what they read and write of the drive in
+:mod:`tuner.drive_state`.
 
 Each procedure takes a connected :class:`drivers.cia402.Drive` and an open
 :class:`tuner.archive.RunWriter`, moves the axis only inside
@@ -15,57 +19,33 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
-from drivers.errors import ProfileError
 from drivers.experiment import SafetyLimits
-from drivers.profile import COMPENSATOR_PARAMETERS
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
 from identification.twomass import TwoMassParams
 from tuner import analysis
 from tuner.archive import RunWriter
-from tuner.compensators import (
-    FirCompensator,
-    NoCompensator,
-    NotchCompensator,
-    choose_compensator,
+from tuner.drive_state import (
+    active_compensator,
+    feedback_side,
+    loop_structure,
+    present_gains,
+    snapshot,
 )
-from tuner.errors import DesignError, InputError, TuningError
-from tuner.gains import largest_gain_multiplier
-from tuner.loop import Compensator, LoopStructure, SpeedGains
-from tuner.margins import (
-    bandwidth,
-    detuning_table,
-    margins,
-    max_relative_gain_p,
-    max_stable_gain_multiplier,
-)
-from tuner.metrics import step_metrics
+from tuner.errors import InputError
 
 Progress = Callable[[str, int, int], None]
+
+
 ExcitationKind = Literal["prbs", "chirp", "multisine", "step"]
-
-COMPENSATOR_CODES = {"none": 0, "fir": 1, "notch": 2}
-DETUNING_SHIFTS = tuple(round(x, 2) for x in np.arange(-0.25, 0.2501, 0.05))
-# Parameters snapshotted before and after every command (where the profile has them).
-SNAPSHOT_NAMES = (
-    "speed_kp",
-    "speed_ki",
-    *COMPENSATOR_PARAMETERS,
-    "feedback_side",
-    "cycle_period_s",
-    "max_torque_nm",
-)
-
-
-# --- options ---------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -137,46 +117,7 @@ class VerifyOptions:
     identify: IdentifyOptions = field(default_factory=IdentifyOptions)
 
 
-# --- helpers ---------------------------------------------------------------------------
-
-
-def snapshot(drive: Drive) -> dict[str, float]:
-    """The drive's tuning parameters by logical name (those its profile has)."""
-    names = [name for name in SNAPSHOT_NAMES if drive.has(name)]
-    return {name: float(value) for name, value in drive.read_many(names).items()}
-
-
-def identity_dict(drive: Drive) -> dict[str, Any]:
-    """The drive's identity as plain values, with node and profile."""
-    return {**drive.identity.to_dict(), "node": drive.node_id, "profile": drive.profile.name}
-
-
-def present_gains(drive: Drive) -> SpeedGains:
-    """The speed-loop gains the drive runs with now."""
-    if not (drive.has("speed_kp") and drive.has("speed_ki")):
-        raise ProfileError(
-            f"profile {drive.profile.name!r} has no speed-loop gain objects (speed_kp, speed_ki)"
-        )
-    kp = drive.read("speed_kp")
-    ki = drive.read("speed_ki")
-    if kp <= 0.0:
-        raise InputError(f"the drive's speed-loop Kp is {kp:g}: enable a working speed loop first")
-    return SpeedGains(kp=kp, ki=ki)
-
-
-def feedback_side(drive: Drive) -> Literal["motor", "load"]:
-    """Which speed the drive's sensor measures (motor unless the drive says load)."""
-    if drive.has("feedback_side"):
-        return "load" if round(drive.read("feedback_side")) == 1 else "motor"
-    return "motor"
-
-
-def loop_structure(drive: Drive) -> LoopStructure:
-    """The tuner's loop structure from the drive's profile and read-only objects."""
-    return LoopStructure.from_drive(drive.loop_structure, feedback_side(drive))
-
-
-def _ramp_hold(n_settle: int, n_total: int, speed_rad_s: float) -> np.ndarray:
+def ramp_hold(n_settle: int, n_total: int, speed_rad_s: float) -> np.ndarray:
     """Target speed: a ramp over the first half of the settle time, then constant."""
     n_ramp = max(1, n_settle // 2)
     target = np.full(n_total, speed_rad_s)
@@ -212,13 +153,10 @@ def capture_arrays(capture: Capture) -> dict[str, np.ndarray]:
     return {k: v for k, v in capture.to_dict().items() if isinstance(v, np.ndarray)}
 
 
-def _progress_cb(progress: Progress | None, label: str) -> Callable[[int, int], None] | None:
+def progress_callback(progress: Progress | None, label: str) -> Callable[[int, int], None] | None:
     if progress is None:
         return None
     return lambda done, total: progress(label, done, total)
-
-
-# --- identify --------------------------------------------------------------------------
 
 
 def run_identify(
@@ -257,14 +195,14 @@ def run_identify(
         with drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex:
             if opts.open_loop:
                 capture = ex.run(
-                    target_torque_nm=injected, progress=_progress_cb(progress, "identify")
+                    target_torque_nm=injected, progress=progress_callback(progress, "identify")
                 )
             else:
-                target = _ramp_hold(n_settle, injected.size, opts.speed_rad_s)
+                target = ramp_hold(n_settle, injected.size, opts.speed_rad_s)
                 capture = ex.run(
                     target_velocity_rad_s=target,
                     torque_offset_nm=injected,
-                    progress=_progress_cb(progress, "identify"),
+                    progress=progress_callback(progress, "identify"),
                 )
     finally:
         if restore:
@@ -370,31 +308,6 @@ def _ringdown_check(
     }
 
 
-# --- apply -----------------------------------------------------------------------------
-
-
-def compensator_writes(comp: Compensator) -> dict[str, float]:
-    """Logical parameter values that put ``comp`` into the drive (type written last)."""
-    if isinstance(comp, FirCompensator):
-        return {
-            "fir_delay_s": comp.delay_s,
-            "fir_w0": comp.w0,
-            "fir_w1": comp.w1,
-            "compensator_type": COMPENSATOR_CODES["fir"],
-        }
-    if isinstance(comp, NotchCompensator):
-        k1, k2, k3, k4, k5 = comp.coefficients
-        return {
-            "notch_k1": k1,
-            "notch_k2": k2,
-            "notch_k3": k3,
-            "notch_k4": k4,
-            "notch_k5": k5,
-            "compensator_type": COMPENSATOR_CODES["notch"],
-        }
-    return {"compensator_type": COMPENSATOR_CODES["none"]}
-
-
 def model_from_result(ident: Mapping[str, Any]) -> TwoMassParams:
     """The identified two-mass model stored in an identify result."""
     try:
@@ -427,450 +340,3 @@ def design_interval(ident: Mapping[str, Any], allowance: float) -> tuple[float, 
     f = float(ident["resonance_hz"])
     lo, hi = _ci(ident) or (f, f)
     return (min(lo, f * (1.0 - allowance)), max(hi, f * (1.0 + allowance)))
-
-
-def _same(old: float, new: float) -> bool:
-    # REAL32 objects keep about 7 digits.
-    return math.isclose(old, new, rel_tol=2e-6, abs_tol=1e-9)
-
-
-def write_parameters(drive: Drive, values: Mapping[str, float]) -> list[str]:
-    """Write and read back parameters in order; raise on a mismatch."""
-    done = []
-    for name, value in values.items():
-        drive.write(name, value)
-        back = drive.read(name)
-        if not _same(back, float(value)):
-            raise TuningError(f"{name}: wrote {value:.9g}, drive reads back {back:.9g}")
-        done.append(name)
-    return done
-
-
-def run_apply(
-    drive: Drive,
-    run: RunWriter,
-    ident: Mapping[str, Any],
-    *,
-    mode: str = "auto",
-    store: bool = False,
-    dry_run: bool = False,
-    notch_zeta_p: float = 0.5,
-    allowance: float = DEFAULT_ALLOWANCE,
-    robust_fir: bool = True,
-) -> dict[str, Any]:
-    """Design the compensator for the identified model and write it into the drive.
-
-    ``auto`` compares none, FIR and notch by the largest speed-loop gain that keeps
-    8 dB / 45 deg over the whole design interval (:func:`design_interval`): a bare
-    stability limit says nothing of how well the resonance is damped below it.
-    ``robust_fir`` biases the FIR delay to the safe side of its stability cliff.
-    """
-    model = model_from_result(ident)
-    loop = loop_structure(drive)
-    gains = present_gains(drive)
-    interval = design_interval(ident, allowance)
-    choice = choose_compensator(
-        mode,  # type: ignore[arg-type]  # click restricts it to the four modes
-        model,
-        loop,
-        gains,
-        interval,
-        notch_zeta_p=notch_zeta_p,
-        robust_fir=robust_fir,
-        criterion="tuned_gain",
-    )
-    comp = choice.compensator
-    wanted = compensator_writes(comp)
-    missing = [name for name in wanted if not drive.has(name)]
-    if missing:
-        raise ProfileError(
-            f"profile {drive.profile.name!r} lacks the objects to write a {comp.kind} "
-            f"compensator: {', '.join(missing)}"
-        )
-    backup = snapshot(drive)
-    run.write_parameters("backup", backup)
-    # Switch the stage off while its coefficients change, so no half-written filter runs.
-    order = {
-        "compensator_type": 0.0,
-        **{k: v for k, v in wanted.items() if k != "compensator_type"},
-    }
-    order["compensator_type"] = float(wanted["compensator_type"])
-    writes = []
-    for name, new in wanted.items():
-        param = drive.profile.parameter(name)
-        writes.append(
-            {
-                "name": name,
-                "index": param.index,
-                "subindex": param.subindex,
-                "old": backup.get(name),
-                "new": float(new),
-            }
-        )
-    result: dict[str, Any] = {
-        "node": drive.node_id,
-        "run": run.name,
-        "identification": ident.get("run"),
-        "compensator": comp.kind,
-        "fir_delay_s": comp.delay_s if isinstance(comp, FirCompensator) else None,
-        "fir_delay_samples": comp.delay_samples if isinstance(comp, FirCompensator) else None,
-        "notch": (
-            dict(zip(("K1", "K2", "K3", "K4", "K5"), comp.coefficients, strict=True))
-            if isinstance(comp, NotchCompensator)
-            else None
-        ),
-        "writes": writes,
-        "stored": False,
-        "dry_run": dry_run,
-        "reason": choice.reason,
-        "design_interval_hz": list(interval),
-        "robust_fir": robust_fir,
-        "comparison": [
-            {
-                "compensator": r.kind,
-                "nominal_gain": r.nominal_gain,
-                "worst_case_gain": r.worst_case_gain,
-                "worst_shift": r.worst_case_shift,
-                "note": r.note,
-            }
-            for r in choice.table
-        ],
-        "compensator_frf": analysis.compensator_frf(comp, model, loop),
-    }
-    if dry_run:
-        run.write_result("apply", result)
-        return result
-    try:
-        write_parameters(drive, order)
-        if store:
-            drive.store_parameters()
-            result["stored"] = True
-    except BaseException:
-        # Any failure (a refused write, a read-back mismatch, Ctrl-C) restores the backup.
-        restore_parameters(drive, backup, list(wanted))
-        raise
-    run.write_parameters("after", snapshot(drive))
-    run.write_result("apply", result)
-    return result
-
-
-def restore_parameters(drive: Drive, backup: Mapping[str, float], names: list[str]) -> None:
-    """Write the backed-up values of ``names`` back, the compensator type last."""
-    values = {n: backup[n] for n in names if n in backup and n != "compensator_type"}
-    if drive.has("compensator_type"):
-        drive.write("compensator_type", 0)
-        if "compensator_type" in backup:
-            values["compensator_type"] = backup["compensator_type"]
-    for name, value in values.items():
-        drive.write(name, value)
-
-
-def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> dict[str, Any]:
-    """Restore the parameters backed up by an earlier apply run."""
-    backup = apply_run.parameters.get("backup")
-    if not backup:
-        raise InputError(f"run {apply_run.name} holds no parameter backup")
-    apply_result = apply_run.results.get("apply", {})
-    names = [w["name"] for w in apply_result.get("writes", [])] or list(backup)
-    run.write_parameters("before", snapshot(drive))
-    restore_parameters(drive, backup, names)
-    after = snapshot(drive)
-    run.write_parameters("after", after)
-    result = {
-        "node": drive.node_id,
-        "run": run.name,
-        "reverted": apply_run.name,
-        "restored": {n: backup[n] for n in names if n in backup},
-    }
-    run.write_result("revert", result)
-    return result
-
-
-# --- verify ----------------------------------------------------------------------------
-
-
-def active_compensator(drive: Drive, loop: LoopStructure) -> Compensator:
-    """The compensator the drive runs now, rebuilt from its parameters."""
-    if not drive.has("compensator_type"):
-        return NoCompensator()
-    code = round(drive.read("compensator_type"))
-    period = loop.control_period_s
-    if code == COMPENSATOR_CODES["fir"]:
-        delay_s = drive.read("fir_delay_s")
-        samples = delay_s / period
-        if loop.fir_realisation == "round":
-            samples = float(round(samples))
-        elif loop.fir_realisation == "truncate":
-            samples = float(math.floor(samples))
-        return FirCompensator(
-            delay_s=delay_s,
-            delay_samples=samples,
-            sample_period_s=period,
-            w0=drive.read("fir_w0"),
-            w1=drive.read("fir_w1"),
-            realisation=loop.fir_realisation,
-        )
-    if code == COMPENSATOR_CODES["notch"]:
-        k = [drive.read(f"notch_k{i}") for i in range(1, 6)]
-        return NotchCompensator(
-            k1=k[0],
-            k2=k[1],
-            k3=k[2],
-            k4=k[3],
-            k5=k[4],
-            frequency_hz=math.nan,
-            zeta_z=math.nan,
-            zeta_p=math.nan,
-            sample_period_s=period,
-        )
-    if code == 0:
-        return NoCompensator()
-    raise DesignError(f"the drive runs compensator type {code}, which servotune cannot analyse")
-
-
-def run_verify(
-    drive: Drive,
-    run: RunWriter,
-    ident: Mapping[str, Any],
-    opts: VerifyOptions,
-    progress: Progress | None = None,
-) -> dict[str, Any]:
-    """Measure the loop with the compensator in and check the margins."""
-    model = model_from_result(ident)
-    loop = loop_structure(drive)
-    gains = present_gains(drive)
-    comp = active_compensator(drive, loop)
-    if isinstance(comp, NoCompensator) and not opts.allow_none:
-        raise InputError(
-            f"node {drive.node_id} runs no compensator: run `servotune apply` first "
-            "(or verify --allow-none)"
-        )
-    run.write_parameters("before", snapshot(drive))
-    period = drive.sample_period_s
-    rated = drive.rated_torque_nm
-    iopts = opts.identify
-    # The loop is known stable here: excite at the experiment's torque limit, for the
-    # best resolution of the loop near its phase crossing.
-    limit = iopts.limits.torque_nm if iopts.limits.torque_nm is not None else 0.1 * rated
-    amplitude = iopts.amplitude_nm if iopts.amplitude_nm is not None else limit
-    signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
-    n_settle = round(0.3 / period)
-    injected = np.concatenate([np.zeros(n_settle), signal])
-    speed = iopts.speed_rad_s
-    # A compensator keeps the loop from exciting the mode but adds no damping to it:
-    # start each step only after a ring-down of the plant's own decay time has passed.
-    decay_s = 1.0 / max(model.zeta_p * model.omega_p_rad_s, 1e-3)
-    i_step = round(max(0.1, 4.0 * decay_s) / period)
-    n_step = i_step + round(0.5 / period)
-    load_step = opts.load_step_nm if opts.load_step_nm is not None else 0.1 * rated
-    has_load = drive.profile.signals.get("load_torque") is not None
-    reference = np.full(n_step, speed)
-    reference[i_step:] = speed + opts.step_rad_s
-    with drive.experiment("velocity", iopts.limits) as ex:
-        step_capture = ex.run(
-            target_velocity_rad_s=reference, progress=_progress_cb(progress, "speed step")
-        )
-        load_capture: Capture | None = None
-        if has_load:
-            load = np.zeros(n_step)
-            load[i_step:] = load_step
-            load_capture = ex.run(
-                target_velocity_rad_s=speed + opts.step_rad_s,
-                load_torque_nm=load,
-                progress=_progress_cb(progress, "load step"),
-            )
-        loop_capture = ex.run(
-            target_velocity_rad_s=_ramp_hold(n_settle, injected.size, speed),
-            torque_offset_nm=injected,
-            progress=_progress_cb(progress, "open loop"),
-        )
-    run.write_capture(
-        "open_loop", capture_arrays(loop_capture), period, meta={"settle_samples": n_settle}
-    )
-    step_arrays = capture_arrays(step_capture)
-    step_arrays["speed_reference_rad_s"] = reference
-    run.write_capture("step", step_arrays, period, meta={"step_index": i_step})
-    if load_capture is not None:
-        run.write_capture(
-            "load_step",
-            capture_arrays(load_capture),
-            period,
-            meta={"step_index": i_step, "load_step_nm": load_step},
-        )
-
-    measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
-    predicted = analysis.model_agreement(model, loop, gains, comp, measured, period)
-    model_m = margins(model, loop, gains, comp)
-    k_max = max_stable_gain_multiplier(model, loop, gains, comp)
-    g_none = max_relative_gain_p(model, loop, NoCompensator())
-    g_comp = max_relative_gain_p(model, loop, comp)
-    table = detuning_table(model, loop, gains, comp, DETUNING_SHIFTS)
-    bw = bandwidth(model, loop, gains, comp)
-    f_osc = model.resonance_hz
-    step = step_metrics(step_capture.speed_rad_s, period, i_step, opts.step_rad_s, f_osc)
-    load_metrics = None
-    if load_capture is not None:
-        load_metrics = step_metrics(load_capture.speed_rad_s, period, i_step, load_step, f_osc)
-
-    # A speed sensor coarser than the loop's response near the phase crossing makes
-    # the measured margin read low: that is the sensor's limit, not a model error.
-    agree = analysis.margins_agree(
-        predicted["gain_margin_db"], measured["gain_margin_db"], opts.max_model_mismatch_db
-    )
-    warnings: list[str] = []
-    quantum = analysis.speed_quantum(loop_capture.speed_rad_s[n_settle:])
-    f_gm = predicted["gain_margin_hz"]
-    resolution_limited = False
-    if not agree and quantum is not None and math.isfinite(f_gm):
-        near = analysis.band_rms(
-            loop_capture.speed_rad_s[n_settle:], period, (0.8 * f_gm, min(1.2 * f_gm, 0.5 / period))
-        )
-        resolution_limited = measured["gain_margin_db"] < predicted["gain_margin_db"] and (
-            near < 2.0 * quantum
-        )
-        if resolution_limited:
-            agree = True
-            warnings.append(
-                f"the measured gain margin ({measured['gain_margin_db']:.1f} dB) is limited by "
-                f"the speed sensor's resolution: {near:.3f} rad/s RMS of response near "
-                f"{f_gm:.0f} Hz against a {quantum:.3f} rad/s step; the model predicts "
-                f"{predicted['gain_margin_db']:.1f} dB as measured"
-            )
-    checks = {
-        "gain_margin": model_m.gain_margin_db >= opts.min_gm_db
-        and measured["gain_margin_db"] >= opts.min_gm_db,
-        "phase_margin": model_m.phase_margin_deg >= opts.min_pm_deg
-        and measured["phase_margin_deg"] >= opts.min_pm_deg,
-        "model_agreement": agree,
-        "residual_oscillation": step.residual_oscillation <= opts.max_residual,
-    }
-    result: dict[str, Any] = {
-        "node": drive.node_id,
-        "run": run.name,
-        "identification": ident.get("run"),
-        "passed": all(checks.values()),
-        "checks": checks,
-        "compensator": comp.kind,
-        "gain_margin_db": model_m.gain_margin_db,
-        "gain_margin_hz": model_m.gm_freq_hz,
-        "phase_margin_deg": model_m.phase_margin_deg,
-        "phase_margin_hz": model_m.pm_freq_hz,
-        "measured": {
-            k: measured[k]
-            for k in ("gain_margin_db", "gain_margin_hz", "phase_margin_deg", "phase_margin_hz")
-        },
-        "model_as_measured": predicted,
-        "resolution_limited": resolution_limited,
-        "speed_quantum_rad_s": quantum,
-        "warnings": warnings,
-        "max_stable_gain": {"uncompensated": g_none, "compensated": g_comp},
-        "gain_multiplier": k_max,
-        "relative_gain": gains.relative_gain(model),
-        "gains": {"kp": gains.kp, "ki": gains.ki},
-        "bandwidth_hz": bw.closed_loop_3db_hz,
-        "crossover_hz": bw.crossover_hz,
-        "detuning": [
-            {
-                "shift": r.shift,
-                "resonance_hz": r.resonance_hz,
-                "max_stable_gain": r.max_gain_multiplier,
-                "max_relative_gain": r.max_relative_gain,
-                "stable": r.stable_at_gains,
-            }
-            for r in table.rows
-        ],
-        "step": step.as_dict(),
-        "load_step": load_metrics.as_dict() if load_metrics is not None else None,
-        "limits": {
-            "min_gm_db": opts.min_gm_db,
-            "min_pm_deg": opts.min_pm_deg,
-            "max_model_mismatch_db": opts.max_model_mismatch_db,
-            "max_residual": opts.max_residual,
-        },
-        "lost_cycles": int(
-            loop_capture.lost_count
-            + step_capture.lost_count
-            + (load_capture.lost_count if load_capture is not None else 0)
-        ),
-        "open_loop": measured["frf"],
-        "model_open_loop": analysis.model_open_loop_frf(
-            model, loop, gains, comp, measured["frf"]["freq_hz"]
-        ),
-        "model_open_loop_uncompensated": analysis.model_open_loop_frf(
-            model, loop, gains, NoCompensator(), measured["frf"]["freq_hz"]
-        ),
-    }
-    run.write_result("verify", result)
-    return result
-
-
-# --- tune ------------------------------------------------------------------------------
-
-
-#: Headroom the gain design keeps above the pass limits, so that a measurement's
-#: scatter does not turn a loop designed exactly onto the limit into a failure.
-GAIN_HEADROOM_DB = 1.0
-GAIN_HEADROOM_DEG = 3.0
-
-
-def run_raise_gain(
-    drive: Drive,
-    run: RunWriter,
-    ident: Mapping[str, Any],
-    opts: VerifyOptions,
-    store: bool = False,
-    allowance: float = DEFAULT_ALLOWANCE,
-) -> dict[str, Any]:
-    """Raise the speed-loop gains as far as the margins allow, with the active compensator.
-
-    Kp and Ki scale together (the drive's PI zero stays), the margins must hold over
-    the design interval with a little headroom, and the gains are never lowered:
-    present gains already at the limit are left as they are, and said so.
-    """
-    model = model_from_result(ident)
-    loop = loop_structure(drive)
-    before = present_gains(drive)
-    comp = active_compensator(drive, loop)
-    k = largest_gain_multiplier(
-        model,
-        loop,
-        before,
-        comp,
-        min_gm_db=opts.min_gm_db + GAIN_HEADROOM_DB,
-        min_pm_deg=opts.min_pm_deg + GAIN_HEADROOM_DEG,
-        resonance_ci_hz=design_interval(ident, allowance),
-    )
-    raised = k > 1.0
-    new = before.scaled(k) if raised else before
-    bw_before = bandwidth(model, loop, before, comp)
-    bw_after = bandwidth(model, loop, new, comp)
-    if raised:
-        backup = snapshot(drive)
-        try:
-            write_parameters(drive, {"speed_kp": new.kp, "speed_ki": new.ki})
-            if store:
-                drive.store_parameters()
-        except BaseException:
-            restore_parameters(drive, backup, ["speed_kp", "speed_ki"])
-            raise
-    result = {
-        "before": {
-            "kp": before.kp,
-            "ki": before.ki,
-            "relative_gain": before.relative_gain(model),
-            "bandwidth_hz": bw_before.closed_loop_3db_hz,
-            "crossover_hz": bw_before.crossover_hz,
-        },
-        "after": {
-            "kp": new.kp,
-            "ki": new.ki,
-            "relative_gain": new.relative_gain(model),
-            "bandwidth_hz": bw_after.closed_loop_3db_hz,
-            "crossover_hz": bw_after.crossover_hz,
-        },
-        "multiplier": k,
-        "raised": raised,
-        "stored": store and raised,
-    }
-    run.write_result("raise_gain", result)
-    return result

@@ -19,7 +19,7 @@ from drivers.capture import Capture
 from drivers.cia402 import open_drive
 from drivers.experiment import SafetyLimits
 from identification.excitation import prbs
-from tuner import analysis, session
+from tuner import analysis, drive_state
 from tuner.archive import RunWriter
 from tuner.session import capture_arrays
 
@@ -73,8 +73,8 @@ def _hour_capture(tmp_path: Path) -> Path:
             open_loop=False,
             settle_samples=0,
             feedback="motor",
-            gains=session.present_gains(drive),
-            loop=session.loop_structure(drive),
+            gains=drive_state.present_gains(drive),
+            loop=drive_state.loop_structure(drive),
             compensator=None,
         )
     arrays = {k: v[period_samples:] for k, v in capture_arrays(record).items()}

@@ -1,0 +1,238 @@
+"""``apply`` and ``--raise-gain``: design the compensator or gains and write them.
+
+Every write is backed up into the run, read back, and restored on any failure.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from drivers.cia402 import Drive
+from drivers.errors import ProfileError
+from tuner import analysis
+from tuner.archive import RunWriter
+from tuner.compensators import (
+    FirCompensator,
+    NotchCompensator,
+    choose_compensator,
+)
+from tuner.drive_state import (
+    active_compensator,
+    compensator_writes,
+    loop_structure,
+    present_gains,
+    restore_parameters,
+    snapshot,
+    write_parameters,
+)
+from tuner.errors import InputError
+from tuner.gains import largest_gain_multiplier
+from tuner.margins import (
+    bandwidth,
+)
+from tuner.session import (
+    DEFAULT_ALLOWANCE,
+    VerifyOptions,
+    design_interval,
+    model_from_result,
+)
+
+#: Headroom the gain design keeps above the pass limits, so that a measurement's
+#: scatter does not turn a loop designed exactly onto the limit into a failure.
+GAIN_HEADROOM_DB = 1.0
+
+
+GAIN_HEADROOM_DEG = 3.0
+
+
+def run_apply(
+    drive: Drive,
+    run: RunWriter,
+    ident: Mapping[str, Any],
+    *,
+    mode: str = "auto",
+    store: bool = False,
+    dry_run: bool = False,
+    notch_zeta_p: float = 0.5,
+    allowance: float = DEFAULT_ALLOWANCE,
+    robust_fir: bool = True,
+) -> dict[str, Any]:
+    """Design the compensator for the identified model and write it into the drive.
+
+    ``auto`` compares none, FIR and notch by the largest speed-loop gain that keeps
+    8 dB / 45 deg over the whole design interval (:func:`design_interval`): a bare
+    stability limit says nothing of how well the resonance is damped below it.
+    ``robust_fir`` biases the FIR delay to the safe side of its stability cliff.
+    """
+    model = model_from_result(ident)
+    loop = loop_structure(drive)
+    gains = present_gains(drive)
+    interval = design_interval(ident, allowance)
+    choice = choose_compensator(
+        mode,  # type: ignore[arg-type]  # click restricts it to the four modes
+        model,
+        loop,
+        gains,
+        interval,
+        notch_zeta_p=notch_zeta_p,
+        robust_fir=robust_fir,
+        criterion="tuned_gain",
+    )
+    comp = choice.compensator
+    wanted = compensator_writes(comp)
+    missing = [name for name in wanted if not drive.has(name)]
+    if missing:
+        raise ProfileError(
+            f"profile {drive.profile.name!r} lacks the objects to write a {comp.kind} "
+            f"compensator: {', '.join(missing)}"
+        )
+    backup = snapshot(drive)
+    run.write_parameters("backup", backup)
+    # Switch the stage off while its coefficients change, so no half-written filter runs.
+    order = {
+        "compensator_type": 0.0,
+        **{k: v for k, v in wanted.items() if k != "compensator_type"},
+    }
+    order["compensator_type"] = float(wanted["compensator_type"])
+    writes = []
+    for name, new in wanted.items():
+        param = drive.profile.parameter(name)
+        writes.append(
+            {
+                "name": name,
+                "index": param.index,
+                "subindex": param.subindex,
+                "old": backup.get(name),
+                "new": float(new),
+            }
+        )
+    result: dict[str, Any] = {
+        "node": drive.node_id,
+        "run": run.name,
+        "identification": ident.get("run"),
+        "compensator": comp.kind,
+        "fir_delay_s": comp.delay_s if isinstance(comp, FirCompensator) else None,
+        "fir_delay_samples": comp.delay_samples if isinstance(comp, FirCompensator) else None,
+        "notch": (
+            dict(zip(("K1", "K2", "K3", "K4", "K5"), comp.coefficients, strict=True))
+            if isinstance(comp, NotchCompensator)
+            else None
+        ),
+        "writes": writes,
+        "stored": False,
+        "dry_run": dry_run,
+        "reason": choice.reason,
+        "design_interval_hz": list(interval),
+        "robust_fir": robust_fir,
+        "comparison": [
+            {
+                "compensator": r.kind,
+                "nominal_gain": r.nominal_gain,
+                "worst_case_gain": r.worst_case_gain,
+                "worst_shift": r.worst_case_shift,
+                "note": r.note,
+            }
+            for r in choice.table
+        ],
+        "compensator_frf": analysis.compensator_frf(comp, model, loop),
+    }
+    if dry_run:
+        run.write_result("apply", result)
+        return result
+    try:
+        write_parameters(drive, order)
+        if store:
+            drive.store_parameters()
+            result["stored"] = True
+    except BaseException:
+        # Any failure (a refused write, a read-back mismatch, Ctrl-C) restores the backup.
+        restore_parameters(drive, backup, list(wanted))
+        raise
+    run.write_parameters("after", snapshot(drive))
+    run.write_result("apply", result)
+    return result
+
+
+def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> dict[str, Any]:
+    """Restore the parameters backed up by an earlier apply run."""
+    backup = apply_run.parameters.get("backup")
+    if not backup:
+        raise InputError(f"run {apply_run.name} holds no parameter backup")
+    apply_result = apply_run.results.get("apply", {})
+    names = [w["name"] for w in apply_result.get("writes", [])] or list(backup)
+    run.write_parameters("before", snapshot(drive))
+    restore_parameters(drive, backup, names)
+    after = snapshot(drive)
+    run.write_parameters("after", after)
+    result = {
+        "node": drive.node_id,
+        "run": run.name,
+        "reverted": apply_run.name,
+        "restored": {n: backup[n] for n in names if n in backup},
+    }
+    run.write_result("revert", result)
+    return result
+
+
+def run_raise_gain(
+    drive: Drive,
+    run: RunWriter,
+    ident: Mapping[str, Any],
+    opts: VerifyOptions,
+    store: bool = False,
+    allowance: float = DEFAULT_ALLOWANCE,
+) -> dict[str, Any]:
+    """Raise the speed-loop gains as far as the margins allow, with the active compensator.
+
+    Kp and Ki scale together (the drive's PI zero stays), the margins must hold over
+    the design interval with a little headroom, and the gains are never lowered:
+    present gains already at the limit are left as they are, and said so.
+    """
+    model = model_from_result(ident)
+    loop = loop_structure(drive)
+    before = present_gains(drive)
+    comp = active_compensator(drive, loop)
+    k = largest_gain_multiplier(
+        model,
+        loop,
+        before,
+        comp,
+        min_gm_db=opts.min_gm_db + GAIN_HEADROOM_DB,
+        min_pm_deg=opts.min_pm_deg + GAIN_HEADROOM_DEG,
+        resonance_ci_hz=design_interval(ident, allowance),
+    )
+    raised = k > 1.0
+    new = before.scaled(k) if raised else before
+    bw_before = bandwidth(model, loop, before, comp)
+    bw_after = bandwidth(model, loop, new, comp)
+    if raised:
+        backup = snapshot(drive)
+        try:
+            write_parameters(drive, {"speed_kp": new.kp, "speed_ki": new.ki})
+            if store:
+                drive.store_parameters()
+        except BaseException:
+            restore_parameters(drive, backup, ["speed_kp", "speed_ki"])
+            raise
+    result = {
+        "before": {
+            "kp": before.kp,
+            "ki": before.ki,
+            "relative_gain": before.relative_gain(model),
+            "bandwidth_hz": bw_before.closed_loop_3db_hz,
+            "crossover_hz": bw_before.crossover_hz,
+        },
+        "after": {
+            "kp": new.kp,
+            "ki": new.ki,
+            "relative_gain": new.relative_gain(model),
+            "bandwidth_hz": bw_after.closed_loop_3db_hz,
+            "crossover_hz": bw_after.crossover_hz,
+        },
+        "multiplier": k,
+        "raised": raised,
+        "stored": store and raised,
+    }
+    run.write_result("raise_gain", result)
+    return result

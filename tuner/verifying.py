@@ -1,0 +1,220 @@
+"""``verify``: measure the loop with the compensator in and check the margins."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from drivers.capture import Capture
+from drivers.cia402 import Drive
+from tuner import analysis
+from tuner.archive import RunWriter
+from tuner.compensators import (
+    NoCompensator,
+)
+from tuner.drive_state import (
+    active_compensator,
+    loop_structure,
+    present_gains,
+    snapshot,
+)
+from tuner.errors import InputError
+from tuner.margins import (
+    bandwidth,
+    detuning_table,
+    margins,
+    max_relative_gain_p,
+    max_stable_gain_multiplier,
+)
+from tuner.metrics import step_metrics
+from tuner.session import (
+    Progress,
+    VerifyOptions,
+    capture_arrays,
+    make_excitation,
+    model_from_result,
+    progress_callback,
+    ramp_hold,
+)
+
+DETUNING_SHIFTS = tuple(round(x, 2) for x in np.arange(-0.25, 0.2501, 0.05))
+
+
+def run_verify(
+    drive: Drive,
+    run: RunWriter,
+    ident: Mapping[str, Any],
+    opts: VerifyOptions,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Measure the loop with the compensator in and check the margins."""
+    model = model_from_result(ident)
+    loop = loop_structure(drive)
+    gains = present_gains(drive)
+    comp = active_compensator(drive, loop)
+    if isinstance(comp, NoCompensator) and not opts.allow_none:
+        raise InputError(
+            f"node {drive.node_id} runs no compensator: run `servotune apply` first "
+            "(or verify --allow-none)"
+        )
+    run.write_parameters("before", snapshot(drive))
+    period = drive.sample_period_s
+    rated = drive.rated_torque_nm
+    iopts = opts.identify
+    # The loop is known stable here: excite at the experiment's torque limit, for the
+    # best resolution of the loop near its phase crossing.
+    limit = iopts.limits.torque_nm if iopts.limits.torque_nm is not None else 0.1 * rated
+    amplitude = iopts.amplitude_nm if iopts.amplitude_nm is not None else limit
+    signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
+    n_settle = round(0.3 / period)
+    injected = np.concatenate([np.zeros(n_settle), signal])
+    speed = iopts.speed_rad_s
+    # A compensator keeps the loop from exciting the mode but adds no damping to it:
+    # start each step only after a ring-down of the plant's own decay time has passed.
+    decay_s = 1.0 / max(model.zeta_p * model.omega_p_rad_s, 1e-3)
+    i_step = round(max(0.1, 4.0 * decay_s) / period)
+    n_step = i_step + round(0.5 / period)
+    load_step = opts.load_step_nm if opts.load_step_nm is not None else 0.1 * rated
+    has_load = drive.profile.signals.get("load_torque") is not None
+    reference = np.full(n_step, speed)
+    reference[i_step:] = speed + opts.step_rad_s
+    with drive.experiment("velocity", iopts.limits) as ex:
+        step_capture = ex.run(
+            target_velocity_rad_s=reference, progress=progress_callback(progress, "speed step")
+        )
+        load_capture: Capture | None = None
+        if has_load:
+            load = np.zeros(n_step)
+            load[i_step:] = load_step
+            load_capture = ex.run(
+                target_velocity_rad_s=speed + opts.step_rad_s,
+                load_torque_nm=load,
+                progress=progress_callback(progress, "load step"),
+            )
+        loop_capture = ex.run(
+            target_velocity_rad_s=ramp_hold(n_settle, injected.size, speed),
+            torque_offset_nm=injected,
+            progress=progress_callback(progress, "open loop"),
+        )
+    run.write_capture(
+        "open_loop", capture_arrays(loop_capture), period, meta={"settle_samples": n_settle}
+    )
+    step_arrays = capture_arrays(step_capture)
+    step_arrays["speed_reference_rad_s"] = reference
+    run.write_capture("step", step_arrays, period, meta={"step_index": i_step})
+    if load_capture is not None:
+        run.write_capture(
+            "load_step",
+            capture_arrays(load_capture),
+            period,
+            meta={"step_index": i_step, "load_step_nm": load_step},
+        )
+
+    measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
+    predicted = analysis.model_agreement(model, loop, gains, comp, measured, period)
+    model_m = margins(model, loop, gains, comp)
+    k_max = max_stable_gain_multiplier(model, loop, gains, comp)
+    g_none = max_relative_gain_p(model, loop, NoCompensator())
+    g_comp = max_relative_gain_p(model, loop, comp)
+    table = detuning_table(model, loop, gains, comp, DETUNING_SHIFTS)
+    bw = bandwidth(model, loop, gains, comp)
+    f_osc = model.resonance_hz
+    step = step_metrics(step_capture.speed_rad_s, period, i_step, opts.step_rad_s, f_osc)
+    load_metrics = None
+    if load_capture is not None:
+        load_metrics = step_metrics(load_capture.speed_rad_s, period, i_step, load_step, f_osc)
+
+    # A speed sensor coarser than the loop's response near the phase crossing makes
+    # the measured margin read low: that is the sensor's limit, not a model error.
+    agree = analysis.margins_agree(
+        predicted["gain_margin_db"], measured["gain_margin_db"], opts.max_model_mismatch_db
+    )
+    warnings: list[str] = []
+    quantum = analysis.speed_quantum(loop_capture.speed_rad_s[n_settle:])
+    f_gm = predicted["gain_margin_hz"]
+    resolution_limited = False
+    if not agree and quantum is not None and math.isfinite(f_gm):
+        near = analysis.band_rms(
+            loop_capture.speed_rad_s[n_settle:], period, (0.8 * f_gm, min(1.2 * f_gm, 0.5 / period))
+        )
+        resolution_limited = measured["gain_margin_db"] < predicted["gain_margin_db"] and (
+            near < 2.0 * quantum
+        )
+        if resolution_limited:
+            agree = True
+            warnings.append(
+                f"the measured gain margin ({measured['gain_margin_db']:.1f} dB) is limited by "
+                f"the speed sensor's resolution: {near:.3f} rad/s RMS of response near "
+                f"{f_gm:.0f} Hz against a {quantum:.3f} rad/s step; the model predicts "
+                f"{predicted['gain_margin_db']:.1f} dB as measured"
+            )
+    checks = {
+        "gain_margin": model_m.gain_margin_db >= opts.min_gm_db
+        and measured["gain_margin_db"] >= opts.min_gm_db,
+        "phase_margin": model_m.phase_margin_deg >= opts.min_pm_deg
+        and measured["phase_margin_deg"] >= opts.min_pm_deg,
+        "model_agreement": agree,
+        "residual_oscillation": step.residual_oscillation <= opts.max_residual,
+    }
+    result: dict[str, Any] = {
+        "node": drive.node_id,
+        "run": run.name,
+        "identification": ident.get("run"),
+        "passed": all(checks.values()),
+        "checks": checks,
+        "compensator": comp.kind,
+        "gain_margin_db": model_m.gain_margin_db,
+        "gain_margin_hz": model_m.gm_freq_hz,
+        "phase_margin_deg": model_m.phase_margin_deg,
+        "phase_margin_hz": model_m.pm_freq_hz,
+        "measured": {
+            k: measured[k]
+            for k in ("gain_margin_db", "gain_margin_hz", "phase_margin_deg", "phase_margin_hz")
+        },
+        "model_as_measured": predicted,
+        "resolution_limited": resolution_limited,
+        "speed_quantum_rad_s": quantum,
+        "warnings": warnings,
+        "max_stable_gain": {"uncompensated": g_none, "compensated": g_comp},
+        "gain_multiplier": k_max,
+        "relative_gain": gains.relative_gain(model),
+        "gains": {"kp": gains.kp, "ki": gains.ki},
+        "bandwidth_hz": bw.closed_loop_3db_hz,
+        "crossover_hz": bw.crossover_hz,
+        "detuning": [
+            {
+                "shift": r.shift,
+                "resonance_hz": r.resonance_hz,
+                "max_stable_gain": r.max_gain_multiplier,
+                "max_relative_gain": r.max_relative_gain,
+                "stable": r.stable_at_gains,
+            }
+            for r in table.rows
+        ],
+        "step": step.as_dict(),
+        "load_step": load_metrics.as_dict() if load_metrics is not None else None,
+        "limits": {
+            "min_gm_db": opts.min_gm_db,
+            "min_pm_deg": opts.min_pm_deg,
+            "max_model_mismatch_db": opts.max_model_mismatch_db,
+            "max_residual": opts.max_residual,
+        },
+        "lost_cycles": int(
+            loop_capture.lost_count
+            + step_capture.lost_count
+            + (load_capture.lost_count if load_capture is not None else 0)
+        ),
+        "open_loop": measured["frf"],
+        "model_open_loop": analysis.model_open_loop_frf(
+            model, loop, gains, comp, measured["frf"]["freq_hz"]
+        ),
+        "model_open_loop_uncompensated": analysis.model_open_loop_frf(
+            model, loop, gains, NoCompensator(), measured["frf"]["freq_hz"]
+        ),
+    }
+    run.write_result("verify", result)
+    return result
