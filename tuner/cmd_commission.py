@@ -64,13 +64,7 @@ def drive_run(command: str, bus: BusOptions, archive: Path) -> Iterator[tuple[Dr
     frames = _FrameBuffer()
     with (
         open_drive(
-            interface=bus.interface,
-            channel=bus.channel,
-            bitrate=bus.bitrate,
-            node=bus.node,
-            profile=bus.profile,
-            sim=bus.sim,
-            sim_plant=bus.sim_plant,
+            **bus.drive_kwargs(),
             sim_state_file=_sim_state_file(bus, archive),
             listeners=[frames],
         ) as drive,

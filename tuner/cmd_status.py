@@ -136,15 +136,7 @@ def _print(status: dict[str, Any]) -> None:
 @json_option
 def status(bus: BusOptions, as_json: bool) -> int:
     """Show the drive: identity, NMT and CiA 402 state, mode, gains, compensator, faults."""
-    with open_drive(
-        interface=bus.interface,
-        channel=bus.channel,
-        bitrate=bus.bitrate,
-        node=bus.node,
-        profile=bus.profile,
-        sim=bus.sim,
-        sim_plant=bus.sim_plant,
-    ) as drive:
+    with open_drive(**bus.drive_kwargs()) as drive:
         result = collect_status(drive)
     if as_json:
         emit_json(result)

@@ -49,6 +49,18 @@ class BusOptions:
     sim: bool = False
     sim_plant: Path | None = None
 
+    def drive_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`drivers.cia402.open_drive` for these options."""
+        return {
+            "interface": self.interface,
+            "channel": self.channel,
+            "bitrate": self.bitrate,
+            "node": self.node,
+            "profile": self.profile,
+            "sim": self.sim,
+            "sim_plant": self.sim_plant,
+        }
+
 
 _BUS_OPTION_NAMES = ("interface", "channel", "bitrate", "node", "profile", "sim", "sim_plant")
 
