@@ -13,8 +13,8 @@ from drivers.errors import DriveError, NodeNotFoundError, ProfileError
 from identification.errors import NoResonanceError
 from tuner import __version__
 from tuner.cli import run
+from tuner.cli.options import BusOptions, bus_options, json_option
 from tuner.errors import VerificationFailedError
-from tuner.options import BusOptions, bus_options, json_option
 
 
 def test_version_and_help_through_the_console_script() -> None:

@@ -8,8 +8,6 @@ nobody expected is a bug: it exits with 70 (EX_SOFTWARE) and asks for
 
 from __future__ import annotations
 
-import click
-
 from drivers.errors import DriveError, ProfileError
 from identification.errors import IdentificationError
 
@@ -48,15 +46,20 @@ _EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
     (DriveError, EXIT_DRIVE),
     (IdentificationError, EXIT_USAGE),
     (TuningError, EXIT_USAGE),
-    (click.UsageError, EXIT_USAGE),
-    (click.FileError, EXIT_USAGE),
-    (click.BadParameter, EXIT_USAGE),
     (KeyboardInterrupt, EXIT_INTERRUPTED),
 )
 
 
+def _command_line_error(exc: BaseException) -> bool:
+    # click's UsageError, BadParameter and FileError, known without importing click
+    # (only tuner.cli does): they carry format_message(); Exit and Abort do not.
+    return type(exc).__module__.split(".")[0] == "click" and hasattr(exc, "format_message")
+
+
 def exit_code_for(exc: BaseException) -> int:
-    """Return the exit code of architecture.md for an exception."""
+    """Return the exit code of docs/architecture.md for an exception."""
+    if _command_line_error(exc):
+        return EXIT_USAGE
     for cls, code in _EXIT_CODES:
         if isinstance(exc, cls):
             return code
@@ -67,10 +70,11 @@ def one_line_message(exc: BaseException) -> str:
     """Return ``error: ...`` on one line for an exception."""
     if isinstance(exc, KeyboardInterrupt):
         return "error: interrupted"
-    if isinstance(exc, click.ClickException):
-        text = exc.format_message()
-    else:
-        text = str(exc) or type(exc).__name__
+    text = (
+        exc.format_message()  # type: ignore[attr-defined]
+        if _command_line_error(exc)
+        else str(exc) or type(exc).__name__
+    )
     text = " ".join(text.split())
     if exit_code_for(exc) == EXIT_INTERNAL:
         text = f"internal error ({type(exc).__name__}): {text} (run with --debug for the traceback)"

@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from identification.twomass import TwoMassParams
-from tuner.archive_read import Run, RunCapture
+from tuner.archive.reader import Run, RunCapture
 from tuner.errors import InputError
 
 if TYPE_CHECKING:

@@ -4,6 +4,14 @@ from __future__ import annotations
 
 import enum
 
+from drivers.cia402.states import (
+    CW_FAULT_RESET,
+    SW_FOLLOWING,
+    SW_INTERNAL_LIMIT,
+    SW_REMOTE,
+    SW_VOLTAGE_ENABLED,
+)
+
 
 class State(enum.Enum):
     """CiA 402 states with their statusword bits (bits 0-3, 5, 6)."""
@@ -17,12 +25,6 @@ class State(enum.Enum):
     FAULT_REACTION_ACTIVE = 0x000F
     FAULT = 0x0008
 
-
-SW_VOLTAGE_ENABLED = 0x0010
-SW_REMOTE = 0x0200
-SW_INTERNAL_LIMIT = 0x0800
-SW_FOLLOWING = 0x1000  # CSV/CST: the drive follows the target value
-CW_FAULT_RESET = 0x0080
 
 _POWERED = (
     State.READY_TO_SWITCH_ON,

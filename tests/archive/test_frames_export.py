@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tuner.archive import RunWriter, read_run
-from tuner.archive_export import export_frames, export_samples_csv, time_ordered
+from tuner.archive.export import export_frames, export_samples_csv, time_ordered
 from tuner.errors import InputError
 
 

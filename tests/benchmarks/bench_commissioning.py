@@ -17,11 +17,11 @@ import pytest
 
 from drivers.capture import Capture
 from drivers.cia402 import open_drive
-from drivers.experiment import SafetyLimits
+from drivers.cia402.experiment import SafetyLimits
 from identification.excitation import prbs
-from tuner import analysis, drive_state
 from tuner.archive import RunWriter
-from tuner.session import capture_arrays
+from tuner.commissioning import analysis, drive_state
+from tuner.commissioning.identify import capture_arrays
 
 TUNE_TARGET_S = 20.0
 
@@ -120,7 +120,7 @@ def test_identify_from_run_on_one_hour_of_data(tmp_path: Path) -> None:
         f"{wall_s:.1f} s wall; resonance {out['resonance_hz']:.3f} Hz"
     )
     # The analysis alone, in this process, with its peak memory.
-    from tuner.archive_read import read_run
+    from tuner.archive.reader import read_run
 
     cap = read_run(path).captures["identify"]
     capture = Capture.from_dict(

@@ -22,11 +22,11 @@ from dataclasses import replace
 import numpy as np
 
 from identification.twomass import TwoMassParams
-from tuner.compensators import FirCompensator, design_fir, design_notch
+from tuner.design.compensators import FirCompensator, design_fir, design_notch
+from tuner.design.gains import tune_gains
+from tuner.design.loop import Compensator, LoopStructure
+from tuner.design.margins import bandwidth, detuning_table, max_relative_gain_p
 from tuner.errors import DesignError
-from tuner.gains import tune_gains
-from tuner.loop import Compensator, LoopStructure
-from tuner.margins import bandwidth, detuning_table, max_relative_gain_p
 
 # drivers/virtual/plants/{paper,belt,stiff}.toml, copied (host code does not read them).
 PLANTS = {

@@ -13,7 +13,7 @@ import pytest
 
 from tests.commissioning.conftest import CliRunner
 from tests.processes import free_port, start_remote_server, start_sim, stop
-from tuner.archive_read import list_runs, read_run
+from tuner.archive.reader import list_runs, read_run
 
 NODE = 3
 

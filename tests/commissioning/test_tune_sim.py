@@ -14,7 +14,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 from tests.commissioning.conftest import PLANTS, CliRunner
-from tuner.archive_read import list_runs, read_run
+from tuner.archive.reader import list_runs, read_run
 
 PAPER_RESONANCE_HZ = 157.65  # omega_p = 990.5 rad/s of the paper plant
 

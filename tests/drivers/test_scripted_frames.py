@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from drivers.cia402 import Drive, connect_drive
+from drivers.cia402.experiment import Experiment, SafetyLimits
 from drivers.errors import NodeNotFoundError, NotADriveError, SdoError
-from drivers.experiment import Experiment, SafetyLimits
 
 from .fakenode import FakeNode, drive_objects
 

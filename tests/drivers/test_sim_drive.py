@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from drivers.cia402 import open_drive
+from drivers.cia402.experiment import SafetyLimits
 from drivers.errors import (
     DriveFaultError,
     ExperimentError,
@@ -19,7 +20,6 @@ from drivers.errors import (
     SafetyAbortError,
     SdoError,
 )
-from drivers.experiment import SafetyLimits
 from drivers.profile import load_profile
 
 from .conftest import Recorder, owned_sim

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from identification.twomass import TwoMassParams
-from tuner.loop import LoopStructure
+from tuner.design.loop import LoopStructure
 
 # The paper's simulated plant (seed notes): omega_p = 990.5 rad/s, 157.6 Hz.
 PAPER = TwoMassParams(jm=0.00062, jl=0.00084, ks=350.0, kv=0.004)

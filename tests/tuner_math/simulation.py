@@ -1,6 +1,6 @@
 """An independent time-domain simulation of the drive's speed loop, for the tests.
 
-Deliberately shares nothing with :mod:`tuner.loop`: the mechanics are
+Deliberately shares nothing with :mod:`tuner.design.loop`: the mechanics are
 integrated with classic RK4 in sub-steps of the control period (no matrix
 exponential, no state-space algebra), and the firmware is written as the
 difference equations the drive runs (incremental PI, FIR with a delay line

@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 
 from identification.twomass import TwoMassParams
-from tuner.compensators import (
+from tuner.design.compensators import (
     FirCompensator,
     FixedPointFormat,
     design_fir,
     design_notch,
     notch_coefficients,
 )
+from tuner.design.loop import LoopStructure, SpeedGains
+from tuner.design.margins import max_relative_gain_p
 from tuner.errors import DesignError
-from tuner.loop import LoopStructure, SpeedGains
-from tuner.margins import max_relative_gain_p
 
 from .conftest import BELT, STIFF
 

@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from identification.twomass import TwoMassParams
-from tuner.compensators import NoCompensator, choose_compensator, design_fir, design_notch
-from tuner.errors import DesignError
-from tuner.gains import gain_report, ki_for, tune_gains
-from tuner.loop import LoopStructure, SpeedGains, detuned, open_loop
-from tuner.margins import (
+from tuner.design.compensators import NoCompensator, choose_compensator, design_fir, design_notch
+from tuner.design.gains import gain_report, ki_for, tune_gains
+from tuner.design.loop import LoopStructure, SpeedGains, detuned, open_loop
+from tuner.design.margins import (
     detuning_table,
     is_stable,
     margins,
@@ -20,6 +19,7 @@ from tuner.margins import (
     max_relative_gain_p,
     max_stable_gain_multiplier,
 )
+from tuner.errors import DesignError
 
 from .conftest import BELT
 

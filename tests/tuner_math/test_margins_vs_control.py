@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from identification.twomass import TwoMassParams
-from tuner.compensators import FirCompensator, NotchCompensator, design_notch
-from tuner.loop import LoopStructure, SpeedGains
-from tuner.margins import Margins, margins, max_stable_gain_multiplier
+from tuner.design.compensators import FirCompensator, NotchCompensator, design_notch
+from tuner.design.loop import LoopStructure, SpeedGains
+from tuner.design.margins import Margins, margins, max_stable_gain_multiplier
 
 from .conftest import BELT, PAPER, STIFF
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from identification.twomass import TwoMassParams
-from tuner.compensators import FirCompensator, design_notch
-from tuner.loop import LoopStructure
-from tuner.margins import max_relative_gain_p
+from tuner.design.compensators import FirCompensator, design_notch
+from tuner.design.loop import LoopStructure
+from tuner.design.margins import max_relative_gain_p
 
 
 def test_continuous_time_limit_matches_the_paper(paper: TwoMassParams) -> None:

@@ -9,9 +9,9 @@ from __future__ import annotations
 import pytest
 
 from identification.twomass import TwoMassParams
-from tuner.compensators import FirCompensator, NotchCompensator, design_notch
-from tuner.loop import LoopStructure, SpeedGains, detuned
-from tuner.margins import max_relative_gain_p, max_stable_gain_multiplier
+from tuner.design.compensators import FirCompensator, NotchCompensator, design_notch
+from tuner.design.loop import LoopStructure, SpeedGains, detuned
+from tuner.design.margins import max_relative_gain_p, max_stable_gain_multiplier
 
 from .conftest import BELT, PAPER
 from .simulation import SimPlant, growth_ratio, simulate

@@ -18,7 +18,7 @@ import pytest
 from drivers.virtual.node import EDS_PATH
 from tests.processes import free_port, start_remote_server
 from tuner.cli import run
-from tuner.cmd_sim import sim
+from tuner.cli.sim import sim
 
 NODE_ID = 3
 

@@ -1,7 +1,7 @@
 """From captures to numbers: the identification of a capture and the measured open loop.
 
 The glue between :mod:`drivers.capture` (what the drive sent) and
-:mod:`identification` / :mod:`tuner.margins` (what it means); results are plain
+:mod:`identification` / :mod:`tuner.design.margins` (what it means); results are plain
 JSON-ready dicts in the shape :mod:`tuner.report` reads.
 """
 
@@ -22,10 +22,10 @@ from identification.frf import Frf, closed_loop_frf
 from identification.identify import identify
 from identification.resonance import fit_ringdown
 from identification.twomass import SpeedLoop, TwoMassParams
-from tuner.compensators import FirCompensator, NotchCompensator
-from tuner.loop import Compensator, LoopStructure, SpeedGains, open_loop
-from tuner.margins import margins_from_frf
-from tuner.metrics import deembed_open_loop
+from tuner.design.compensators import FirCompensator, NotchCompensator
+from tuner.design.loop import Compensator, LoopStructure, SpeedGains, open_loop
+from tuner.design.margins import margins_from_frf
+from tuner.design.metrics import deembed_open_loop
 
 #: Bins of a measured open loop below this coherence are not used for margins.
 OPEN_LOOP_COHERENCE_MIN = 0.8
@@ -62,7 +62,7 @@ def measured_open_loop(capture: Capture, skip: int = 0) -> dict[str, Any]:
     """Margins of the open loop measured by a torque offset injected into the speed loop.
 
     The loop gain seen at the SYNC period is corrected for the host's hold of
-    the injected torque (:func:`tuner.metrics.deembed_open_loop`), so that it
+    the injected torque (:func:`tuner.design.metrics.deembed_open_loop`), so that it
     compares with the model loop at the drive's control period.
     """
     part = _valid(capture, skip)

@@ -18,7 +18,7 @@ from pathlib import Path
 import can
 from can.util import channel2int
 
-from tuner.archive_read import RunCapture, iter_frames, read_run
+from tuner.archive.reader import RunCapture, iter_frames, read_run
 from tuner.errors import InputError
 
 FRAME_WRITERS: dict[str, type[can.io.generic.MessageWriter]] = {

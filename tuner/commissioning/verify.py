@@ -11,27 +11,15 @@ import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
-from tuner import analysis
 from tuner.archive import RunWriter
-from tuner.compensators import (
-    NoCompensator,
-)
-from tuner.drive_state import (
+from tuner.commissioning import analysis
+from tuner.commissioning.drive_state import (
     active_compensator,
     loop_structure,
     present_gains,
     snapshot,
 )
-from tuner.errors import InputError
-from tuner.margins import (
-    bandwidth,
-    detuning_table,
-    margins,
-    max_relative_gain_p,
-    max_stable_gain_multiplier,
-)
-from tuner.metrics import step_metrics
-from tuner.session import (
+from tuner.commissioning.identify import (
     Progress,
     VerifyOptions,
     capture_arrays,
@@ -40,6 +28,18 @@ from tuner.session import (
     progress_callback,
     ramp_hold,
 )
+from tuner.design.compensators import (
+    NoCompensator,
+)
+from tuner.design.margins import (
+    bandwidth,
+    detuning_table,
+    margins,
+    max_relative_gain_p,
+    max_stable_gain_multiplier,
+)
+from tuner.design.metrics import step_metrics
+from tuner.errors import InputError
 
 DETUNING_SHIFTS = tuple(round(x, 2) for x in np.arange(-0.25, 0.2501, 0.05))
 

@@ -1,55 +1,32 @@
-"""The drive link: a CiA 402 drive seen through canopen.
-
-Public API (stable; tuner.session builds on it)
-------------------------------------------------
-``open_drive(*, interface=None, channel=None, bitrate=None, node=1, profile=None,
-sim=False, sim_plant=None, sim_state_file=None, listeners=(), timeout_s=2.0)``
-    Context manager yielding a connected :class:`Drive`. ``sim=True`` starts the
-    virtual drive on a private in-process ``virtual`` channel (lockstep timing;
-    state file in a temporary directory unless ``sim_state_file``); otherwise the
-    bus comes from :func:`drivers.bus.open_bus` (fixed-period timing). Profile
-    default: ``virtual`` with ``sim``, else ``generic-cia402``.
-``connect_drive(bus, *, node=1, profile=None, listeners=(), timeout_s=2.0,
-lockstep=False, channel_label=None, request_heartbeat=True, own_echo=False)``
-    The same on a bus the caller opened and keeps (tests, tools).
-``Drive``
-    ``identity`` (:class:`Identity`), ``profile``, ``node_id``, ``channel_label``,
-    ``read(name) -> float``, ``read_raw(name)``, ``write(name, value)``,
-    ``read_many(names) -> dict``, ``write_many(mapping)``, ``has(name)``,
-    ``store_parameters()``, ``nmt_state``, ``statusword``, ``cia402_state``, ``mode``,
-    ``faults`` (list of :class:`Fault`), ``fault_text()``, ``loop_structure``
-    (:class:`drivers.profile.LoopStructure`), ``rated_torque_nm``, ``sample_period_s``,
-    ``enable(mode)``, ``disable()``, ``quick_stop()``, ``fault_reset()``, and
-    ``experiment(mode="velocity"|"torque", limits=SafetyLimits(torque_nm=None,
-    speed_rad_s=60.0, travel_rad=20*pi), *, max_lost_fraction=0.01, lockstep=None,
-    reset_fault=False)`` -> context manager yielding a
-    :class:`drivers.experiment.Experiment` whose ``run(*, target_velocity_rad_s=0.0,
-    torque_offset_nm=None, target_torque_nm=None, load_torque_nm=None, n_cycles=None,
-    progress=None) -> drivers.capture.Capture``. Leaving the ``with`` block in any way
-    ends in quick stop and disable.
-Errors: everything raised is a :class:`drivers.errors.DriveError` subclass
-(``ProfileError`` for bad names/values, ``SdoError`` with ``abort_code``).
-"""
+"""A connected CiA 402 drive seen through canopen: SDO access by name, states, experiments."""
 
 from __future__ import annotations
 
 import contextlib
 import struct
-import tempfile
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import Any
 
 import can
 import canopen
 from canopen.emcy import EmcyError
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from drivers.bus import open_bus, resolve_bus_config
+from drivers.cia402.experiment import Experiment, SafetyLimits
+from drivers.cia402.states import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_QUICK_STOP,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    MODE_NAMES,
+    MODES,
+    Fault,
+    Identity,
+    state_from_statusword,
+)
 from drivers.codes import emcy_text, sdo_abort_text
 from drivers.errors import (
     BusError,
@@ -59,19 +36,7 @@ from drivers.errors import (
     NotADriveError,
     SdoError,
 )
-from drivers.experiment import Experiment, SafetyLimits
-from drivers.od import build_object_dictionary
-from drivers.profile import DATA_TYPES, LoopStructure, Parameter, Profile, load_profile
-
-__all__ = [
-    "Drive",
-    "Fault",
-    "Identity",
-    "SafetyLimits",
-    "connect_drive",
-    "open_drive",
-    "state_from_statusword",
-]
+from drivers.profile import DATA_TYPES, LoopStructure, Parameter, Profile
 
 CIA402_PROFILE = 402
 HOST_HEARTBEAT_PERIOD_S = 0.1
@@ -79,76 +44,7 @@ HOST_HEARTBEAT_PERIOD_S = 0.1
 DRIVE_HEARTBEAT_PERIOD_S = 0.1
 #: The drive disables itself when the host's heartbeat is missing this long.
 CONSUMER_HEARTBEAT_TIME_S = 0.5
-MODES = {"velocity": 9, "torque": 10}
-MODE_NAMES = {9: "cyclic synchronous velocity", 10: "cyclic synchronous torque"}
 _STORE_SIGNATURE = 0x65766173  # "save"
-
-# CiA 402 statusword decoding: (mask, value, state), checked in order.
-_STATES: tuple[tuple[int, int, str], ...] = (
-    (0x4F, 0x00, "NOT READY TO SWITCH ON"),
-    (0x4F, 0x40, "SWITCH ON DISABLED"),
-    (0x6F, 0x21, "READY TO SWITCH ON"),
-    (0x6F, 0x23, "SWITCHED ON"),
-    (0x6F, 0x27, "OPERATION ENABLED"),
-    (0x6F, 0x07, "QUICK STOP ACTIVE"),
-    (0x4F, 0x0F, "FAULT REACTION ACTIVE"),
-    (0x4F, 0x08, "FAULT"),
-)
-CW_DISABLE_VOLTAGE = 0x0000
-CW_QUICK_STOP = 0x0002
-CW_SHUTDOWN = 0x0006
-CW_SWITCH_ON = 0x0007
-CW_ENABLE_OPERATION = 0x000F
-CW_FAULT_RESET = 0x0080
-
-
-def state_from_statusword(statusword: int) -> str:
-    """Name of the CiA 402 state a statusword reports (e.g. ``"OPERATION ENABLED"``)."""
-    for mask, value, name in _STATES:
-        if statusword & mask == value:
-            return name
-    return "UNKNOWN"
-
-
-@dataclass(frozen=True)
-class Identity:
-    """Who the drive is (0x1018 and 0x1000); ``None`` where the drive lacks a sub-index."""
-
-    vendor_id: int | None
-    product_code: int | None
-    revision: int | None
-    serial_number: int | None
-    device_type: int
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict for JSON."""
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class Fault:
-    """One emergency message from the drive.
-
-    Attributes
-    ----------
-    code : int
-        EMCY error code (0 = fault cleared).
-    register : int
-        Error register (0x1001) sent with it.
-    text : str
-        ``0xXXXX (meaning)`` plus any text the drive put into the data bytes.
-    timestamp : float
-        Reception time, s (bus clock).
-    """
-
-    code: int
-    register: int
-    text: str
-    timestamp: float
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict for JSON."""
-        return asdict(self)
 
 
 class _HeartbeatProducer:
@@ -656,217 +552,3 @@ class Drive:
             exp.shutdown(quick=True)
             raise
         exp.shutdown(quick=False)
-
-
-def _build_network(
-    bus: can.BusABC, listeners: Sequence[can.Listener], node_id: int, own_echo: bool
-) -> canopen.Network:
-    network = canopen.Network(bus)
-    # The notifier's receive timeout bounds how long disconnecting takes (default 1 s).
-    network.NOTIFIER_CYCLE = 0.05
-    if listeners and own_echo:
-        # The bus returns what the host sent: tell the directions apart by COB-ID.
-        network.listeners.append(_DirectionListener(listeners, node_id))  # type: ignore[arg-type]
-    elif listeners:
-        network.listeners.extend(listeners)  # type: ignore[arg-type]
-        _tap_sent_frames(bus, listeners)
-    return network
-
-
-class _DirectionListener(can.Listener):
-    """Marks the host's own echoed frames ``is_rx=False`` before handing frames on."""
-
-    def __init__(self, listeners: Sequence[can.Listener], node_id: int) -> None:
-        self._listeners = list(listeners)
-        # What the drive sends: EMCY, TPDO 1-4, SDO response, heartbeat.
-        self._from_drive = {0x80 + node_id, 0x580 + node_id, 0x700 + node_id}
-        self._from_drive |= {0x180 + 0x100 * i + node_id for i in range(4)}
-
-    def on_message_received(self, msg: can.Message) -> None:
-        msg.is_rx = msg.arbitration_id in self._from_drive
-        for listener in self._listeners:
-            listener.on_message_received(msg)
-
-    def stop(self) -> None:
-        for listener in self._listeners:
-            listener.stop()
-
-
-def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None:
-    """Hand every frame the host sends to ``listeners`` too (buses do not echo own frames)."""
-    original_send = bus.send
-
-    def send(msg: can.Message, timeout: float | None = None) -> None:
-        original_send(msg, timeout)
-        sent = can.Message(
-            timestamp=time.time(),
-            arbitration_id=msg.arbitration_id,
-            is_extended_id=msg.is_extended_id,
-            is_remote_frame=msg.is_remote_frame,
-            dlc=msg.dlc,
-            data=msg.data,
-            is_rx=False,
-            channel=msg.channel,
-        )
-        for listener in listeners:
-            listener.on_message_received(sent)
-
-    # Instance attribute: canopen and python-can's thread-based periodic tasks call bus.send.
-    bus.send = send  # type: ignore[method-assign]
-
-
-@contextlib.contextmanager
-def connect_drive(
-    bus: can.BusABC,
-    *,
-    node: int = 1,
-    profile: Profile | str | Path | None = None,
-    listeners: Sequence[can.Listener] = (),
-    timeout_s: float = 2.0,
-    lockstep: bool = False,
-    channel_label: str | None = None,
-    request_heartbeat: bool = True,
-    own_echo: bool = False,
-) -> Iterator[Drive]:
-    """Connect to the drive ``node`` on an open bus and yield a :class:`Drive`.
-
-    The bus is not shut down on exit (the caller opened it). See :func:`open_drive`;
-    ``request_heartbeat=False`` leaves a drive that sends no heartbeat (0x1017 = 0) so.
-    ``own_echo=True`` says the bus returns the host's own frames (opened with
-    ``receive_own_messages=True``): experiments then count SYNCs.
-    """
-    prof = profile if isinstance(profile, Profile) else load_profile(profile)
-    label = channel_label or f"{bus.channel_info}"
-    network = _build_network(bus, listeners, node, own_echo)
-    network.connect()
-    drive: Drive | None = None
-    try:
-        remote = canopen.RemoteNode(node, build_object_dictionary(prof))
-        network.add_node(remote)
-        drive = Drive(
-            network,
-            remote,
-            prof,
-            channel_label=label,
-            lockstep=lockstep,
-            timeout_s=timeout_s,
-            request_heartbeat=request_heartbeat,
-            sync_echo=own_echo,
-        )
-        drive.start_heartbeat()
-        yield drive
-    finally:
-        if drive is not None:
-            drive.close()
-        network.bus = None  # the caller owns the bus: keep disconnect() from shutting it down
-        with contextlib.suppress(Exception):
-            network.disconnect()
-
-
-@contextlib.contextmanager
-def open_drive(
-    *,
-    interface: str | None = None,
-    channel: str | None = None,
-    bitrate: int | None = None,
-    node: int = 1,
-    profile: Profile | str | Path | None = None,
-    sim: bool = False,
-    sim_plant: str | Path | None = None,
-    sim_state_file: str | Path | None = None,
-    listeners: Sequence[can.Listener] = (),
-    timeout_s: float = 2.0,
-) -> Iterator[Drive]:
-    """Open the bus, connect to the drive and yield a :class:`Drive`.
-
-    Parameters
-    ----------
-    interface, channel, bitrate
-        python-can bus (``None`` defers to python-can's configuration).
-    node : int
-        Node id of the drive.
-    profile : Profile, str, pathlib.Path or None
-        Profile object, shipped name or TOML path; default ``virtual`` with
-        ``sim``, else ``generic-cia402``.
-    sim : bool
-        Start the virtual drive in this process on a private virtual channel.
-    sim_plant : path, optional
-        Plant TOML of the virtual drive (default plant otherwise).
-    sim_state_file : path, optional
-        Where the virtual drive keeps stored parameters (default: a temporary
-        directory removed on exit).
-    listeners : sequence of can.Listener
-        Receive every frame sent and received (for the archive).
-    timeout_s : float
-        How long to wait for the node to answer, s.
-
-    Raises
-    ------
-    BusError, NodeNotFoundError, NotADriveError, ProfileError
-    """
-    if sim:
-        with (
-            _sim_drive(node, sim_plant, sim_state_file) as bus,
-            connect_drive(
-                bus,
-                node=node,
-                profile=profile if profile is not None else "virtual",
-                listeners=listeners,
-                timeout_s=timeout_s,
-                lockstep=True,
-                channel_label="the in-process virtual bus",
-            ) as drive,
-        ):
-            yield drive
-        return
-    config = resolve_bus_config(interface, channel, bitrate)
-    # python-can-remote runs periodic SYNC in its server: only an echo of our own
-    # frames tells the host when each SYNC went out.
-    own_echo = config["interface"] == "remote"
-    bus = open_bus(
-        interface, channel, bitrate, **({"receive_own_messages": True} if own_echo else {})
-    )
-    label = f"{config['interface']} channel {config.get('channel')}"
-    try:
-        with connect_drive(
-            bus,
-            node=node,
-            profile=profile,
-            listeners=listeners,
-            timeout_s=timeout_s,
-            lockstep=False,
-            channel_label=label,
-            # python-can-remote 0.3.0 breaks a node's heartbeat producer when its
-            # data changes (CyclicSendTask.modify_data calls super(self)), so over
-            # a remote bus the drive is not asked for a heartbeat.
-            request_heartbeat=config["interface"] != "remote",
-            own_echo=own_echo,
-        ) as drive:
-            yield drive
-    finally:
-        with contextlib.suppress(Exception):
-            bus.shutdown()
-
-
-@contextlib.contextmanager
-def _sim_drive(
-    node: int, plant_path: str | Path | None, state_file: str | Path | None
-) -> Iterator[can.BusABC]:
-    """Start the virtual drive on a private channel; yield the host's bus on it."""
-    from drivers.virtual.node import VirtualDrive  # imported late: only --sim needs it
-    from drivers.virtual.plant import default_plant, load_plant
-
-    channel = f"servotune-sim-{uuid.uuid4().hex}"
-    plant = load_plant(plant_path) if plant_path is not None else default_plant()
-    with contextlib.ExitStack() as stack:
-        if state_file is None:
-            tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="servotune-sim-"))
-            state_file = Path(tmp) / "virtual-drive-state.json"
-        node_bus = can.Bus(interface="virtual", channel=channel)
-        stack.callback(node_bus.shutdown)
-        virtual = VirtualDrive(node_bus, node_id=node, plant=plant, state_file=Path(state_file))
-        virtual.start()
-        stack.callback(virtual.stop)
-        host_bus = can.Bus(interface="virtual", channel=channel)
-        stack.callback(host_bus.shutdown)
-        yield host_bus

@@ -10,8 +10,8 @@ from drivers.cia402 import Drive, open_drive
 from drivers.codes import emcy_text
 from drivers.errors import DriveError
 from drivers.profile import COMPENSATOR_PARAMETERS
-from tuner.options import BusOptions, bus_options, json_option
-from tuner.output import emit_json, emit_table, fmt
+from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.options import BusOptions, bus_options, json_option
 
 _COMPENSATORS = {0: "none", 1: "FIR", 2: "notch (K1..K5)", 3: "notch (frequency/damping)"}
 _SETTINGS = ("speed_kp", "speed_ki", "feedback_side", "max_torque_nm", "max_speed_rad_s")

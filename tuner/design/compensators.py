@@ -1,6 +1,6 @@
 """Series compensators on the speed controller's output: types and design.
 
-Public API (stable, used by :mod:`tuner.session`):
+Public API (stable, used by :mod:`tuner.commissioning.identify`):
 
 * :class:`NoCompensator`
 * :class:`FirCompensator` ``(delay_s, delay_samples, sample_period_s, w0=0.5, w1=0.5,
@@ -16,7 +16,7 @@ Public API (stable, used by :mod:`tuner.session`):
 * :class:`FixedPointFormat` ``(word_bits=16, frac_bits=14)`` for the notch check.
 
 Every compensator has ``frequency_response(freq_hz, sample_period_s)`` and
-``state_space(sample_period_s)`` (:class:`tuner.loop.Compensator`).
+``state_space(sample_period_s)`` (:class:`tuner.design.loop.Compensator`).
 
 Notch coefficients (matched pole-zero mapping, T the control period, w the
 identified resonance omega_p, zeta_z its damping, zeta_p the new pole damping)::
@@ -38,9 +38,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from identification.twomass import TwoMassParams
-from tuner.errors import DesignError
-from tuner.gains import tune_gains
-from tuner.loop import (
+from tuner.design.gains import tune_gains
+from tuner.design.loop import (
     Compensator,
     ComplexArray,
     FirRealisation,
@@ -50,12 +49,13 @@ from tuner.loop import (
     fir_state_space,
     gain_state_space,
 )
-from tuner.margins import (
+from tuner.design.margins import (
     Margins,
     ci_shifts,
     detuning_table,
     margins,
 )
+from tuner.errors import DesignError
 
 Mode = Literal["auto", "fir", "notch", "none"]
 Criterion = Literal["stable_gain", "tuned_gain"]
@@ -553,7 +553,7 @@ class ChoiceRow:
         Design remark or the reason it could not be designed.
     tuned_relative_gain : float
         With ``criterion="tuned_gain"``: the relative gain G of
-        :func:`tuner.gains.tune_gains` with the margins held over the whole
+        :func:`tuner.design.gains.tune_gains` with the margins held over the whole
         resonance interval (``nan`` otherwise).
     """
 
@@ -593,7 +593,7 @@ def choose_compensator(
     ``robust_fir`` is passed to :func:`design_fir` as ``robust``.
 
     ``criterion="tuned_gain"`` ranks instead by the largest gain
-    :func:`tuner.gains.tune_gains` finds with its default margins (8 dB,
+    :func:`tuner.design.gains.tune_gains` finds with its default margins (8 dB,
     45 deg) held at the interval's ends, middle and the identified resonance.
     The stability limit alone
     ignores how well damped the resonance is below it: on the paper plant

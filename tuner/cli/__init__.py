@@ -19,11 +19,11 @@ from types import FrameType
 import click
 
 from tuner import __version__
-from tuner.cmd_commission import apply, identify, tune, verify
-from tuner.cmd_report import report
-from tuner.cmd_runs import runs
-from tuner.cmd_sim import sim
-from tuner.cmd_status import status
+from tuner.cli.commission import apply, identify, tune, verify
+from tuner.cli.report import report
+from tuner.cli.runs import runs
+from tuner.cli.sim import sim
+from tuner.cli.status import status
 from tuner.errors import EXIT_INTERRUPTED, exit_code_for, one_line_message
 
 

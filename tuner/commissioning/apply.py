@@ -10,14 +10,9 @@ from typing import Any
 
 from drivers.cia402 import Drive
 from drivers.errors import ProfileError
-from tuner import analysis
 from tuner.archive import RunWriter
-from tuner.compensators import (
-    FirCompensator,
-    NotchCompensator,
-    choose_compensator,
-)
-from tuner.drive_state import (
+from tuner.commissioning import analysis
+from tuner.commissioning.drive_state import (
     active_compensator,
     compensator_writes,
     loop_structure,
@@ -26,17 +21,22 @@ from tuner.drive_state import (
     snapshot,
     write_parameters,
 )
-from tuner.errors import InputError
-from tuner.gains import largest_gain_multiplier
-from tuner.margins import (
-    bandwidth,
-)
-from tuner.session import (
+from tuner.commissioning.identify import (
     DEFAULT_ALLOWANCE,
     VerifyOptions,
     design_interval,
     model_from_result,
 )
+from tuner.design.compensators import (
+    FirCompensator,
+    NotchCompensator,
+    choose_compensator,
+)
+from tuner.design.gains import largest_gain_multiplier
+from tuner.design.margins import (
+    bandwidth,
+)
+from tuner.errors import InputError
 
 #: Headroom the gain design keeps above the pass limits, so that a measurement's
 #: scatter does not turn a loop designed exactly onto the limit into a failure.

@@ -30,6 +30,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from drivers.capture import Capture
+from drivers.cia402.states import (
+    CW_DISABLE_VOLTAGE,
+    CW_QUICK_STOP,
+    SW_FAULT,
+    Fault,
+    state_from_statusword,
+)
 from drivers.errors import (
     BusError,
     DriveError,
@@ -41,10 +48,9 @@ from drivers.errors import (
 from drivers.profile import Parameter
 
 if TYPE_CHECKING:
-    from drivers.cia402 import Drive, Fault
+    from drivers.cia402.drive import Drive
 
 #: Statusword bits.
-SW_FAULT = 0x0008
 SW_OPERATION_ENABLED_MASK, SW_OPERATION_ENABLED = 0x6F, 0x27
 PDO_BITS = 64
 N_PDOS = 4
@@ -57,8 +63,6 @@ LATE_AFTER_MIN_S = 0.25
 QUICK_STOP_WAIT_S = 1.5
 #: SDO response timeout while stopping, s (canopen's default is 0.3 s).
 SHUTDOWN_SDO_TIMEOUT_S = 1.0
-CW_QUICK_STOP = 0x0002
-CW_DISABLE_VOLTAGE = 0x0000
 #: Fixed period: no cycle at all for this long means the bus or the drive is gone.
 STALL_TIMEOUT_S = 0.5
 
@@ -382,8 +386,6 @@ class Experiment:
                 f"{self.drive.fault_text()}"
             )
         if sw & SW_OPERATION_ENABLED_MASK != SW_OPERATION_ENABLED:
-            from drivers.cia402 import state_from_statusword
-
             raise DriveError(
                 f"drive node {self.drive.node_id} left OPERATION ENABLED at cycle {k} "
                 f"(now {state_from_statusword(sw)})"

@@ -1,13 +1,13 @@
 """The speed loop of the drive as the tuner models it: types and the loop algebra.
 
-Public types (stable, used by :mod:`tuner.session`):
+Public types (stable, used by :mod:`tuner.commissioning.identify`):
 
 * :class:`LoopStructure` - what the drive's profile says about its speed loop:
   control period, current-loop lag, computation delay, feedback side, how the
   FIR delay is realised.
 * :class:`SpeedGains` - the speed PI gains ``kp`` (N m s/rad), ``ki`` (N m/rad).
 * :class:`Compensator` - the protocol every series compensator satisfies
-  (:mod:`tuner.compensators` has the concrete ones).
+  (:mod:`tuner.design.compensators` has the concrete ones).
 * :class:`OpenLoop` - the open loop L of one model, structure, gains and
   compensator: call it on frequencies in Hz for its frequency response, ask it
   for the closed-loop state matrices for pole-based stability.

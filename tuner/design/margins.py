@@ -1,9 +1,9 @@
 """Gain and phase margins, the largest stable gain, detuning robustness, bandwidth.
 
-Public API (stable, used by :mod:`tuner.session`):
+Public API (stable, used by :mod:`tuner.commissioning.identify`):
 
 * ``margins(model, loop, gains, compensator) -> Margins`` - from the model's
-  open loop (:func:`tuner.loop.open_loop`), every crossing considered.
+  open loop (:func:`tuner.design.loop.open_loop`), every crossing considered.
 * ``margins_from_frf(freq_hz, open_loop_frf, coherence, coherence_min=0.8) -> Margins``
   - the same definitions on a measured open loop, low-coherence bins ignored.
 * ``max_stable_gain_multiplier(model, loop, gains, compensator) -> float`` -
@@ -35,7 +35,7 @@ Definitions
   times, some of them far from -1 with phase margins near -140 deg that do
   not matter). Same choice as python-control.
 * The largest stable gain multiplier k*: the closed loop ``A0 + k A1``
-  (:meth:`tuner.loop.OpenLoop.closed_loop_matrices`) is stable for every k in
+  (:meth:`tuner.design.loop.OpenLoop.closed_loop_matrices`) is stable for every k in
   (0, k*) (the stable region connected to zero gain). Found by a log scan of
   the spectral radius (discrete) or abscissa (continuous), seeded with the
   gains 1/|L| of all phase crossings (where poles can cross the stability
@@ -54,8 +54,7 @@ import scipy.optimize
 from numpy.typing import ArrayLike
 
 from identification.twomass import TwoMassParams
-from tuner.errors import DesignError
-from tuner.loop import (
+from tuner.design.loop import (
     Compensator,
     ComplexArray,
     FloatArray,
@@ -65,6 +64,7 @@ from tuner.loop import (
     detuned,
     open_loop,
 )
+from tuner.errors import DesignError
 
 # Relative-gain range scanned for the stability limit (G = Kp/((Jm+Jl) omega_p)).
 _G_SCAN_MIN = 1e-4
@@ -462,7 +462,7 @@ def detuning_table(
     """Largest stable gain when the real resonance is ``(1 + shift)`` times the identified one.
 
     The compensator and gains stay as designed for ``model``; the real plant
-    is :func:`tuner.loop.detuned` (stiffness scaled). ``gains=None`` means a
+    is :func:`tuner.design.loop.detuned` (stiffness scaled). ``gains=None`` means a
     P controller at G = 1, so the multipliers read as relative gains.
     """
     g = gains if gains is not None else SpeedGains.from_relative_gain(model, 1.0)

@@ -14,13 +14,13 @@ from typing import Any, Literal
 from drivers.cia402 import Drive
 from drivers.errors import ProfileError
 from drivers.profile import COMPENSATOR_PARAMETERS
-from tuner.compensators import (
+from tuner.design.compensators import (
     FirCompensator,
     NoCompensator,
     NotchCompensator,
 )
+from tuner.design.loop import Compensator, LoopStructure, SpeedGains
 from tuner.errors import DesignError, InputError, TuningError
-from tuner.loop import Compensator, LoopStructure, SpeedGains
 
 COMPENSATOR_CODES = {"none": 0, "fir": 1, "notch": 2}
 

@@ -1,7 +1,7 @@
 """The on-disk format of a servotune run file: topics, JSON schemas, names, encoding.
 
-Shared by the writer (:mod:`tuner.archive`), the reader (:mod:`tuner.archive_read`)
-and the exports (:mod:`tuner.archive_export`). Every message is JSON
+Shared by the writer (:mod:`tuner.archive`), the reader (:mod:`tuner.archive.reader`)
+and the exports (:mod:`tuner.archive.export`). Every message is JSON
 (``message_encoding="json"``) with a JSON schema (``encoding="jsonschema"``),
 so Foxglove opens and plots the file as it is.
 """

@@ -8,11 +8,11 @@ from typing import Any
 
 import click
 
-from tuner.archive import archive_option, list_runs, read_run, recover_run, resolve_run
-from tuner.archive_export import export_frames, export_samples_csv
-from tuner.archive_format import to_jsonable
+from tuner.archive import list_runs, read_run, recover_run, resolve_run
+from tuner.archive.export import export_frames, export_samples_csv
+from tuner.archive.format import to_jsonable
+from tuner.cli.options import archive_option, json_option
 from tuner.errors import InputError
-from tuner.options import json_option
 
 _SHOW_PARAMETER_ROWS = 40
 

@@ -1,4 +1,4 @@
-"""``servotune identify | apply | verify | tune``: thin commands over :mod:`tuner.session`."""
+"""``servotune identify | apply | verify | tune``: thin commands over :mod:`tuner.commissioning`."""
 
 from __future__ import annotations
 
@@ -14,13 +14,16 @@ import click
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive, open_drive
-from drivers.experiment import SafetyLimits
-from tuner import analysis, applying, drive_state, session, verifying
-from tuner.archive import RunWriter, archive_option
-from tuner.archive_read import newest_run, read_run, resolve_run
+from drivers.cia402.experiment import SafetyLimits
+from tuner.archive import RunWriter
+from tuner.archive.reader import newest_run, read_run, resolve_run
+from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.options import BusOptions, archive_option, bus_options, json_option
+from tuner.commissioning import analysis, drive_state
+from tuner.commissioning import apply as applying
+from tuner.commissioning import identify as session
+from tuner.commissioning import verify as verifying
 from tuner.errors import EXIT_VERIFICATION_FAILED, InputError
-from tuner.options import BusOptions, bus_options, json_option
-from tuner.output import emit_json, emit_table, fmt
 
 # --- plumbing --------------------------------------------------------------------------
 

@@ -1,8 +1,8 @@
 """The commissioning procedures over one drive: options, excitation, and identify.
 
-``apply`` and ``--raise-gain`` live in :mod:`tuner.applying`, ``verify`` in
-:mod:`tuner.verifying`, what they read and write of the drive in
-:mod:`tuner.drive_state`.
+``apply`` and ``--raise-gain`` live in :mod:`tuner.commissioning.apply`, ``verify`` in
+:mod:`tuner.commissioning.verify`, what they read and write of the drive in
+:mod:`tuner.commissioning.drive_state`.
 
 Each procedure takes a connected :class:`drivers.cia402.Drive` and an open
 :class:`tuner.archive.RunWriter`, moves the axis only inside
@@ -26,14 +26,14 @@ import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
-from drivers.experiment import SafetyLimits
+from drivers.cia402.experiment import SafetyLimits
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
 from identification.twomass import TwoMassParams
-from tuner import analysis
 from tuner.archive import RunWriter
-from tuner.drive_state import (
+from tuner.commissioning import analysis
+from tuner.commissioning.drive_state import (
     active_compensator,
     feedback_side,
     loop_structure,

@@ -17,6 +17,8 @@ from typing import Any, TypeVar
 
 import click
 
+from tuner.archive.format import ARCHIVE_ENVVAR, DEFAULT_ARCHIVE_DIR
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 
@@ -134,3 +136,22 @@ def json_option(func: F) -> F:
     return click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")(
         func
     )
+
+
+def archive_option(func: F) -> F:
+    """Add ``--archive DIR`` (env ``SERVOTUNE_ARCHIVE``, default ``./servotune-runs``).
+
+    The command receives it as the keyword argument ``archive`` (a
+    :class:`pathlib.Path`).
+    """
+    return click.option(
+        "--archive",
+        "archive",
+        type=click.Path(file_okay=False, path_type=Path),
+        default=DEFAULT_ARCHIVE_DIR,
+        envvar=ARCHIVE_ENVVAR,
+        show_default=True,
+        show_envvar=True,
+        metavar="DIR",
+        help="Directory of the run files.",
+    )(func)

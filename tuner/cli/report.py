@@ -6,7 +6,8 @@ from pathlib import Path
 
 import click
 
-from tuner.archive import archive_option, read_run, resolve_run
+from tuner.archive import read_run, resolve_run
+from tuner.cli.options import archive_option
 
 
 @click.command("report")

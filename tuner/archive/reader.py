@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from tuner import __version__
-from tuner.archive_format import (
+from tuner.archive.format import (
     CAPTURE_PREFIX,
     MCAP_MAGIC,
     PREVIEW_SUFFIX,

@@ -1,6 +1,6 @@
 """Speed-loop gain tuning: the largest Kp that keeps the required margins.
 
-Public API (stable, used by :mod:`tuner.session`):
+Public API (stable, used by :mod:`tuner.commissioning.identify`):
 
 * ``tune_gains(model, loop, compensator, min_gm_db=8, min_pm_deg=45,
   ki_rule="pi_zero", pi_zero_factor=5) -> SpeedGains``
@@ -24,9 +24,8 @@ from typing import Literal
 import numpy as np
 
 from identification.twomass import TwoMassParams
-from tuner.errors import DesignError
-from tuner.loop import Compensator, LoopStructure, SpeedGains, detuned
-from tuner.margins import (
+from tuner.design.loop import Compensator, LoopStructure, SpeedGains, detuned
+from tuner.design.margins import (
     Bandwidth,
     Margins,
     bandwidth,
@@ -34,6 +33,7 @@ from tuner.margins import (
     margins,
     max_stable_gain_multiplier,
 )
+from tuner.errors import DesignError
 
 KiRule = Literal["pi_zero", "none"]
 
@@ -76,7 +76,7 @@ def tune_gains(
 
     With ``resonance_ci_hz`` the margins must hold on every plant of the
     interval (``ci_points`` resonances spread over it, plus the identified
-    one; :func:`tuner.loop.detuned`), the compensator staying as designed.
+    one; :func:`tuner.design.loop.detuned`), the compensator staying as designed.
 
     Raises
     ------

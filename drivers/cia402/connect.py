@@ -1,0 +1,232 @@
+"""Opening the link: a bus, a canopen network, the drive node (or the in-process virtual drive)."""
+
+from __future__ import annotations
+
+import contextlib
+import tempfile
+import time
+import uuid
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import can
+import canopen
+
+from drivers.bus import open_bus, resolve_bus_config
+from drivers.cia402.dictionary import build_object_dictionary
+from drivers.cia402.drive import Drive
+from drivers.profile import Profile, load_profile
+
+
+def _build_network(
+    bus: can.BusABC, listeners: Sequence[can.Listener], node_id: int, own_echo: bool
+) -> canopen.Network:
+    network = canopen.Network(bus)
+    # The notifier's receive timeout bounds how long disconnecting takes (default 1 s).
+    network.NOTIFIER_CYCLE = 0.05
+    if listeners and own_echo:
+        # The bus returns what the host sent: tell the directions apart by COB-ID.
+        network.listeners.append(_DirectionListener(listeners, node_id))  # type: ignore[arg-type]
+    elif listeners:
+        network.listeners.extend(listeners)  # type: ignore[arg-type]
+        _tap_sent_frames(bus, listeners)
+    return network
+
+
+class _DirectionListener(can.Listener):
+    """Marks the host's own echoed frames ``is_rx=False`` before handing frames on."""
+
+    def __init__(self, listeners: Sequence[can.Listener], node_id: int) -> None:
+        self._listeners = list(listeners)
+        # What the drive sends: EMCY, TPDO 1-4, SDO response, heartbeat.
+        self._from_drive = {0x80 + node_id, 0x580 + node_id, 0x700 + node_id}
+        self._from_drive |= {0x180 + 0x100 * i + node_id for i in range(4)}
+
+    def on_message_received(self, msg: can.Message) -> None:
+        msg.is_rx = msg.arbitration_id in self._from_drive
+        for listener in self._listeners:
+            listener.on_message_received(msg)
+
+    def stop(self) -> None:
+        for listener in self._listeners:
+            listener.stop()
+
+
+def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None:
+    """Hand every frame the host sends to ``listeners`` too (buses do not echo own frames)."""
+    original_send = bus.send
+
+    def send(msg: can.Message, timeout: float | None = None) -> None:
+        original_send(msg, timeout)
+        sent = can.Message(
+            timestamp=time.time(),
+            arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id,
+            is_remote_frame=msg.is_remote_frame,
+            dlc=msg.dlc,
+            data=msg.data,
+            is_rx=False,
+            channel=msg.channel,
+        )
+        for listener in listeners:
+            listener.on_message_received(sent)
+
+    # Instance attribute: canopen and python-can's thread-based periodic tasks call bus.send.
+    bus.send = send  # type: ignore[method-assign]
+
+
+@contextlib.contextmanager
+def connect_drive(
+    bus: can.BusABC,
+    *,
+    node: int = 1,
+    profile: Profile | str | Path | None = None,
+    listeners: Sequence[can.Listener] = (),
+    timeout_s: float = 2.0,
+    lockstep: bool = False,
+    channel_label: str | None = None,
+    request_heartbeat: bool = True,
+    own_echo: bool = False,
+) -> Iterator[Drive]:
+    """Connect to the drive ``node`` on an open bus and yield a :class:`Drive`.
+
+    The bus is not shut down on exit (the caller opened it). See :func:`open_drive`;
+    ``request_heartbeat=False`` leaves a drive that sends no heartbeat (0x1017 = 0) so.
+    ``own_echo=True`` says the bus returns the host's own frames (opened with
+    ``receive_own_messages=True``): experiments then count SYNCs.
+    """
+    prof = profile if isinstance(profile, Profile) else load_profile(profile)
+    label = channel_label or f"{bus.channel_info}"
+    network = _build_network(bus, listeners, node, own_echo)
+    network.connect()
+    drive: Drive | None = None
+    try:
+        remote = canopen.RemoteNode(node, build_object_dictionary(prof))
+        network.add_node(remote)
+        drive = Drive(
+            network,
+            remote,
+            prof,
+            channel_label=label,
+            lockstep=lockstep,
+            timeout_s=timeout_s,
+            request_heartbeat=request_heartbeat,
+            sync_echo=own_echo,
+        )
+        drive.start_heartbeat()
+        yield drive
+    finally:
+        if drive is not None:
+            drive.close()
+        network.bus = None  # the caller owns the bus: keep disconnect() from shutting it down
+        with contextlib.suppress(Exception):
+            network.disconnect()
+
+
+@contextlib.contextmanager
+def open_drive(
+    *,
+    interface: str | None = None,
+    channel: str | None = None,
+    bitrate: int | None = None,
+    node: int = 1,
+    profile: Profile | str | Path | None = None,
+    sim: bool = False,
+    sim_plant: str | Path | None = None,
+    sim_state_file: str | Path | None = None,
+    listeners: Sequence[can.Listener] = (),
+    timeout_s: float = 2.0,
+) -> Iterator[Drive]:
+    """Open the bus, connect to the drive and yield a :class:`Drive`.
+
+    Parameters
+    ----------
+    interface, channel, bitrate
+        python-can bus (``None`` defers to python-can's configuration).
+    node : int
+        Node id of the drive.
+    profile : Profile, str, pathlib.Path or None
+        Profile object, shipped name or TOML path; default ``virtual`` with
+        ``sim``, else ``generic-cia402``.
+    sim : bool
+        Start the virtual drive in this process on a private virtual channel.
+    sim_plant : path, optional
+        Plant TOML of the virtual drive (default plant otherwise).
+    sim_state_file : path, optional
+        Where the virtual drive keeps stored parameters (default: a temporary
+        directory removed on exit).
+    listeners : sequence of can.Listener
+        Receive every frame sent and received (for the archive).
+    timeout_s : float
+        How long to wait for the node to answer, s.
+
+    Raises
+    ------
+    BusError, NodeNotFoundError, NotADriveError, ProfileError
+    """
+    if sim:
+        with (
+            _sim_drive(node, sim_plant, sim_state_file) as bus,
+            connect_drive(
+                bus,
+                node=node,
+                profile=profile if profile is not None else "virtual",
+                listeners=listeners,
+                timeout_s=timeout_s,
+                lockstep=True,
+                channel_label="the in-process virtual bus",
+            ) as drive,
+        ):
+            yield drive
+        return
+    config = resolve_bus_config(interface, channel, bitrate)
+    # python-can-remote runs periodic SYNC in its server: only an echo of our own
+    # frames tells the host when each SYNC went out.
+    own_echo = config["interface"] == "remote"
+    bus = open_bus(
+        interface, channel, bitrate, **({"receive_own_messages": True} if own_echo else {})
+    )
+    label = f"{config['interface']} channel {config.get('channel')}"
+    try:
+        with connect_drive(
+            bus,
+            node=node,
+            profile=profile,
+            listeners=listeners,
+            timeout_s=timeout_s,
+            lockstep=False,
+            channel_label=label,
+            # python-can-remote 0.3.0 breaks a node's heartbeat producer when its
+            # data changes (CyclicSendTask.modify_data calls super(self)), so over
+            # a remote bus the drive is not asked for a heartbeat.
+            request_heartbeat=config["interface"] != "remote",
+            own_echo=own_echo,
+        ) as drive:
+            yield drive
+    finally:
+        with contextlib.suppress(Exception):
+            bus.shutdown()
+
+
+@contextlib.contextmanager
+def _sim_drive(
+    node: int, plant_path: str | Path | None, state_file: str | Path | None
+) -> Iterator[can.BusABC]:
+    """Start the virtual drive on a private channel; yield the host's bus on it."""
+    from drivers.virtual.node import VirtualDrive  # imported late: only --sim needs it
+    from drivers.virtual.plant import default_plant, load_plant
+
+    channel = f"servotune-sim-{uuid.uuid4().hex}"
+    plant = load_plant(plant_path) if plant_path is not None else default_plant()
+    with contextlib.ExitStack() as stack:
+        if state_file is None:
+            tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="servotune-sim-"))
+            state_file = Path(tmp) / "virtual-drive-state.json"
+        node_bus = can.Bus(interface="virtual", channel=channel)
+        stack.callback(node_bus.shutdown)
+        virtual = VirtualDrive(node_bus, node_id=node, plant=plant, state_file=Path(state_file))
+        virtual.start()
+        stack.callback(virtual.stop)
+        host_bus = can.Bus(interface="virtual", channel=channel)
+        stack.callback(host_bus.shutdown)
+        yield host_bus

@@ -1,0 +1,104 @@
+"""The run archive: one MCAP file per command run, written as it goes.
+
+Modules: :mod:`.format` (topics, schemas, names, encoding), :mod:`.writer`,
+:mod:`.reader` (reading, the archive index, recovery), :mod:`.export` (CSV, candump).
+
+API
+---
+Writing::
+
+    from tuner.archive import RunWriter
+    from tuner.cli.options import archive_option
+
+    @archive_option                      # adds --archive DIR (env SERVOTUNE_ARCHIVE,
+    def identify(..., archive: Path):    # default ./servotune-runs) as ``archive``
+        with RunWriter.create(archive, "identify", node, sys.argv) as run:
+            network.listeners.append(run.frame_listener())   # rx frames, notifier thread
+            with run.tap_sent_frames(network.bus):           # tx frames (after connect())
+                ...
+            run.add_frame(msg, "tx")                         # or record one frame yourself
+            run.write_identity({"vendor_id": 0x1234, ...})
+            run.write_parameters("before", {"speed_kp": 0.8, ...})  # tags: before/after/backup
+            with run.open_capture("identify", ["t_s", "torque_offset_nm", ...],
+                                  sample_period_s=1e-3, meta={...}) as cap:
+                cap.append({"t_s": t_block, ...})            # as the samples arrive
+                                                             # (one thread per capture)
+            run.write_capture("step", {"t_s": t, "speed_rad_s": w}, 1e-3, meta={...})
+            run.write_result("identify", {...})              # see tuner/report.py for keys
+        # leaving the block writes /run/end: status "ok" (exit 0); on an exception
+        # "failed" (KeyboardInterrupt: "interrupted", exit 130) and the file stays valid.
+        # run.close(status, exit_code) ends it explicitly (e.g. "failed", 1 for verify).
+        run.path, run.name                                   # the file and its stem
+
+Reading (:mod:`tuner.archive.reader`, re-exported here)::
+
+    read_run(path, *, frames=False) -> Run       # ArchiveError if truncated/unreadable
+    Run.meta, .identity, .parameters[tag], .captures[name].signals[sig] (np.ndarray),
+        .captures[name].sample_period_s, .captures[name].meta, .results[kind], .end,
+        .status ("ok"|"failed"|"interrupted"|"recovered"|"unfinished"), .frames
+        (list[can.Message], only with frames=True), .command, .node, .name, .path
+    iter_frames(path) -> Iterator[can.Message]
+    recover_run(path, out=None) -> Path          # <stem>-recovered.mcap, never overwrites
+    list_runs(archive_dir) -> list[RunSummary]   # oldest first
+    RunSummary: path, run, command, node, started, started_ns, result (the status),
+        results (tuple of result kinds), summary (one line), as_json()
+    newest_run(archive_dir, *, command=None, node=None, status="ok", has_result=None)
+        -> RunSummary | None       # e.g. has_result="identify" also finds tune runs
+    resolve_run(archive_dir, run) -> Path        # a path, a name, a unique prefix, "latest"
+
+File format (topics, all JSON with a JSON schema, so Foxglove opens them)
+-------------------------------------------------------------------------
+``/run/meta``         {run, command, node, argv, command_line, tool_version, started,
+                      started_ns, host, python, extra}
+``/drive/identity``   {identity: {...}}
+``/drive/parameters`` {tag, parameters: {...}}
+``/can/frames``       {count, frames: [{timestamp, arbitration_id, is_extended_id, dlc,
+                      data (hex), direction rx|tx, is_error_frame, is_remote_frame, is_fd,
+                      bitrate_switch, error_state_indicator, channel}]}, a batch per
+                      100 frames or 100 ms
+``/capture/<name>``   {block, first_index, count, sample_period_s, <signal>: [...] ...},
+                      blocks of 500 samples; the channel metadata holds ``signals``,
+                      ``dtypes``, ``sample_period_s`` and ``meta`` (JSON text)
+``/capture/<name>/preview``  {index, <signal>: number ...}: one sample per message,
+                      decimated to 50 Hz, log time = sample time, for Foxglove's plot
+                      panel (arrays plot poorly there); ``preview_hz=None`` turns it off
+``/result/<kind>``    the result object as given
+``/run/end``          {status, exit_code, finished, error}
+
+Files are named ``YYYYmmddTHHMMSSZ-<command>-node<N>[-k].mcap`` (UTC), created
+exclusively (never overwritten), zstd-compressed, and flushed to the OS at
+least every ``flush_interval_s`` (0.5 s) by a timer thread, so a run killed at
+any point loses at most the last half second (and a streamed capture's unfinished
+block of up to 500 samples): ``servotune runs recover`` makes
+a valid file of the rest. NaN and infinities are stored as ``null`` (and read
+back as NaN in float signals).
+"""
+
+from tuner.archive.reader import (
+    Run,
+    RunCapture,
+    RunSummary,
+    iter_frames,
+    list_runs,
+    newest_run,
+    read_run,
+    recover_run,
+    resolve_run,
+)
+from tuner.archive.writer import CaptureStream, RunWriter
+from tuner.errors import ArchiveError
+
+__all__ = [
+    "ArchiveError",
+    "CaptureStream",
+    "Run",
+    "RunCapture",
+    "RunSummary",
+    "RunWriter",
+    "iter_frames",
+    "list_runs",
+    "newest_run",
+    "read_run",
+    "recover_run",
+    "resolve_run",
+]
