@@ -14,6 +14,9 @@ Public API (stable, used by :mod:`tuner.commissioning.identify`):
   - the largest stable gain when the real resonance is off the identified one.
 * ``worst_case_gain_multiplier(..., resonance_ci_hz)`` - the minimum of that
   over an identified resonance interval.
+* ``drift_range(model, loop, gains, compensator, min_gm_db, min_pm_deg) -> DriftRange``
+  - how far the real resonance may move from the identified one with the loop
+  at these gains staying stable, and keeping the margins.
 * ``bandwidth(model, loop, gains, compensator) -> Bandwidth`` - crossover and
   -3 dB closed-loop frequency.
 
@@ -28,6 +31,10 @@ Definitions
   which the first crossing reaches -1 (for a loop that is closed-loop stable).
   Crossings with ``|L| > 1`` (negative margins, conditional stability) are
   listed in ``phase_crossings``.
+* A model loop whose closed loop is *unstable* has no margins in that sense:
+  its ``gain_margin_db`` is ``20 log10 k*`` (negative: the gain reduction that
+  makes it stable, ``-inf`` if none does) and its ``phase_margin_deg`` is
+  ``nan``. A positive margin is never reported for an unstable loop.
 * A *gain crossing* is where ``|L| = 1``; its phase margin is
   ``180 + angle(L)`` wrapped to (-180, 180] deg; ``phase_margin_deg`` is the
   one smallest in magnitude over all gain crossings (the crossing nearest to
@@ -46,8 +53,8 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.optimize
@@ -284,12 +291,26 @@ def margins(
     gains: SpeedGains,
     compensator: Compensator | None = None,
 ) -> Margins:
-    """Gain and phase margins of the model loop (all crossings, see module docstring)."""
+    """Gain and phase margins of the model loop (all crossings, see module docstring).
+
+    For a closed loop that is unstable the gain margin is the (negative) gain
+    change to the stability limit and the phase margin ``nan``.
+    """
     ol = open_loop(model, loop, gains, compensator)
     phase, gain = _model_crossings(ol)
     A0, A1 = ol.closed_loop_matrices()
     stable = _stability_measure(A0 + A1, loop.is_continuous, model.omega_p_rad_s) < 0.0
-    return _summarise(phase, gain, stable)
+    summary = _summarise(phase, gain, stable)
+    if stable:
+        return summary
+    k_star = _max_multiplier(ol)
+    return replace(
+        summary,
+        gain_margin_db=20.0 * math.log10(k_star) if k_star > 0.0 else -math.inf,
+        gm_freq_hz=math.nan,
+        phase_margin_deg=math.nan,
+        pm_freq_hz=math.nan,
+    )
 
 
 def margins_from_frf(
@@ -541,3 +562,116 @@ def bandwidth(
 
         f3 = scipy.optimize.brentq(excess, f[i - 1], f[i], xtol=1e-9)
     return Bandwidth(crossover_hz=crossover, closed_loop_3db_hz=f3)
+
+
+@dataclass(frozen=True)
+class DriftRange:
+    """How far the real resonance may drift with the loop at fixed gains and compensator.
+
+    Shifts are relative to the identified resonance (-0.1 = the real one 10 %
+    lower); each range is the interval around 0 over which the property holds
+    throughout (checked on a grid of ``step`` and refined at the edges).
+
+    Attributes
+    ----------
+    stable : (float, float)
+        Shifts between which the closed loop stays stable.
+    margins : (float, float)
+        Shifts between which it also keeps ``min_gm_db`` and ``min_pm_deg``;
+        ``(nan, nan)`` when the identified plant itself misses them.
+    min_gm_db, min_pm_deg : float
+        The margins asked for, dB and deg.
+    limit : float
+        Largest shift searched either way: a range edge at ``+-limit`` means
+        "at least this far".
+    """
+
+    stable: tuple[float, float]
+    margins: tuple[float, float]
+    min_gm_db: float
+    min_pm_deg: float
+    limit: float
+
+    def covers(self, allowance: float) -> bool:
+        """True when the margins hold for every drift within +-``allowance``."""
+        lo, hi = self.margins
+        return bool(lo <= -allowance + 1e-9 and hi >= allowance - 1e-9)
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready: shifts as fractions."""
+        return {
+            "stable": list(self.stable),
+            "margins": list(self.margins),
+            "min_gm_db": self.min_gm_db,
+            "min_pm_deg": self.min_pm_deg,
+            "limit": self.limit,
+        }
+
+
+def _edge(ok: Callable[[float], bool], inside: float, outside: float, steps: int) -> float:
+    """Bisect between a shift where ``ok`` holds and one where it does not."""
+    for _ in range(steps):
+        mid = 0.5 * (inside + outside)
+        if ok(mid):
+            inside = mid
+        else:
+            outside = mid
+    return inside
+
+
+def drift_range(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    compensator: Compensator | None,
+    min_gm_db: float,
+    min_pm_deg: float,
+    limit: float = 0.3,
+    step: float = 0.01,
+    refine_steps: int = 6,
+) -> DriftRange:
+    """The drift of the real resonance that the loop at ``gains`` tolerates.
+
+    The compensator and the gains stay as they are; the real plant is
+    :func:`tuner.design.loop.detuned` by each shift (stiffness scaled, inertias
+    kept). Stability comes from the closed-loop poles, the margins from
+    :func:`margins` (all crossings).
+
+    Parameters
+    ----------
+    limit : float
+        Largest relative shift searched each way.
+    step : float
+        Grid of the search, relative shift; edges are refined by bisection to
+        ``step / 2**refine_steps``.
+    """
+
+    def plant(shift: float) -> TwoMassParams:
+        return detuned(model, shift) if shift else model
+
+    def stable(shift: float) -> bool:
+        return is_stable(plant(shift), loop, gains, compensator)
+
+    def keeps(shift: float) -> bool:
+        return margins(plant(shift), loop, gains, compensator).meets(min_gm_db, min_pm_deg)
+
+    def extent(ok: Callable[[float], bool], sign: float) -> float:
+        n = round(limit / step)
+        last = 0.0
+        for i in range(1, n + 1):
+            shift = sign * i * step
+            if not ok(shift):
+                return _edge(ok, last, shift, refine_steps)
+            last = shift
+        return sign * limit
+
+    nan_pair = (math.nan, math.nan)
+    stable_range = (extent(stable, -1.0), extent(stable, 1.0)) if stable(0.0) else nan_pair
+    margin_range = (extent(keeps, -1.0), extent(keeps, 1.0)) if keeps(0.0) else nan_pair
+    return DriftRange(
+        stable=stable_range,
+        margins=margin_range,
+        min_gm_db=min_gm_db,
+        min_pm_deg=min_pm_deg,
+        limit=limit,
+    )
