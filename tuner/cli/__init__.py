@@ -19,11 +19,14 @@ from types import FrameType
 import click
 
 from tuner import __version__
-from tuner.cli.commission import apply, identify, tune, verify
+from tuner.cli.apply import apply
+from tuner.cli.identify import identify
 from tuner.cli.report import report
 from tuner.cli.runs import runs
 from tuner.cli.sim import sim
 from tuner.cli.status import status
+from tuner.cli.tune import tune
+from tuner.cli.verify import verify
 from tuner.errors import EXIT_INTERRUPTED, exit_code_for, one_line_message
 
 
@@ -39,8 +42,7 @@ def cli(debug: bool) -> None:
     """
 
 
-# Commands live one per module (tuner/cmd_*.py) and register here, once they work.
-# (registration block: one add_command line per command)
+# One module per command (tuner/cli/<command>.py), registered here.
 cli.add_command(sim)
 cli.add_command(runs)
 cli.add_command(report)

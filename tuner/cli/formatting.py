@@ -4,30 +4,18 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from typing import Any
 
 import click
-import numpy as np
+
+from tuner.archive.format import to_jsonable
 
 
-def to_jsonable(value: Any) -> Any:
-    """Convert numpy scalars/arrays, tuples and non-finite floats to plain JSON values."""
-    if isinstance(value, Mapping):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return [to_jsonable(v) for v in value.tolist()]
-    if isinstance(value, np.generic):
-        return to_jsonable(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None  # JSON has no inf/NaN; null means "not defined" (e.g. no crossing)
-    return value
-
-
-def emit_json(obj: Mapping[str, Any] | list[Any]) -> None:
-    """Print one JSON object on stdout."""
+def emit_json(obj: Any) -> None:
+    """Print one JSON object on stdout (a mapping, a list, or a result with ``as_dict()``)."""
+    if hasattr(obj, "as_dict"):
+        obj = obj.as_dict()
     click.echo(json.dumps(to_jsonable(obj), indent=2, sort_keys=False))
 
 

@@ -1,86 +1,74 @@
-"""Options shared by every drive command, defined once (architecture.md).
+"""The option groups of the commands, each defined once, each handing over one typed object.
 
-``@bus_options`` adds ``--interface --channel --bitrate --node --profile --sim
---sim-plant`` to a click command and hands the command one :class:`BusOptions`
-as the keyword argument ``bus``. ``@json_option`` adds ``--json`` as ``as_json``.
-Values not given are left ``None`` so that python-can's own configuration
-(``~/.canrc``, ``CAN_INTERFACE``, ``CAN_CHANNEL``) can fill them later.
+* ``@bus_options``: ``--interface --channel --bitrate --node --profile --sim
+  --sim-plant`` as ``bus`` (:class:`~tuner.commissioning.options.BusOptions`). Values
+  not given are left ``None`` so that python-can's own configuration (``~/.canrc``,
+  ``CAN_INTERFACE``, ``CAN_CHANNEL``) can fill them later.
+* ``@identify_options()``: the excitation experiment and its safety windows as
+  ``identify_opts`` (:class:`~tuner.commissioning.options.IdentifyOptions`);
+  ``loop_options=True`` adds ``--loop-gain`` and ``--open-loop`` (``identify`` only).
+* ``@csv_options``: the columns of ``identify --from-csv`` as ``csv``.
+* ``@design_options``: ``--compensator --notch-damping --allowance --exact-fir`` as
+  ``design`` (:class:`~tuner.commissioning.options.DesignOptions`).
+* ``@verify_options``: the pass criteria and the speed step as ``verify_opts``.
+* ``@json_option`` adds ``--json`` as ``as_json``, ``@archive_option`` ``--archive``.
+
+The objects check their values (finite, in range) and raise
+:class:`tuner.errors.InputError`, which the CLI prints as one ``error:`` line.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 import click
 
+from drivers.cia402.experiment import SafetyLimits
 from tuner.archive.format import ARCHIVE_ENVVAR, DEFAULT_ARCHIVE_DIR
+from tuner.commissioning.options import (
+    COMPENSATOR_MODES,
+    DEFAULT_ALLOWANCE,
+    EXCITATIONS,
+    MAX_ALLOWANCE,
+    BusOptions,
+    CsvOptions,
+    DesignOptions,
+    IdentifyOptions,
+    VerifyOptions,
+)
 
 F = TypeVar("F", bound=Callable[..., Any])
-
-
-@dataclass(frozen=True)
-class BusOptions:
-    """Where the drive is: a CAN bus and node, or the in-process virtual drive.
-
-    Attributes
-    ----------
-    interface, channel : str or None
-        python-can interface name and channel; ``None`` defers to python-can's
-        configuration.
-    bitrate : int or None
-        Bit rate in bit/s, ``None`` to leave the interface's setting.
-    node : int
-        CANopen node id, 1..127.
-    profile : str or None
-        Name of a shipped drive profile or path of a profile TOML file.
-    sim : bool
-        Start the virtual drive in this process on a private ``virtual`` bus.
-    sim_plant : pathlib.Path or None
-        Plant TOML file of the virtual drive (only with ``sim``).
-    """
-
-    interface: str | None = None
-    channel: str | None = None
-    bitrate: int | None = None
-    node: int = 1
-    profile: str | None = None
-    sim: bool = False
-    sim_plant: Path | None = None
-
-    def drive_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of :func:`drivers.cia402.open_drive` for these options."""
-        return {
-            "interface": self.interface,
-            "channel": self.channel,
-            "bitrate": self.bitrate,
-            "node": self.node,
-            "profile": self.profile,
-            "sim": self.sim,
-            "sim_plant": self.sim_plant,
-        }
 
 
 _BUS_OPTION_NAMES = ("interface", "channel", "bitrate", "node", "profile", "sim", "sim_plant")
 
 
-def bus_options(func: F) -> F:
-    """Add the shared bus options to a click command (see module docstring)."""
+def _group(
+    func: F,
+    options: list[Callable[[Any], Any]],
+    names: tuple[str, ...],
+    kwarg: str,
+    build: Callable[[dict[str, Any]], Any],
+) -> F:
+    """Add ``options`` to a command; hand it ``build(values of names)`` as ``kwarg``."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        values = {name: kwargs.pop(name) for name in _BUS_OPTION_NAMES}
-        if values["sim_plant"] is not None and not values["sim"]:
-            raise click.UsageError("--sim-plant needs --sim")
-        if values["sim"] and (values["interface"] or values["channel"]):
-            raise click.UsageError("--sim runs its own bus: drop --interface/--channel")
-        kwargs["bus"] = BusOptions(**values)
+        values = {name: kwargs.pop(name) for name in names}
+        kwargs[kwarg] = build(values)
         return func(*args, **kwargs)
 
-    decorators = [
+    for decorator in reversed(options):
+        wrapper = decorator(wrapper)
+    return wrapper  # type: ignore[return-value]
+
+
+def bus_options(func: F) -> F:
+    """Add the shared bus options to a click command (see module docstring)."""
+    options = [
         click.option(
             "--interface",
             "-i",
@@ -126,9 +114,258 @@ def bus_options(func: F) -> F:
             help="Plant TOML file of the virtual drive (with --sim).",
         ),
     ]
-    for decorator in reversed(decorators):
-        wrapper = decorator(wrapper)
-    return wrapper  # type: ignore[return-value]
+    return _group(func, options, _BUS_OPTION_NAMES, "bus", lambda v: BusOptions(**v))
+
+
+def _band(value: str | None) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in value.split(":"))
+    except ValueError:
+        raise click.BadParameter(
+            f"expected F1:F2 in Hz, got {value!r}", param_hint="--band"
+        ) from None
+    return (lo, hi)
+
+
+_POSITIVE = click.FloatRange(min=0.0, min_open=True)
+_IDENTIFY_NAMES = (
+    "excitation",
+    "amplitude",
+    "duration",
+    "band",
+    "speed_rad_s",
+    "max_torque",
+    "max_speed",
+    "max_travel",
+)
+
+
+def _identify_opts(values: dict[str, Any]) -> IdentifyOptions:
+    return IdentifyOptions(
+        excitation=values["excitation"],
+        amplitude_nm=values["amplitude"],
+        duration_s=values["duration"],
+        band_hz=_band(values["band"]),
+        speed_rad_s=values["speed_rad_s"],
+        loop_gain=values.get("loop_gain"),
+        open_loop=bool(values.get("open_loop", False)),
+        limits=SafetyLimits(
+            torque_nm=values["max_torque"],
+            speed_rad_s=values["max_speed"],
+            travel_rad=values["max_travel"],
+        ),
+    )
+
+
+def identify_options(*, loop_options: bool = False) -> Callable[[F], F]:
+    """Options of the excitation experiment, shared by identify, verify and tune.
+
+    ``loop_options`` adds ``--loop-gain`` and ``--open-loop`` (the identify command's).
+    """
+    options = [
+        click.option(
+            "--excitation",
+            type=click.Choice(EXCITATIONS),
+            default="prbs",
+            show_default=True,
+            help="Signal injected as torque.",
+        ),
+        click.option(
+            "--amplitude",
+            type=_POSITIVE,
+            metavar="NM",
+            help="Excitation amplitude, N m [5 % of rated torque].",
+        ),
+        click.option(
+            "--duration",
+            type=click.FloatRange(0.1, 600.0),
+            default=4.0,
+            show_default=True,
+            metavar="S",
+            help="Excitation length, s.",
+        ),
+        click.option("--band", metavar="F1:F2", help="Band searched for the resonance, Hz."),
+        click.option(
+            "--speed",
+            "speed_rad_s",
+            type=float,
+            default=5.0,
+            show_default=True,
+            metavar="RAD/S",
+            help="Constant speed held while exciting.",
+        ),
+        click.option(
+            "--max-torque",
+            type=_POSITIVE,
+            metavar="NM",
+            help="Torque clamp of the experiment [10 % of rated].",
+        ),
+        click.option(
+            "--max-speed",
+            type=_POSITIVE,
+            default=60.0,
+            show_default=True,
+            metavar="RAD/S",
+            help="Speed window: leaving it stops the experiment.",
+        ),
+        click.option(
+            "--max-travel",
+            type=_POSITIVE,
+            default=62.8,
+            show_default=True,
+            metavar="RAD",
+            help="Travel window from the start position.",
+        ),
+    ]
+    names: tuple[str, ...] = _IDENTIFY_NAMES
+    if loop_options:
+        options += [
+            click.option(
+                "--loop-gain",
+                type=click.FloatRange(0.0, 1.0, min_open=True),
+                metavar="X",
+                help="Run the experiment at X times the present speed-loop gains (restored after).",
+            ),
+            click.option(
+                "--open-loop", is_flag=True, help="Cyclic synchronous torque instead of velocity."
+            ),
+        ]
+        names = (*names, "loop_gain", "open_loop")
+
+    def decorate(func: F) -> F:
+        return _group(func, options, names, "identify_opts", _identify_opts)
+
+    return decorate
+
+
+def csv_options(func: F) -> F:
+    """Options of ``identify --from-csv`` data, handed over as ``csv`` (:class:`CsvOptions`)."""
+    options = [
+        click.option(
+            "--feedback",
+            type=click.Choice(["motor", "load"]),
+            default="motor",
+            show_default=True,
+            help="Speed sensor side of --from-csv data.",
+        ),
+        click.option(
+            "--time-column",
+            default="time_s",
+            show_default=True,
+            help="CSV column of the sample time, s.",
+        ),
+        click.option(
+            "--sample-rate",
+            "sample_rate_hz",
+            type=_POSITIVE,
+            help="CSV sample rate, Hz (instead of a time column).",
+        ),
+        click.option(
+            "--torque-column",
+            default="torque_nm",
+            show_default=True,
+            help="CSV column of the torque demand, N m.",
+        ),
+        click.option(
+            "--speed-column",
+            default="speed_rad_s",
+            show_default=True,
+            help="CSV column of the measured speed, rad/s.",
+        ),
+        click.option(
+            "--injected-column",
+            help="CSV column of the injected torque offset, N m "
+            "(closed-loop data); without it the data are taken as open loop.",
+        ),
+    ]
+    names = (
+        "feedback",
+        "time_column",
+        "sample_rate_hz",
+        "torque_column",
+        "speed_column",
+        "injected_column",
+    )
+    return _group(func, options, names, "csv", lambda v: CsvOptions(**v))
+
+
+def design_options(func: F) -> F:
+    """Options of the compensator design (apply, tune), handed over as ``design``."""
+    options = [
+        click.option(
+            "--compensator",
+            type=click.Choice(COMPENSATOR_MODES),
+            default="auto",
+            show_default=True,
+            help="Compensator to design.",
+        ),
+        click.option(
+            "--notch-damping",
+            type=click.FloatRange(0.05, 1.0),
+            default=0.5,
+            show_default=True,
+            help="Pole damping of the notch.",
+        ),
+        click.option(
+            "--allowance",
+            type=click.FloatRange(0.0, MAX_ALLOWANCE),
+            default=DEFAULT_ALLOWANCE,
+            show_default=True,
+            help="How far the resonance may move in service (fraction); the design "
+            "must keep the margins over it.",
+        ),
+        click.option(
+            "--exact-fir",
+            is_flag=True,
+            help="FIR delay exactly T_osc/2 (the paper), not biased to the safe side.",
+        ),
+    ]
+    names = ("compensator", "notch_damping", "allowance", "exact_fir")
+    return _group(func, options, names, "design", lambda v: DesignOptions(**v))
+
+
+def verify_options(func: F) -> F:
+    """Pass criteria of verify (and tune), handed over as ``verify_opts``."""
+    options = [
+        click.option(
+            "--min-gm",
+            "min_gm_db",
+            type=float,
+            default=8.0,
+            show_default=True,
+            metavar="DB",
+            help="Smallest gain margin that passes.",
+        ),
+        click.option(
+            "--min-pm",
+            "min_pm_deg",
+            type=float,
+            default=45.0,
+            show_default=True,
+            metavar="DEG",
+            help="Smallest phase margin that passes.",
+        ),
+        click.option(
+            "--max-residual",
+            type=click.FloatRange(min=0.0),
+            default=0.02,
+            show_default=True,
+            help="Largest residual oscillation after the step (fraction of the step).",
+        ),
+        click.option(
+            "--step",
+            "step_rad_s",
+            type=float,
+            default=10.5,
+            show_default=True,
+            metavar="RAD/S",
+            help="Speed reference step.",
+        ),
+    ]
+    names = ("min_gm_db", "min_pm_deg", "max_residual", "step_rad_s")
+    return _group(func, options, names, "verify_opts", lambda v: VerifyOptions(**v))
 
 
 def json_option(func: F) -> F:

@@ -1,8 +1,8 @@
 """From captures to numbers: the identification of a capture and the measured open loop.
 
 The glue between :mod:`drivers.capture` (what the drive sent) and
-:mod:`identification` / :mod:`tuner.design.margins` (what it means); results are plain
-JSON-ready dicts in the shape :mod:`tuner.report` reads.
+:mod:`identification` / :mod:`tuner.design.margins` (what it means); an identification is
+an :class:`tuner.commissioning.results.IdentifyResult`, intermediate margins are plain dicts.
 """
 
 from __future__ import annotations
@@ -22,6 +22,13 @@ from identification.frf import Frf, closed_loop_frf
 from identification.identify import identify
 from identification.resonance import fit_ringdown
 from identification.twomass import SpeedLoop, TwoMassParams
+from tuner.commissioning.results import (
+    Antiresonance,
+    IdentifyResult,
+    Mode,
+    Model,
+    Ringdown,
+)
 from tuner.design.compensators import FirCompensator, NotchCompensator
 from tuner.design.loop import Compensator, LoopStructure, SpeedGains, open_loop
 from tuner.design.margins import margins_from_frf
@@ -347,7 +354,7 @@ def identify_records(
     loop: LoopStructure | None = None,
     compensator: Compensator | None = None,
     coefficients: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
-) -> dict[str, Any]:
+) -> IdentifyResult:
     """Resonance, modes and two-mass model of one or more excitation records.
 
     Parameters
@@ -402,47 +409,51 @@ def identify_records(
     p = fit.params
     frf = found.plant_frf
     warnings = list(found.warnings)
-    result: dict[str, Any] = {
-        "resonance_hz": fit.resonance_hz,
-        "resonance_ci_hz": list(fit.resonance_ci_hz),
-        "antiresonance_hz": fit.antiresonance_hz,
-        "antiresonance_ci_hz": list(fit.antiresonance_ci_hz),
-        "damping": fit.zeta_p,
-        "damping_ci": list(fit.zeta_p_ci),
-        "t_osc_s": fit.t_osc_s,
-        "t_osc_ci_s": list(fit.t_osc_ci_s),
-        "resonance_ratio": fit.resonance_ratio,
-        "coherence": found.coherence_at_resonance,
-        "modes": [
-            {
-                "hz": m.frequency_hz,
-                "damping": m.zeta,
-                "prominence_db": m.prominence_db,
-                "damping_resolved": m.damping_resolved,
-            }
-            for m in found.modes
-        ],
-        "antiresonances": [{"hz": m.frequency_hz, "damping": m.zeta} for m in found.antiresonances],
-        "model": {"jm": p.jm, "jl": p.jl, "ks": p.ks, "kv": p.kv},
-        "j_total": fit.j_total,
-        "delay_s": fit.delay_s,
-        "feedback": feedback,
-        "closed_loop": found.closed_loop,
-        "sample_period_s": period,
-        "samples": int(d.size),
-        "frf": frf_of(frf),
-        "model_frf": frf_dict(frf.freq_hz, fit.response(frf.freq_hz)),
-        "warnings": warnings,
-    }
+    ringdown = None
     if excitation == "step":
         try:
             ring = fit_ringdown(y, period, band_hz=band_hz)
-            result["ringdown"] = {
-                "hz": ring.frequency_hz,
-                "hz_ci": list(ring.frequency_ci_hz),
-                "damping": ring.zeta,
-                "damping_ci": list(ring.zeta_ci),
-            }
+            ringdown = Ringdown(
+                hz=ring.frequency_hz,
+                hz_ci=ring.frequency_ci_hz,
+                damping=ring.zeta,
+                damping_ci=ring.zeta_ci,
+            )
         except IdentificationError as exc:
             warnings.append(f"ring-down fit failed: {exc}")
-    return result
+    return IdentifyResult(
+        resonance_hz=fit.resonance_hz,
+        resonance_ci_hz=fit.resonance_ci_hz,
+        antiresonance_hz=fit.antiresonance_hz,
+        antiresonance_ci_hz=fit.antiresonance_ci_hz,
+        damping=fit.zeta_p,
+        damping_ci=fit.zeta_p_ci,
+        t_osc_s=fit.t_osc_s,
+        t_osc_ci_s=fit.t_osc_ci_s,
+        resonance_ratio=fit.resonance_ratio,
+        coherence=found.coherence_at_resonance,
+        modes=tuple(
+            Mode(
+                hz=m.frequency_hz,
+                damping=m.zeta,
+                prominence_db=m.prominence_db,
+                damping_resolved=m.damping_resolved,
+            )
+            for m in found.modes
+        ),
+        antiresonances=tuple(
+            Antiresonance(hz=m.frequency_hz, damping=m.zeta) for m in found.antiresonances
+        ),
+        model=Model(jm=p.jm, jl=p.jl, ks=p.ks, kv=p.kv),
+        j_total=fit.j_total,
+        delay_s=fit.delay_s,
+        feedback=feedback,
+        closed_loop=found.closed_loop,
+        sample_period_s=period,
+        samples=int(d.size),
+        frf=frf_of(frf),
+        model_frf=frf_dict(frf.freq_hz, fit.response(frf.freq_hz)),
+        warnings=tuple(warnings),
+        ringdown=ringdown,
+        has_ringdown=ringdown is not None,
+    )

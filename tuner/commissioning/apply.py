@@ -5,7 +5,7 @@ Every write is backed up into the run, read back, and restored on any failure.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 from drivers.cia402 import Drive
@@ -21,11 +21,16 @@ from tuner.commissioning.drive_state import (
     snapshot,
     write_parameters,
 )
-from tuner.commissioning.identify import (
-    DEFAULT_ALLOWANCE,
-    VerifyOptions,
-    design_interval,
-    model_from_result,
+from tuner.commissioning.identify import design_interval
+from tuner.commissioning.options import DesignOptions, VerifyOptions
+from tuner.commissioning.results import (
+    ApplyResult,
+    DesignCandidate,
+    GainPoint,
+    IdentifyResult,
+    ParameterWrite,
+    RaiseGainResult,
+    RevertResult,
 )
 from tuner.design.compensators import (
     FirCompensator,
@@ -33,50 +38,46 @@ from tuner.design.compensators import (
     choose_compensator,
 )
 from tuner.design.gains import largest_gain_multiplier
-from tuner.design.margins import (
-    bandwidth,
-)
+from tuner.design.loop import SpeedGains
+from tuner.design.margins import Bandwidth, bandwidth
 from tuner.errors import InputError
 
 #: Headroom the gain design keeps above the pass limits, so that a measurement's
 #: scatter does not turn a loop designed exactly onto the limit into a failure.
 GAIN_HEADROOM_DB = 1.0
-
-
 GAIN_HEADROOM_DEG = 3.0
 
 
 def run_apply(
     drive: Drive,
     run: RunWriter,
-    ident: Mapping[str, Any],
+    ident: IdentifyResult,
+    design: DesignOptions | None = None,
     *,
-    mode: str = "auto",
     store: bool = False,
     dry_run: bool = False,
-    notch_zeta_p: float = 0.5,
-    allowance: float = DEFAULT_ALLOWANCE,
-    robust_fir: bool = True,
-) -> dict[str, Any]:
+) -> ApplyResult:
     """Design the compensator for the identified model and write it into the drive.
 
     ``auto`` compares none, FIR and notch by the largest speed-loop gain that keeps
     8 dB / 45 deg over the whole design interval (:func:`design_interval`): a bare
     stability limit says nothing of how well the resonance is damped below it.
-    ``robust_fir`` biases the FIR delay to the safe side of its stability cliff.
+    Unless ``design.exact_fir``, the FIR delay is biased to the safe side of its
+    stability cliff.
     """
-    model = model_from_result(ident)
+    design = design or DesignOptions()
+    model = ident.model.params()
     loop = loop_structure(drive)
     gains = present_gains(drive)
-    interval = design_interval(ident, allowance)
+    interval = design_interval(ident, design.allowance)
     choice = choose_compensator(
-        mode,  # type: ignore[arg-type]  # click restricts it to the four modes
+        design.compensator,
         model,
         loop,
         gains,
         interval,
-        notch_zeta_p=notch_zeta_p,
-        robust_fir=robust_fir,
+        notch_zeta_p=design.notch_damping,
+        robust_fir=design.robust_fir,
         criterion="tuned_gain",
     )
     comp = choice.compensator
@@ -99,97 +100,102 @@ def run_apply(
     for name, new in wanted.items():
         param = drive.profile.parameter(name)
         writes.append(
-            {
-                "name": name,
-                "index": param.index,
-                "subindex": param.subindex,
-                "old": backup.get(name),
-                "new": float(new),
-            }
+            ParameterWrite(
+                name=name,
+                index=param.index,
+                subindex=param.subindex,
+                old=backup.get(name),
+                new=float(new),
+            )
         )
-    result: dict[str, Any] = {
-        "node": drive.node_id,
-        "run": run.name,
-        "identification": ident.get("run"),
-        "compensator": comp.kind,
-        "fir_delay_s": comp.delay_s if isinstance(comp, FirCompensator) else None,
-        "fir_delay_samples": comp.delay_samples if isinstance(comp, FirCompensator) else None,
-        "notch": (
+    result = ApplyResult(
+        node=drive.node_id,
+        run=run.name,
+        identification=ident.run,
+        compensator=comp.kind,
+        fir_delay_s=comp.delay_s if isinstance(comp, FirCompensator) else None,
+        fir_delay_samples=comp.delay_samples if isinstance(comp, FirCompensator) else None,
+        notch=(
             dict(zip(("K1", "K2", "K3", "K4", "K5"), comp.coefficients, strict=True))
             if isinstance(comp, NotchCompensator)
             else None
         ),
-        "writes": writes,
-        "stored": False,
-        "dry_run": dry_run,
-        "reason": choice.reason,
-        "design_interval_hz": list(interval),
-        "robust_fir": robust_fir,
-        "comparison": [
-            {
-                "compensator": r.kind,
-                "nominal_gain": r.nominal_gain,
-                "worst_case_gain": r.worst_case_gain,
-                "worst_shift": r.worst_case_shift,
-                "note": r.note,
-            }
+        writes=tuple(writes),
+        stored=False,
+        dry_run=dry_run,
+        reason=choice.reason,
+        design_interval_hz=interval,
+        robust_fir=design.robust_fir,
+        comparison=tuple(
+            DesignCandidate(
+                compensator=r.kind,
+                nominal_gain=r.nominal_gain,
+                worst_case_gain=r.worst_case_gain,
+                worst_shift=r.worst_case_shift,
+                note=r.note,
+            )
             for r in choice.table
-        ],
-        "compensator_frf": analysis.compensator_frf(comp, model, loop),
-    }
+        ),
+        compensator_frf=analysis.compensator_frf(comp, model, loop),
+    )
     if dry_run:
-        run.write_result("apply", result)
+        run.write_result("apply", result.as_dict())
         return result
     try:
         write_parameters(drive, order)
         if store:
             drive.store_parameters()
-            result["stored"] = True
+            result = replace(result, stored=True)
     except BaseException:
         # Any failure (a refused write, a read-back mismatch, Ctrl-C) restores the backup.
         restore_parameters(drive, backup, list(wanted))
         raise
     run.write_parameters("after", snapshot(drive))
-    run.write_result("apply", result)
+    run.write_result("apply", result.as_dict())
     return result
 
 
-def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> dict[str, Any]:
-    """Restore the parameters backed up by an earlier apply run."""
+def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> RevertResult:
+    """Restore the parameters backed up by an earlier apply run.
+
+    ``apply_run`` is a run read back (:func:`tuner.archive.reader.read_run`): its
+    ``backup`` parameters and the names its apply result wrote are restored.
+    """
     backup = apply_run.parameters.get("backup")
     if not backup:
         raise InputError(f"run {apply_run.name} holds no parameter backup")
     apply_result = apply_run.results.get("apply", {})
-    names = [w["name"] for w in apply_result.get("writes", [])] or list(backup)
+    names = ApplyResult.written_names_of(apply_result) or list(backup)
     run.write_parameters("before", snapshot(drive))
     restore_parameters(drive, backup, names)
     after = snapshot(drive)
     run.write_parameters("after", after)
-    result = {
-        "node": drive.node_id,
-        "run": run.name,
-        "reverted": apply_run.name,
-        "restored": {n: backup[n] for n in names if n in backup},
-    }
-    run.write_result("revert", result)
+    result = RevertResult(
+        node=drive.node_id,
+        run=run.name,
+        reverted=apply_run.name,
+        restored={n: backup[n] for n in names if n in backup},
+    )
+    run.write_result("revert", result.as_dict())
     return result
 
 
 def run_raise_gain(
     drive: Drive,
     run: RunWriter,
-    ident: Mapping[str, Any],
+    ident: IdentifyResult,
     opts: VerifyOptions,
+    design: DesignOptions | None = None,
     store: bool = False,
-    allowance: float = DEFAULT_ALLOWANCE,
-) -> dict[str, Any]:
+) -> RaiseGainResult:
     """Raise the speed-loop gains as far as the margins allow, with the active compensator.
 
     Kp and Ki scale together (the drive's PI zero stays), the margins must hold over
     the design interval with a little headroom, and the gains are never lowered:
     present gains already at the limit are left as they are, and said so.
     """
-    model = model_from_result(ident)
+    design = design or DesignOptions()
+    model = ident.model.params()
     loop = loop_structure(drive)
     before = present_gains(drive)
     comp = active_compensator(drive, loop)
@@ -200,7 +206,7 @@ def run_raise_gain(
         comp,
         min_gm_db=opts.min_gm_db + GAIN_HEADROOM_DB,
         min_pm_deg=opts.min_pm_deg + GAIN_HEADROOM_DEG,
-        resonance_ci_hz=design_interval(ident, allowance),
+        resonance_ci_hz=design_interval(ident, design.allowance),
     )
     raised = k > 1.0
     new = before.scaled(k) if raised else before
@@ -215,24 +221,22 @@ def run_raise_gain(
         except BaseException:
             restore_parameters(drive, backup, ["speed_kp", "speed_ki"])
             raise
-    result = {
-        "before": {
-            "kp": before.kp,
-            "ki": before.ki,
-            "relative_gain": before.relative_gain(model),
-            "bandwidth_hz": bw_before.closed_loop_3db_hz,
-            "crossover_hz": bw_before.crossover_hz,
-        },
-        "after": {
-            "kp": new.kp,
-            "ki": new.ki,
-            "relative_gain": new.relative_gain(model),
-            "bandwidth_hz": bw_after.closed_loop_3db_hz,
-            "crossover_hz": bw_after.crossover_hz,
-        },
-        "multiplier": k,
-        "raised": raised,
-        "stored": store and raised,
-    }
-    run.write_result("raise_gain", result)
+
+    def point(g: SpeedGains, bw: Bandwidth) -> GainPoint:
+        return GainPoint(
+            kp=g.kp,
+            ki=g.ki,
+            relative_gain=g.relative_gain(model),
+            bandwidth_hz=bw.closed_loop_3db_hz,
+            crossover_hz=bw.crossover_hz,
+        )
+
+    result = RaiseGainResult(
+        before=point(before, bw_before),
+        after=point(new, bw_after),
+        multiplier=k,
+        raised=raised,
+        stored=store and raised,
+    )
+    run.write_result("raise_gain", result.as_dict())
     return result

@@ -1,14 +1,15 @@
-"""The commissioning procedures over one drive: options, excitation, and identify.
+"""``identify``: excite the axis (or read recorded data) and identify the resonance.
 
 ``apply`` and ``--raise-gain`` live in :mod:`tuner.commissioning.apply`, ``verify`` in
 :mod:`tuner.commissioning.verify`, what they read and write of the drive in
-:mod:`tuner.commissioning.drive_state`.
+:mod:`tuner.commissioning.drive_state`, the options in :mod:`tuner.commissioning.options`.
 
 Each procedure takes a connected :class:`drivers.cia402.Drive` and an open
 :class:`tuner.archive.RunWriter`, moves the axis only inside
 ``drive.experiment(...)`` (which ends in quick stop and disable however it is
-left), writes what it measured and decided into the run, and returns a
-JSON-ready result whose keys the CLI prints (``--json``) and the report reads.
+left), writes what it measured and decided into the run, and returns a result
+dataclass (:mod:`tuner.commissioning.results`) whose ``as_dict()`` the CLI prints
+(``--json``) and the run file keeps.
 
 What the host knows of the axis it learns over the bus: the identified model
 comes from the excitation experiment, the loop structure from the drive's
@@ -17,21 +18,19 @@ profile and read-only objects.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
-from drivers.cia402.experiment import SafetyLimits
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
-from identification.twomass import TwoMassParams
 from tuner.archive import RunWriter
+from tuner.archive.reader import newest_run, read_run, resolve_run
 from tuner.commissioning import analysis
 from tuner.commissioning.drive_state import (
     active_compensator,
@@ -40,81 +39,12 @@ from tuner.commissioning.drive_state import (
     present_gains,
     snapshot,
 )
+from tuner.commissioning.options import CsvOptions, IdentifyOptions
+from tuner.commissioning.results import Excitation, Gains, IdentifyResult, Ringdown
 from tuner.errors import InputError
 
+#: Progress callback: (label, samples done, samples total).
 Progress = Callable[[str, int, int], None]
-
-
-ExcitationKind = Literal["prbs", "chirp", "multisine", "step"]
-
-
-@dataclass(frozen=True)
-class IdentifyOptions:
-    """How to excite the axis.
-
-    Attributes
-    ----------
-    excitation : {"prbs", "chirp", "multisine", "step"}
-        Signal injected as torque offset (or target torque with ``open_loop``).
-    amplitude_nm : float or None
-        Excitation amplitude, N m (default 5 % of the rated torque).
-    duration_s : float
-        Length of the excitation, s.
-    band_hz : (float, float) or None
-        Band searched for the resonance (and of chirp/multisine), Hz.
-    speed_rad_s : float
-        Constant speed held during a closed-loop experiment, rad/s; chosen so
-        that speed plus excitation response does not cross zero.
-    loop_gain : float or None
-        Multiplier (<= 1) on the speed-loop gains during the experiment;
-        the present gains are restored afterwards.
-    open_loop : bool
-        Cyclic synchronous torque instead of velocity mode.
-    limits : SafetyLimits
-        Torque clamp, speed and travel windows.
-    seed : int
-        Seed of the PRBS.
-    """
-
-    excitation: ExcitationKind = "prbs"
-    amplitude_nm: float | None = None
-    duration_s: float = 4.0
-    band_hz: tuple[float, float] | None = None
-    speed_rad_s: float = 5.0
-    loop_gain: float | None = None
-    open_loop: bool = False
-    limits: SafetyLimits = field(default_factory=SafetyLimits)
-    seed: int = 1
-
-
-@dataclass(frozen=True)
-class VerifyOptions:
-    """Pass criteria and test signals of ``verify``.
-
-    Attributes
-    ----------
-    min_gm_db, min_pm_deg : float
-        Smallest gain margin (dB) and phase margin (deg) that pass.
-    max_model_mismatch_db : float
-        Largest difference between measured and model gain margin, dB.
-    max_residual : float
-        Largest residual oscillation at f_osc after the speed step, relative to the step.
-    step_rad_s : float
-        Speed reference step, rad/s (the paper's 100 r/min is 10.5 rad/s).
-    load_step_nm : float or None
-        Load torque step where the drive has a load-torque input (default 10 % rated), N m.
-    allow_none : bool
-        Verify even when no compensator is active in the drive.
-    """
-
-    min_gm_db: float = 8.0
-    min_pm_deg: float = 45.0
-    max_model_mismatch_db: float = 2.0
-    max_residual: float = 0.02
-    step_rad_s: float = 10.5
-    load_step_nm: float | None = None
-    allow_none: bool = False
-    identify: IdentifyOptions = field(default_factory=IdentifyOptions)
 
 
 def ramp_hold(n_settle: int, n_total: int, speed_rad_s: float) -> np.ndarray:
@@ -161,7 +91,7 @@ def progress_callback(progress: Progress | None, label: str) -> Callable[[int, i
 
 def run_identify(
     drive: Drive, run: RunWriter, opts: IdentifyOptions, progress: Progress | None = None
-) -> dict[str, Any]:
+) -> IdentifyResult:
     """Excite the axis, capture, and identify the resonance and the two-mass model."""
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
@@ -222,7 +152,7 @@ def run_identify(
             compensator=active,
         ),
     )
-    result = analysis.identify_records(
+    found = analysis.identify_records(
         [capture],
         skip=n_settle,
         feedback=feedback,
@@ -233,21 +163,104 @@ def run_identify(
         loop=loop,
         compensator=active,
     )
+    warnings = list(found.warnings)
+    ringdown, has_ringdown = found.ringdown, found.has_ringdown
     if not opts.open_loop and opts.excitation != "step":
-        result["ringdown"] = _ringdown_check(drive, run, opts, result, limit)
-    result["node"] = drive.node_id
-    result["run"] = run.name
-    result["lost_cycles"] = int(capture.lost_count)
-    result["excitation"] = {
-        "kind": opts.excitation,
-        "amplitude_nm": amplitude,
-        "duration_s": opts.duration_s,
-    }
-    if gains is not None:
-        result["gains"] = {"kp": gains.kp, "ki": gains.ki}
-    run.write_result("identify", result)
+        ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, limit, warnings)
+        has_ringdown = True
+    result = replace(
+        found,
+        warnings=tuple(warnings),
+        ringdown=ringdown,
+        has_ringdown=has_ringdown,
+        node=drive.node_id,
+        run=run.name,
+        lost_cycles=int(capture.lost_count),
+        excitation=Excitation(
+            kind=opts.excitation, amplitude_nm=amplitude, duration_s=opts.duration_s
+        ),
+        gains=Gains.of(gains) if gains is not None else None,
+    )
+    run.write_result("identify", result.as_dict())
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+def identify_offline(
+    archive: Path,
+    node: int,
+    opts: IdentifyOptions,
+    *,
+    from_run: str | None = None,
+    from_csv: Sequence[Path] = (),
+    csv: CsvOptions | None = None,
+    argv: Sequence[str] = (),
+) -> IdentifyResult:
+    """Identify from an earlier run's capture or from CSV files, no bus; archive a run.
+
+    Parameters
+    ----------
+    archive : pathlib.Path
+        Archive directory (source runs are looked up there, the new run is written there).
+    node : int
+        Node id recorded for CSV data (a source run's own node wins).
+    opts : IdentifyOptions
+        Only ``band_hz`` is used: the data were excited already.
+    from_run, from_csv : optional
+        Exactly one: a run name/path, or CSV files of one sample period.
+    csv : CsvOptions, optional
+        Columns, sample rate and feedback side of the CSV data.
+    argv : sequence of str
+        Command line recorded in the new run.
+    """
+    if bool(from_run) == bool(from_csv):
+        raise InputError("give --from-run or --from-csv, not both")
+    if from_run:
+        source = read_run(resolve_run(archive, from_run))
+        cap = source.captures.get("identify")
+        if cap is None:
+            raise InputError(f"run {source.name} holds no identification capture")
+        capture = Capture.from_dict(
+            {
+                **cap.signals,
+                "sample_period_s": cap.sample_period_s,
+                "mode": "torque" if cap.meta.get("open_loop") else "velocity",
+            }
+        )
+        node = source.node if source.node is not None else node
+        records = [capture]
+        recorded = analysis.loop_from_meta(cap.meta)
+    else:
+        csv = csv or CsvOptions()
+        records = [analysis.capture_from_csv(path, **csv.columns()) for path in from_csv]
+        # Without an injected-torque column the torque demand itself is the excitation.
+        recorded = {"feedback": csv.feedback, "skip": 0, "open_loop": csv.injected_column is None}
+    with RunWriter.create(archive, "identify", node, list(argv)) as run:
+        found = analysis.identify_records(records, band_hz=opts.band_hz, **recorded)
+        result = replace(
+            found,
+            node=node,
+            run=run.name,
+            source=from_run or [str(p) for p in from_csv],
+        )
+        run.write_result("identify", result.as_dict())
+    return result
+
+
+def newest_identification(archive: Path, node: int, source: str | None) -> IdentifyResult:
+    """The identification a design starts from: run ``source``, or the node's newest."""
+    if source is not None:
+        found_run = read_run(resolve_run(archive, source))
+        if "identify" not in found_run.results:
+            raise InputError(f"run {found_run.name} holds no identification")
+        return IdentifyResult.from_dict(found_run.results["identify"])
+    found = newest_run(archive, node=node, has_result="identify")
+    if found is None:
+        raise InputError(
+            f"no identification of node {node} in {archive}: run `servotune identify` first "
+            "(or give --from RUN)"
+        )
+    return IdentifyResult.from_dict(read_run(found.path).results["identify"])
 
 
 #: Ring-down and FRF resonances further apart than this raise a warning.
@@ -258,9 +271,10 @@ def _ringdown_check(
     drive: Drive,
     run: RunWriter,
     opts: IdentifyOptions,
-    result: dict[str, Any],
+    f_hz: float,
     torque_nm: float,
-) -> dict[str, Any] | None:
+    warnings: list[str],
+) -> Ringdown | None:
     """Cross-check the FRF resonance with the ring-down after a torque pulse.
 
     The pulse lasts half an identified period (the width that excites the mode
@@ -269,7 +283,6 @@ def _ringdown_check(
     plant's. Afterwards the axis coasts at the small speed the pulse gave it.
     """
     period = drive.sample_period_s
-    f_hz = float(result["resonance_hz"])
     width = max(1, round(0.5 / (f_hz * period)))
     n_lead, n_tail = round(0.1 / period), round(0.5 / period)
     pulse = np.zeros(n_lead + width + n_tail)
@@ -282,7 +295,6 @@ def _ringdown_check(
         period,
         meta={"pulse_index": n_lead, "pulse_samples": width},
     )
-    warnings: list[str] = result.setdefault("warnings", [])
     try:
         ring = fit_ringdown(
             cap.speed_rad_s,
@@ -299,37 +311,16 @@ def _ringdown_check(
             f"the ring-down after a torque pulse rings at {ring.frequency_hz:.1f} Hz, "
             f"{deviation:+.1%} from the {f_hz:.1f} Hz of the frequency response"
         )
-    return {
-        "hz": ring.frequency_hz,
-        "hz_ci": list(ring.frequency_ci_hz),
-        "damping": ring.zeta,
-        "damping_ci": list(ring.zeta_ci),
-        "deviation": deviation,
-    }
+    return Ringdown(
+        hz=ring.frequency_hz,
+        hz_ci=ring.frequency_ci_hz,
+        damping=ring.zeta,
+        damping_ci=ring.zeta_ci,
+        deviation=deviation,
+    )
 
 
-def model_from_result(ident: Mapping[str, Any]) -> TwoMassParams:
-    """The identified two-mass model stored in an identify result."""
-    try:
-        m = ident["model"]
-        return TwoMassParams(jm=m["jm"], jl=m["jl"], ks=m["ks"], kv=m["kv"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"the identification holds no usable model ({exc})") from exc
-
-
-def _ci(ident: Mapping[str, Any]) -> tuple[float, float] | None:
-    ci = ident.get("resonance_ci_hz")
-    if ci and all(isinstance(x, (int, float)) and math.isfinite(x) for x in ci):
-        return (float(ci[0]), float(ci[1]))
-    return None
-
-
-#: How far the real resonance may move from the identified one in service (load,
-#: position, temperature, wear), as a fraction; the design must hold over it.
-DEFAULT_ALLOWANCE = 0.05
-
-
-def design_interval(ident: Mapping[str, Any], allowance: float) -> tuple[float, float]:
+def design_interval(ident: IdentifyResult, allowance: float) -> tuple[float, float]:
     """The resonance interval a design must hold over, Hz.
 
     The identification's 95 % interval is only the measurement's uncertainty
@@ -337,6 +328,6 @@ def design_interval(ident: Mapping[str, Any], allowance: float) -> tuple[float, 
     cliff when the resonance moves a few per cent in service. So the interval
     is widened to at least +-``allowance`` around the identified resonance.
     """
-    f = float(ident["resonance_hz"])
-    lo, hi = _ci(ident) or (f, f)
+    f = float(ident.resonance_hz)
+    lo, hi = ident.interval_ci_hz or (f, f)
     return (min(lo, f * (1.0 - allowance)), max(hi, f * (1.0 + allowance)))

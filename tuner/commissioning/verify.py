@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import replace
-from typing import Any
 
 import numpy as np
 
@@ -21,12 +19,21 @@ from tuner.commissioning.drive_state import (
 )
 from tuner.commissioning.identify import (
     Progress,
-    VerifyOptions,
     capture_arrays,
     make_excitation,
-    model_from_result,
     progress_callback,
     ramp_hold,
+)
+from tuner.commissioning.options import IdentifyOptions, VerifyOptions
+from tuner.commissioning.results import (
+    DetuningRow,
+    Gains,
+    IdentifyResult,
+    Margins,
+    StableGain,
+    VerifyChecks,
+    VerifyLimits,
+    VerifyResult,
 )
 from tuner.design.compensators import (
     NoCompensator,
@@ -47,12 +54,18 @@ DETUNING_SHIFTS = tuple(round(x, 2) for x in np.arange(-0.25, 0.2501, 0.05))
 def run_verify(
     drive: Drive,
     run: RunWriter,
-    ident: Mapping[str, Any],
+    ident: IdentifyResult,
     opts: VerifyOptions,
+    iopts: IdentifyOptions,
     progress: Progress | None = None,
-) -> dict[str, Any]:
-    """Measure the loop with the compensator in and check the margins."""
-    model = model_from_result(ident)
+) -> VerifyResult:
+    """Measure the loop with the compensator in and check the margins.
+
+    ``iopts`` gives the speed held, the excitation amplitude and the safety windows
+    of the experiments (the excitation itself is always a PRBS).
+    """
+    opts.check_window(iopts)
+    model = ident.model.params()
     loop = loop_structure(drive)
     gains = present_gains(drive)
     comp = active_compensator(drive, loop)
@@ -64,7 +77,6 @@ def run_verify(
     run.write_parameters("before", snapshot(drive))
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
-    iopts = opts.identify
     # The loop is known stable here: excite at the experiment's torque limit, for the
     # best resolution of the loop near its phase crossing.
     limit = iopts.limits.torque_nm if iopts.limits.torque_nm is not None else 0.1 * rated
@@ -152,69 +164,66 @@ def run_verify(
                 f"{f_gm:.0f} Hz against a {quantum:.3f} rad/s step; the model predicts "
                 f"{predicted['gain_margin_db']:.1f} dB as measured"
             )
-    checks = {
-        "gain_margin": model_m.gain_margin_db >= opts.min_gm_db
+    checks = VerifyChecks(
+        gain_margin=model_m.gain_margin_db >= opts.min_gm_db
         and measured["gain_margin_db"] >= opts.min_gm_db,
-        "phase_margin": model_m.phase_margin_deg >= opts.min_pm_deg
+        phase_margin=model_m.phase_margin_deg >= opts.min_pm_deg
         and measured["phase_margin_deg"] >= opts.min_pm_deg,
-        "model_agreement": agree,
-        "residual_oscillation": step.residual_oscillation <= opts.max_residual,
-    }
-    result: dict[str, Any] = {
-        "node": drive.node_id,
-        "run": run.name,
-        "identification": ident.get("run"),
-        "passed": all(checks.values()),
-        "checks": checks,
-        "compensator": comp.kind,
-        "gain_margin_db": model_m.gain_margin_db,
-        "gain_margin_hz": model_m.gm_freq_hz,
-        "phase_margin_deg": model_m.phase_margin_deg,
-        "phase_margin_hz": model_m.pm_freq_hz,
-        "measured": {
-            k: measured[k]
-            for k in ("gain_margin_db", "gain_margin_hz", "phase_margin_deg", "phase_margin_hz")
-        },
-        "model_as_measured": predicted,
-        "resolution_limited": resolution_limited,
-        "speed_quantum_rad_s": quantum,
-        "warnings": warnings,
-        "max_stable_gain": {"uncompensated": g_none, "compensated": g_comp},
-        "gain_multiplier": k_max,
-        "relative_gain": gains.relative_gain(model),
-        "gains": {"kp": gains.kp, "ki": gains.ki},
-        "bandwidth_hz": bw.closed_loop_3db_hz,
-        "crossover_hz": bw.crossover_hz,
-        "detuning": [
-            {
-                "shift": r.shift,
-                "resonance_hz": r.resonance_hz,
-                "max_stable_gain": r.max_gain_multiplier,
-                "max_relative_gain": r.max_relative_gain,
-                "stable": r.stable_at_gains,
-            }
+        model_agreement=agree,
+        residual_oscillation=step.residual_oscillation <= opts.max_residual,
+    )
+    result = VerifyResult(
+        node=drive.node_id,
+        run=run.name,
+        identification=ident.run,
+        passed=all(checks.as_dict().values()),
+        checks=checks,
+        compensator=comp.kind,
+        gain_margin_db=model_m.gain_margin_db,
+        gain_margin_hz=model_m.gm_freq_hz,
+        phase_margin_deg=model_m.phase_margin_deg,
+        phase_margin_hz=model_m.pm_freq_hz,
+        measured=Margins.from_dict(measured),
+        model_as_measured=Margins.from_dict(predicted),
+        resolution_limited=resolution_limited,
+        speed_quantum_rad_s=quantum,
+        warnings=tuple(warnings),
+        max_stable_gain=StableGain(uncompensated=g_none, compensated=g_comp),
+        gain_multiplier=k_max,
+        relative_gain=gains.relative_gain(model),
+        gains=Gains.of(gains),
+        bandwidth_hz=bw.closed_loop_3db_hz,
+        crossover_hz=bw.crossover_hz,
+        detuning=tuple(
+            DetuningRow(
+                shift=r.shift,
+                resonance_hz=r.resonance_hz,
+                max_stable_gain=r.max_gain_multiplier,
+                max_relative_gain=r.max_relative_gain,
+                stable=r.stable_at_gains,
+            )
             for r in table.rows
-        ],
-        "step": step.as_dict(),
-        "load_step": load_metrics.as_dict() if load_metrics is not None else None,
-        "limits": {
-            "min_gm_db": opts.min_gm_db,
-            "min_pm_deg": opts.min_pm_deg,
-            "max_model_mismatch_db": opts.max_model_mismatch_db,
-            "max_residual": opts.max_residual,
-        },
-        "lost_cycles": int(
+        ),
+        step=step,
+        load_step=load_metrics,
+        limits=VerifyLimits(
+            min_gm_db=opts.min_gm_db,
+            min_pm_deg=opts.min_pm_deg,
+            max_model_mismatch_db=opts.max_model_mismatch_db,
+            max_residual=opts.max_residual,
+        ),
+        lost_cycles=int(
             loop_capture.lost_count
             + step_capture.lost_count
             + (load_capture.lost_count if load_capture is not None else 0)
         ),
-        "open_loop": measured["frf"],
-        "model_open_loop": analysis.model_open_loop_frf(
+        open_loop=measured["frf"],
+        model_open_loop=analysis.model_open_loop_frf(
             model, loop, gains, comp, measured["frf"]["freq_hz"]
         ),
-        "model_open_loop_uncompensated": analysis.model_open_loop_frf(
+        model_open_loop_uncompensated=analysis.model_open_loop_frf(
             model, loop, gains, NoCompensator(), measured["frf"]["freq_hz"]
         ),
-    }
-    run.write_result("verify", result)
+    )
+    run.write_result("verify", result.as_dict())
     return result

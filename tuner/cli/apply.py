@@ -1,0 +1,90 @@
+"""``servotune apply``: design the compensator, write it into the drive (or revert)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from tuner.archive.reader import newest_run, read_run, resolve_run
+from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.options import archive_option, bus_options, design_options, json_option
+from tuner.commissioning.apply import run_apply, run_revert
+from tuner.commissioning.identify import newest_identification
+from tuner.commissioning.options import BusOptions, DesignOptions
+from tuner.commissioning.results import ApplyResult, RevertResult
+from tuner.commissioning.run import drive_run
+from tuner.errors import InputError
+
+
+def show_apply(r: ApplyResult) -> None:
+    """Print what apply designed and wrote, for people."""
+    rows: list[tuple[str, object]] = [("run", r.run), ("compensator", r.compensator)]
+    if r.fir_delay_s is not None and r.fir_delay_samples is not None:
+        rows.append(
+            ("FIR delay", f"{r.fir_delay_s * 1e3:.4f} ms ({r.fir_delay_samples:.2f} samples)")
+        )
+    if r.notch:
+        rows.append(("notch", " ".join(f"{k}={v:.7g}" for k, v in r.notch.items())))
+    rows.append(("reason", r.reason))
+    verb = "would write" if r.dry_run else "wrote"
+    for w in r.writes:
+        rows.append(
+            (verb, f"{w.name} 0x{w.index:04X}:{w.subindex} {fmt(w.old, '.7g')} -> {w.new:.7g}")
+        )
+    rows.append(("stored", "yes" if r.stored else "no (lost at power-off; --store)"))
+    emit_table(rows, "apply:")
+
+
+def show_revert(r: RevertResult) -> None:
+    """Print what a revert restored, for people."""
+    emit_table(list(r.restored.items()), f"reverted {r.reverted}:")
+
+
+@click.command()
+@bus_options
+@archive_option
+@json_option
+@design_options
+@click.option(
+    "--from",
+    "from_run",
+    metavar="RUN",
+    help="Identification run to design from [newest of this node]; with --revert, "
+    "the apply run to revert.",
+)
+@click.option("--store", is_flag=True, help="Make the values permanent (0x1010).")
+@click.option("--dry-run", is_flag=True, help="Show the writes, write nothing.")
+@click.option("--revert", is_flag=True, help="Restore the values backed up by the newest apply.")
+def apply(
+    bus: BusOptions,
+    archive: Path,
+    as_json: bool,
+    design: DesignOptions,
+    from_run: str | None,
+    store: bool,
+    dry_run: bool,
+    revert: bool,
+) -> int:
+    """Design the FIR or notch compensator and write it into the drive."""
+    if revert:
+        if from_run is not None:
+            source_path = resolve_run(archive, from_run)
+        else:
+            source = newest_run(archive, node=bus.node, has_result="apply")
+            if source is None:
+                raise InputError(f"no apply run of node {bus.node} in {archive} to revert")
+            source_path = source.path
+        apply_run = read_run(source_path)
+        with drive_run("apply", bus, archive, sys.argv) as (drive, run):
+            reverted = run_revert(drive, run, apply_run)
+            if store:
+                drive.store_parameters()
+        emit_json(reverted) if as_json else show_revert(reverted)
+        return 0
+    ident = newest_identification(archive, bus.node, from_run)
+    with drive_run("apply", bus, archive, sys.argv) as (drive, run):
+        result = run_apply(drive, run, ident, design, store=store, dry_run=dry_run)
+    emit_json(result) if as_json else show_apply(result)
+    return 0

@@ -1,0 +1,97 @@
+"""``servotune identify``: excite the axis (or read recorded data), find the resonance."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.options import (
+    archive_option,
+    bus_options,
+    csv_options,
+    identify_options,
+    json_option,
+)
+from tuner.cli.progress import Progress
+from tuner.commissioning.identify import identify_offline, run_identify
+from tuner.commissioning.options import BusOptions, CsvOptions, IdentifyOptions
+from tuner.commissioning.results import IdentifyResult
+from tuner.commissioning.run import drive_run
+
+
+def show_identify(r: IdentifyResult) -> None:
+    """Print an identification for people (warnings on stderr)."""
+    lo, hi = r.resonance_ci_hz
+    rows = [
+        ("run", r.run),
+        (
+            "resonance",
+            f"{fmt(r.resonance_hz, '.2f', 'Hz')}  (95 %: {fmt(lo, '.2f')} .. {fmt(hi, '.2f')} Hz)",
+        ),
+        ("antiresonance", fmt(r.antiresonance_hz, ".2f", "Hz")),
+        ("damping", fmt(r.damping, ".4f")),
+        ("T_osc", fmt(r.t_osc_s * 1e3, ".3f", "ms")),
+        ("coherence", fmt(r.coherence, ".3f")),
+        ("modes", ", ".join(f"{m.hz:.1f} Hz" for m in r.modes) or "-"),
+        ("lost cycles", r.lost_cycles),
+    ]
+    if r.ringdown is not None:
+        rows.append(
+            (
+                "ring-down",
+                f"{fmt(r.ringdown.hz, '.2f', 'Hz')}, damping {fmt(r.ringdown.damping, '.4f')}",
+            )
+        )
+    emit_table(rows, "identify:")
+    for w in r.warnings:
+        click.echo(f"warning: {w}", err=True)
+
+
+@click.command()
+@bus_options
+@archive_option
+@json_option
+@identify_options(loop_options=True)
+@click.option("--from-run", metavar="RUN", help="Analyse the capture of an earlier run (no bus).")
+@click.option(
+    "--from-csv",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    multiple=True,
+    metavar="FILE",
+    help="Analyse recorded CSV data (no bus).",
+)
+@csv_options
+def identify(
+    bus: BusOptions,
+    archive: Path,
+    as_json: bool,
+    identify_opts: IdentifyOptions,
+    from_run: str | None,
+    from_csv: tuple[Path, ...],
+    csv: CsvOptions,
+) -> int:
+    """Excite the axis, log speed and torque, find the resonance."""
+    if from_run or from_csv:
+        result = identify_offline(
+            archive,
+            bus.node,
+            identify_opts,
+            from_run=from_run,
+            from_csv=from_csv,
+            csv=csv,
+            argv=sys.argv,
+        )
+    else:
+        with (
+            Progress(not as_json) as progress,
+            drive_run("identify", bus, archive, sys.argv) as (
+                drive,
+                run,
+            ),
+        ):
+            result = run_identify(drive, run, identify_opts, progress)
+    emit_json(result) if as_json else show_identify(result)
+    return 0

@@ -1,0 +1,308 @@
+"""What the user asked for, as typed and checked values: one frozen dataclass per option group.
+
+The command line (:mod:`tuner.cli.options`) builds these from its option groups; the
+commissioning procedures take them. Each checks in ``__post_init__`` that every number
+is finite and inside its physical range and raises :class:`tuner.errors.InputError`
+with a one-line message naming the command-line option otherwise: click's ``FloatRange``
+lets NaN through, a NaN safety window would never trip.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from drivers.cia402.experiment import SafetyLimits
+from tuner.errors import InputError
+
+ExcitationKind = Literal["prbs", "chirp", "multisine", "step"]
+CompensatorMode = Literal["auto", "fir", "notch", "none"]
+EXCITATIONS: tuple[ExcitationKind, ...] = ("prbs", "chirp", "multisine", "step")
+COMPENSATOR_MODES: tuple[CompensatorMode, ...] = ("auto", "fir", "notch", "none")
+
+#: How far the real resonance may move from the identified one in service (load,
+#: position, temperature, wear), as a fraction; the design must hold over it.
+DEFAULT_ALLOWANCE = 0.05
+#: Largest ``--allowance``: beyond +-30 % the "identified" resonance means little.
+MAX_ALLOWANCE = 0.3
+
+
+def _number(option: str, value: Any, unit: str = "") -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{option} must be a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise InputError(f"{option} must be a finite number{unit}, got {value!r}")
+    return x
+
+
+def check_positive(option: str, value: Any, unit: str = "") -> float:
+    """``value`` as a finite float > 0, else :class:`InputError` naming ``option``."""
+    x = _number(option, value, unit)
+    if x <= 0.0:
+        raise InputError(f"{option} must be > 0{unit}, got {x:g}")
+    return x
+
+
+def check_range(
+    option: str, value: Any, lo: float, hi: float, unit: str = "", lo_open: bool = False
+) -> float:
+    """``value`` as a finite float in [lo, hi] (``(lo, hi]`` with ``lo_open``)."""
+    x = _number(option, value, unit)
+    if x > hi or x < lo or (lo_open and x == lo):
+        bracket = "(" if lo_open else "["
+        raise InputError(f"{option} must be in {bracket}{lo:g}, {hi:g}]{unit}, got {x:g}")
+    return x
+
+
+def check_limits(limits: SafetyLimits) -> None:
+    """Check the safety windows of an experiment (torque clamp, speed and travel window)."""
+    if limits.torque_nm is not None:
+        check_positive("--max-torque", limits.torque_nm, " N m")
+    check_positive("--max-speed", limits.speed_rad_s, " rad/s")
+    if limits.travel_rad is not None:
+        check_positive("--max-travel", limits.travel_rad, " rad")
+
+
+@dataclass(frozen=True)
+class BusOptions:
+    """Where the drive is: a CAN bus and node, or the in-process virtual drive.
+
+    Attributes
+    ----------
+    interface, channel : str or None
+        python-can interface name and channel; ``None`` defers to python-can's
+        configuration.
+    bitrate : int or None
+        Bit rate in bit/s, ``None`` to leave the interface's setting.
+    node : int
+        CANopen node id, 1..127.
+    profile : str or None
+        Name of a shipped drive profile or path of a profile TOML file.
+    sim : bool
+        Start the virtual drive in this process on a private ``virtual`` bus.
+    sim_plant : pathlib.Path or None
+        Plant TOML file of the virtual drive (only with ``sim``).
+    """
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    node: int = 1
+    profile: str | None = None
+    sim: bool = False
+    sim_plant: Path | None = None
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.node <= 127:
+            raise InputError(f"--node must be in 1..127, got {self.node}")
+        if self.bitrate is not None and self.bitrate < 1:
+            raise InputError(f"--bitrate must be >= 1 bit/s, got {self.bitrate}")
+        if self.sim_plant is not None and not self.sim:
+            raise InputError("--sim-plant needs --sim")
+        if self.sim and (self.interface or self.channel):
+            raise InputError("--sim runs its own bus: drop --interface/--channel")
+
+    def drive_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`drivers.cia402.open_drive` for these options."""
+        return {
+            "interface": self.interface,
+            "channel": self.channel,
+            "bitrate": self.bitrate,
+            "node": self.node,
+            "profile": self.profile,
+            "sim": self.sim,
+            "sim_plant": self.sim_plant,
+        }
+
+
+@dataclass(frozen=True)
+class IdentifyOptions:
+    """How to excite the axis.
+
+    Attributes
+    ----------
+    excitation : {"prbs", "chirp", "multisine", "step"}
+        Signal injected as torque offset (or target torque with ``open_loop``).
+    amplitude_nm : float or None
+        Excitation amplitude, N m (default 5 % of the rated torque).
+    duration_s : float
+        Length of the excitation, s (0.1 .. 600).
+    band_hz : (float, float) or None
+        Band searched for the resonance (and of chirp/multisine), Hz.
+    speed_rad_s : float
+        Constant speed held during a closed-loop experiment, rad/s; chosen so
+        that speed plus excitation response does not cross zero. Must lie inside
+        the speed window.
+    loop_gain : float or None
+        Multiplier in (0, 1] on the speed-loop gains during the experiment;
+        the present gains are restored afterwards.
+    open_loop : bool
+        Cyclic synchronous torque instead of velocity mode.
+    limits : SafetyLimits
+        Torque clamp, speed and travel windows.
+    seed : int
+        Seed of the PRBS.
+    """
+
+    excitation: ExcitationKind = "prbs"
+    amplitude_nm: float | None = None
+    duration_s: float = 4.0
+    band_hz: tuple[float, float] | None = None
+    speed_rad_s: float = 5.0
+    loop_gain: float | None = None
+    open_loop: bool = False
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        if self.excitation not in EXCITATIONS:
+            raise InputError(f"--excitation must be one of {', '.join(EXCITATIONS)}")
+        if self.amplitude_nm is not None:
+            check_positive("--amplitude", self.amplitude_nm, " N m")
+        check_range("--duration", self.duration_s, 0.1, 600.0, " s")
+        if self.band_hz is not None:
+            lo = _number("--band", self.band_hz[0], " Hz")
+            hi = _number("--band", self.band_hz[1], " Hz")
+            if not 0.0 < lo < hi:
+                raise InputError(f"--band needs 0 < F1 < F2, got {lo:g}:{hi:g}")
+        if self.loop_gain is not None:
+            check_range("--loop-gain", self.loop_gain, 0.0, 1.0, lo_open=True)
+        check_limits(self.limits)
+        speed = _number("--speed", self.speed_rad_s, " rad/s")
+        if abs(speed) >= self.limits.speed_rad_s:
+            raise InputError(
+                f"--speed {speed:g} is outside the speed window "
+                f"(--max-speed {self.limits.speed_rad_s:g})"
+            )
+
+
+@dataclass(frozen=True)
+class CsvOptions:
+    """How to read recorded CSV data (``identify --from-csv``).
+
+    Attributes
+    ----------
+    time_column : str
+        Column of the sample time, s.
+    sample_rate_hz : float or None
+        Sample rate, Hz, instead of a time column.
+    torque_column, speed_column : str
+        Columns of the torque demand (N m) and the measured speed (rad/s).
+    injected_column : str or None
+        Column of the injected torque offset, N m (closed-loop data); without it
+        the data are taken as open loop.
+    feedback : {"motor", "load"}
+        Which side's speed the data hold.
+    """
+
+    time_column: str = "time_s"
+    sample_rate_hz: float | None = None
+    torque_column: str = "torque_nm"
+    speed_column: str = "speed_rad_s"
+    injected_column: str | None = None
+    feedback: Literal["motor", "load"] = "motor"
+
+    def __post_init__(self) -> None:
+        if self.sample_rate_hz is not None:
+            check_positive("--sample-rate", self.sample_rate_hz, " Hz")
+        if self.feedback not in ("motor", "load"):
+            raise InputError(f"--feedback must be motor or load, got {self.feedback!r}")
+
+    def columns(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`tuner.commissioning.analysis.capture_from_csv`."""
+        return {
+            "time_column": self.time_column,
+            "sample_rate_hz": self.sample_rate_hz,
+            "torque_column": self.torque_column,
+            "speed_column": self.speed_column,
+            "injected_column": self.injected_column,
+        }
+
+
+@dataclass(frozen=True)
+class DesignOptions:
+    """How to design the compensator (``apply``, ``tune``).
+
+    Attributes
+    ----------
+    compensator : {"auto", "fir", "notch", "none"}
+        Compensator to design; ``auto`` picks the one allowing the largest gain.
+    notch_damping : float
+        Pole damping of the notch, 0.05 .. 1.
+    allowance : float
+        How far the resonance may move in service, as a fraction (0 .. 0.3); the
+        design must keep the margins over the identified resonance +- this.
+    exact_fir : bool
+        FIR delay exactly T_osc/2 (the paper) instead of biased to the safe side.
+    """
+
+    compensator: CompensatorMode = "auto"
+    notch_damping: float = 0.5
+    allowance: float = DEFAULT_ALLOWANCE
+    exact_fir: bool = False
+
+    def __post_init__(self) -> None:
+        if self.compensator not in COMPENSATOR_MODES:
+            raise InputError(f"--compensator must be one of {', '.join(COMPENSATOR_MODES)}")
+        check_range("--notch-damping", self.notch_damping, 0.05, 1.0)
+        check_range("--allowance", self.allowance, 0.0, MAX_ALLOWANCE)
+
+    @property
+    def robust_fir(self) -> bool:
+        """Bias the FIR delay to the safe side of its stability cliff."""
+        return not self.exact_fir
+
+
+@dataclass(frozen=True)
+class VerifyOptions:
+    """Pass criteria and test signals of ``verify``.
+
+    Attributes
+    ----------
+    min_gm_db, min_pm_deg : float
+        Smallest gain margin (dB, >= 0) and phase margin (deg, 0 .. 180) that pass.
+    max_model_mismatch_db : float
+        Largest difference between measured and model gain margin, dB.
+    max_residual : float
+        Largest residual oscillation at f_osc after the speed step, relative to the step.
+    step_rad_s : float
+        Speed reference step, rad/s (the paper's 100 r/min is 10.5 rad/s); not zero,
+        and the stepped speed must stay inside the speed window (:meth:`check_window`).
+    load_step_nm : float or None
+        Load torque step where the drive has a load-torque input (default 10 % rated), N m.
+    allow_none : bool
+        Verify even when no compensator is active in the drive.
+    """
+
+    min_gm_db: float = 8.0
+    min_pm_deg: float = 45.0
+    max_model_mismatch_db: float = 2.0
+    max_residual: float = 0.02
+    step_rad_s: float = 10.5
+    load_step_nm: float | None = None
+    allow_none: bool = False
+
+    def __post_init__(self) -> None:
+        check_range("--min-gm", self.min_gm_db, 0.0, 60.0, " dB")
+        check_range("--min-pm", self.min_pm_deg, 0.0, 180.0, " deg")
+        check_positive("--max-model-mismatch", self.max_model_mismatch_db, " dB")
+        check_range("--max-residual", self.max_residual, 0.0, 1.0)
+        step = _number("--step", self.step_rad_s, " rad/s")
+        if step == 0.0:
+            raise InputError("--step must not be 0 rad/s")
+        if self.load_step_nm is not None:
+            _number("--load-step", self.load_step_nm, " N m")
+
+    def check_window(self, identify: IdentifyOptions) -> None:
+        """Raise :class:`InputError` when the stepped speed leaves the speed window."""
+        stepped = identify.speed_rad_s + self.step_rad_s
+        window = identify.limits.speed_rad_s
+        if abs(stepped) >= window:
+            raise InputError(
+                f"--step {self.step_rad_s:g} takes the speed to {stepped:g} rad/s, outside the "
+                f"speed window (--max-speed {window:g})"
+            )
