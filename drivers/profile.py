@@ -256,8 +256,12 @@ STANDARD_PARAMETERS: dict[str, dict[str, Any]] = {
 
 
 @dataclass(frozen=True)
-class LoopStructure:
-    """What the margin analysis needs to know of the drive's loop.
+class DriveLoop:
+    """What the drive states of its speed loop: the raw values of the profile's ``[loop]``.
+
+    The host's model of the loop, with the feedback side and checked values, is
+    :class:`tuner.design.loop.LoopStructure`, built from this by ``from_drive``
+    (drivers may not import the tuner).
 
     Attributes
     ----------

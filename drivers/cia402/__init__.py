@@ -21,8 +21,8 @@ lockstep=False, channel_label=None, request_heartbeat=True, own_echo=False)``
     ``read(name) -> float``, ``read_raw(name)``, ``write(name, value)``,
     ``read_many(names) -> dict``, ``write_many(mapping)``, ``has(name)``,
     ``store_parameters()``, ``nmt_state``, ``statusword``, ``cia402_state``, ``mode``,
-    ``faults`` (list of :class:`Fault`), ``fault_text()``, ``loop_structure``
-    (:class:`drivers.profile.LoopStructure`), ``rated_torque_nm``, ``sample_period_s``,
+    ``faults`` (list of :class:`Fault`), ``fault_text()``, ``loop``
+    (:class:`drivers.profile.DriveLoop`), ``rated_torque_nm``, ``sample_period_s``,
     ``enable(mode)``, ``disable()``, ``quick_stop()``, ``fault_reset()``, and
     ``experiment(mode="velocity"|"torque", limits=SafetyLimits(torque_nm=None,
     speed_rad_s=60.0, travel_rad=20*pi), *, max_lost_fraction=0.01, lockstep=None,

@@ -36,7 +36,7 @@ from drivers.errors import (
     NotADriveError,
     SdoError,
 )
-from drivers.profile import DATA_TYPES, LoopStructure, Parameter, Profile
+from drivers.profile import DATA_TYPES, DriveLoop, Parameter, Profile
 
 CIA402_PROFILE = 402
 HOST_HEARTBEAT_PERIOD_S = 0.1
@@ -408,15 +408,15 @@ class Drive:
         return self.read("cycle_period_s")
 
     @property
-    def loop_structure(self) -> LoopStructure:
-        """The drive's loop structure from the profile, reading objects it names."""
+    def loop(self) -> DriveLoop:
+        """The drive's speed-loop description from the profile, reading objects it names."""
         values: dict[str, float] = {}
         for key in ("control_period_s", "current_loop_pole_rad_s", "computation_delay_samples"):
             source = self.profile.loop.get(key)
             if source is None:
                 raise DriveError(f"profile {self.profile.name!r} does not state [loop] {key}")
             values[key] = self.read(source) if isinstance(source, str) else float(source)
-        return LoopStructure(
+        return DriveLoop(
             control_period_s=values["control_period_s"],
             current_loop_pole_rad_s=values["current_loop_pole_rad_s"],
             computation_delay_samples=round(values["computation_delay_samples"]),

@@ -27,7 +27,7 @@ from .conftest import Recorder, owned_sim
 NODE = 3
 
 
-def test_connect_reads_identity_and_loop_structure() -> None:
+def test_connect_reads_identity_and_drive_loop() -> None:
     with open_drive(sim=True, node=NODE) as drive:
         assert drive.identity.device_type & 0xFFFF == 402
         assert drive.identity.product_code is not None
@@ -35,7 +35,7 @@ def test_connect_reads_identity_and_loop_structure() -> None:
         assert drive.cia402_state == "SWITCH ON DISABLED"
         assert drive.rated_torque_nm == pytest.approx(5.7)
         assert drive.sample_period_s == pytest.approx(1e-3)
-        loop = drive.loop_structure
+        loop = drive.loop
         assert loop.control_period_s == pytest.approx(125e-6)
         assert loop.current_loop_pole_rad_s == pytest.approx(2000.0)
         assert loop.fir_realisation == "interpolated"

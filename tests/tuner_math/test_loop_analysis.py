@@ -184,7 +184,7 @@ def test_gain_validation_and_multiplier_scaling(paper: TwoMassParams) -> None:
 
 
 def test_loop_structure_from_a_drive_profile() -> None:
-    class ProfileLoop:  # the attributes of drivers.profile.LoopStructure
+    class ProfileLoop:  # the attributes of drivers.profile.DriveLoop
         control_period_s = 250e-6
         current_loop_pole_rad_s = 3000.0
         computation_delay_samples = 1

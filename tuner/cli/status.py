@@ -32,7 +32,7 @@ def _optional(drive: Drive, names: tuple[str, ...]) -> dict[str, float | None]:
 def collect_status(drive: Drive) -> dict[str, Any]:
     """Everything ``status`` shows, as one JSON-ready dict."""
     error_code = int(drive.read_raw("error_code"))
-    loop = drive.loop_structure
+    loop = drive.loop
     return {
         "node": drive.node_id,
         "channel": drive.channel_label,

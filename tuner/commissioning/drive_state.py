@@ -69,7 +69,7 @@ def feedback_side(drive: Drive) -> Literal["motor", "load"]:
 
 def loop_structure(drive: Drive) -> LoopStructure:
     """The tuner's loop structure from the drive's profile and read-only objects."""
-    return LoopStructure.from_drive(drive.loop_structure, feedback_side(drive))
+    return LoopStructure.from_drive(drive.loop, feedback_side(drive))
 
 
 def active_compensator(drive: Drive, loop: LoopStructure) -> Compensator:

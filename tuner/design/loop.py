@@ -105,7 +105,7 @@ class LoopStructure:
 
     @classmethod
     def from_drive(cls, drive_loop: Any, feedback: Feedback = "motor") -> LoopStructure:
-        """Build from any object with the profile's loop attributes (e.g. ``drivers.profile``'s).
+        """Build from any object with the drive's loop attributes (``drivers.profile.DriveLoop``).
 
         Reads ``control_period_s``, ``current_loop_pole_rad_s``,
         ``computation_delay_samples`` and ``fir_realisation``.
