@@ -9,7 +9,7 @@ import click
 
 from tuner.archive.reader import newest_run, read_run, resolve_run
 from tuner.cli.formatting import emit_json, emit_table, fmt
-from tuner.cli.options import archive_option, bus_options, design_options, json_option
+from tuner.cli.options import archive_option, bus_options, design_options, json_option, store_option
 from tuner.commissioning.apply import run_apply, run_revert
 from tuner.commissioning.identify import newest_identification
 from tuner.commissioning.options import BusOptions, DesignOptions
@@ -54,7 +54,7 @@ def show_revert(r: RevertResult) -> None:
     help="Identification run to design from [newest of this node]; with --revert, "
     "the apply run to revert.",
 )
-@click.option("--store", is_flag=True, help="Make the values permanent (0x1010).")
+@store_option
 @click.option("--dry-run", is_flag=True, help="Show the writes, write nothing.")
 @click.option("--revert", is_flag=True, help="Restore the values backed up by the newest apply.")
 def apply(

@@ -11,7 +11,8 @@
 * ``@design_options``: ``--compensator --notch-damping --allowance --exact-fir`` as
   ``design`` (:class:`~tuner.commissioning.options.DesignOptions`).
 * ``@verify_options``: the pass criteria and the speed step as ``verify_opts``.
-* ``@json_option`` adds ``--json`` as ``as_json``, ``@archive_option`` ``--archive``.
+* ``@json_option`` adds ``--json`` as ``as_json``, ``@archive_option`` ``--archive``,
+  ``@store_option`` ``--store`` (apply, tune).
 
 The objects check their values (finite, in range) and raise
 :class:`tuner.errors.InputError`, which the CLI prints as one ``error:`` line.
@@ -366,6 +367,11 @@ def verify_options(func: F) -> F:
     ]
     names = ("min_gm_db", "min_pm_deg", "max_residual", "step_rad_s")
     return _group(func, options, names, "verify_opts", lambda v: VerifyOptions(**v))
+
+
+def store_option(func: F) -> F:
+    """Add ``--store``: make written values permanent (0x1010), as ``store``."""
+    return click.option("--store", is_flag=True, help="Make the values permanent (0x1010).")(func)
 
 
 def json_option(func: F) -> F:

@@ -16,10 +16,11 @@ from tuner.cli.options import (
     design_options,
     identify_options,
     json_option,
+    store_option,
     verify_options,
 )
 from tuner.cli.progress import Progress
-from tuner.cli.verify import exit_code, show_verify
+from tuner.cli.verify import close_with_verdict, show_verify
 from tuner.commissioning.options import BusOptions, DesignOptions, IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import RaiseGainResult
 from tuner.commissioning.run import drive_run
@@ -61,7 +62,7 @@ def show_raise_gain(rg: RaiseGainResult) -> None:
     is_flag=True,
     help="Also set the largest speed-loop gains that keep the margins.",
 )
-@click.option("--store", is_flag=True, help="Make the values permanent (0x1010).")
+@store_option
 def tune(
     bus: BusOptions,
     archive: Path,
@@ -91,8 +92,7 @@ def tune(
             store=store,
             progress=progress,
         )
-        code = exit_code(out.verify.passed)
-        run.close("ok" if out.verify.passed else "failed", code)
+        code = close_with_verdict(run, out.verify.passed)
     if as_json:
         emit_json(out)
     else:

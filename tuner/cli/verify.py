@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from tuner.archive import RunWriter
 from tuner.cli.formatting import emit_json, emit_table, fmt
 from tuner.cli.options import (
     archive_option,
@@ -71,9 +72,11 @@ def show_verify(r: VerifyResult) -> None:
     emit_table(rows, "verify:")
 
 
-def exit_code(passed: bool) -> int:
-    """The exit code of a verdict: 0 passed, 1 failed."""
-    return EXIT_OK if passed else EXIT_VERIFICATION_FAILED
+def close_with_verdict(run: RunWriter, passed: bool) -> int:
+    """Close the run with the verdict as its status; return the exit code (0 passed, 1 failed)."""
+    code = EXIT_OK if passed else EXIT_VERIFICATION_FAILED
+    run.close("ok" if passed else "failed", code)
+    return code
 
 
 @click.command()
@@ -110,7 +113,6 @@ def verify(
         ),
     ):
         result = run_verify(drive, run, ident, opts, identify_opts, progress)
-        code = exit_code(result.passed)
-        run.close("ok" if result.passed else "failed", code)
+        code = close_with_verdict(run, result.passed)
     emit_json(result) if as_json else show_verify(result)
     return code

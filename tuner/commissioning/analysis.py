@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from identification.twomass import SpeedLoop, TwoMassParams
 from tuner.commissioning.results import (
     Antiresonance,
     IdentifyResult,
+    Margins,
     Mode,
     Model,
     Ringdown,
@@ -65,7 +67,26 @@ def _valid(capture: Capture, skip: int) -> slice:
     return slice(skip, capture.t_s.size)
 
 
-def measured_open_loop(capture: Capture, skip: int = 0) -> dict[str, Any]:
+@dataclass(frozen=True)
+class MeasuredOpenLoop:
+    """The open loop measured by an injected torque offset.
+
+    Attributes
+    ----------
+    margins : Margins
+        Its gain (dB) and phase (deg) margins with their frequencies (Hz).
+    frf : dict
+        The hold-corrected open loop with coherence (:func:`frf_dict`).
+    plant_frf : dict
+        The plant estimated from the same record.
+    """
+
+    margins: Margins
+    frf: dict[str, list[float]]
+    plant_frf: dict[str, list[float]]
+
+
+def measured_open_loop(capture: Capture, skip: int = 0) -> MeasuredOpenLoop:
     """Margins of the open loop measured by a torque offset injected into the speed loop.
 
     The loop gain seen at the SYNC period is corrected for the host's hold of
@@ -86,14 +107,11 @@ def measured_open_loop(capture: Capture, skip: int = 0) -> dict[str, Any]:
     usable = ol.freq_hz <= 0.8 * 0.5 / capture.sample_period_s
     coherence = np.where(usable, ol.coherence, 0.0)
     m = margins_from_frf(ol.freq_hz, loop, coherence, OPEN_LOOP_COHERENCE_MIN)
-    return {
-        "gain_margin_db": m.gain_margin_db,
-        "gain_margin_hz": m.gm_freq_hz,
-        "phase_margin_deg": m.phase_margin_deg,
-        "phase_margin_hz": m.pm_freq_hz,
-        "frf": frf_dict(ol.freq_hz, loop, ol.coherence),
-        "plant_frf": frf_dict(est.plant.freq_hz, est.plant.response, est.plant.coherence),
-    }
+    return MeasuredOpenLoop(
+        margins=Margins.of(m),
+        frf=frf_dict(ol.freq_hz, loop, ol.coherence),
+        plant_frf=frf_dict(est.plant.freq_hz, est.plant.response, est.plant.coherence),
+    )
 
 
 def _fill(x: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -137,28 +155,22 @@ def model_agreement(
     loop: LoopStructure,
     gains: SpeedGains,
     comp: Compensator,
-    measured: Mapping[str, Any],
+    measured: MeasuredOpenLoop,
     sample_period_s: float,
-) -> dict[str, float]:
+) -> Margins:
     """Margins of the model seen the way the host sees the drive, for a like-for-like check.
 
     The model's as-measured loop (:func:`model_as_measured`) goes through the same
     hold correction and coherence mask as the measurement, so a difference in the
     margins is a difference between model and drive, not a sampling artefact.
     """
-    freq, _, coherence = frf_from_dict(measured["frf"])
+    freq, _, coherence = frf_from_dict(measured.frf)
     predicted = deembed_open_loop(
         freq, model_as_measured(model, loop, gains, comp, freq, sample_period_s), sample_period_s
     )
     usable = freq <= 0.8 * 0.5 / sample_period_s
     mask = np.where(usable, coherence if coherence is not None else 1.0, 0.0)
-    m = margins_from_frf(freq, predicted, mask, OPEN_LOOP_COHERENCE_MIN)
-    return {
-        "gain_margin_db": m.gain_margin_db,
-        "gain_margin_hz": m.gm_freq_hz,
-        "phase_margin_deg": m.phase_margin_deg,
-        "phase_margin_hz": m.pm_freq_hz,
-    }
+    return Margins.of(margins_from_frf(freq, predicted, mask, OPEN_LOOP_COHERENCE_MIN))
 
 
 def speed_quantum(speed_rad_s: ArrayLike) -> float | None:

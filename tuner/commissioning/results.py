@@ -368,8 +368,14 @@ class Margins(Record):
     phase_margin_hz: float
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> Margins:
-        return cls(**{f.name: _float(data, f.name) for f in fields(cls)})
+    def of(cls, m: Any) -> Margins:
+        """From a :class:`tuner.design.margins` result (``gm_freq_hz``, ``pm_freq_hz``)."""
+        return cls(
+            gain_margin_db=m.gain_margin_db,
+            gain_margin_hz=m.gm_freq_hz,
+            phase_margin_deg=m.phase_margin_deg,
+            phase_margin_hz=m.pm_freq_hz,
+        )
 
 
 @dataclass(frozen=True)

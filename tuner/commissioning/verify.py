@@ -29,7 +29,6 @@ from tuner.commissioning.results import (
     DetuningRow,
     Gains,
     IdentifyResult,
-    Margins,
     StableGain,
     VerifyChecks,
     VerifyLimits,
@@ -126,8 +125,9 @@ def run_verify(
             meta={"step_index": i_step, "load_step_nm": load_step},
         )
 
-    measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
-    predicted = analysis.model_agreement(model, loop, gains, comp, measured, period)
+    loop_measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
+    measured = loop_measured.margins
+    predicted = analysis.model_agreement(model, loop, gains, comp, loop_measured, period)
     model_m = margins(model, loop, gains, comp)
     k_max = max_stable_gain_multiplier(model, loop, gains, comp)
     g_none = max_relative_gain_p(model, loop, NoCompensator())
@@ -143,32 +143,32 @@ def run_verify(
     # A speed sensor coarser than the loop's response near the phase crossing makes
     # the measured margin read low: that is the sensor's limit, not a model error.
     agree = analysis.margins_agree(
-        predicted["gain_margin_db"], measured["gain_margin_db"], opts.max_model_mismatch_db
+        predicted.gain_margin_db, measured.gain_margin_db, opts.max_model_mismatch_db
     )
     warnings: list[str] = []
     quantum = analysis.speed_quantum(loop_capture.speed_rad_s[n_settle:])
-    f_gm = predicted["gain_margin_hz"]
+    f_gm = predicted.gain_margin_hz
     resolution_limited = False
     if not agree and quantum is not None and math.isfinite(f_gm):
         near = analysis.band_rms(
             loop_capture.speed_rad_s[n_settle:], period, (0.8 * f_gm, min(1.2 * f_gm, 0.5 / period))
         )
-        resolution_limited = measured["gain_margin_db"] < predicted["gain_margin_db"] and (
+        resolution_limited = measured.gain_margin_db < predicted.gain_margin_db and (
             near < 2.0 * quantum
         )
         if resolution_limited:
             agree = True
             warnings.append(
-                f"the measured gain margin ({measured['gain_margin_db']:.1f} dB) is limited by "
+                f"the measured gain margin ({measured.gain_margin_db:.1f} dB) is limited by "
                 f"the speed sensor's resolution: {near:.3f} rad/s RMS of response near "
                 f"{f_gm:.0f} Hz against a {quantum:.3f} rad/s step; the model predicts "
-                f"{predicted['gain_margin_db']:.1f} dB as measured"
+                f"{predicted.gain_margin_db:.1f} dB as measured"
             )
     checks = VerifyChecks(
         gain_margin=model_m.gain_margin_db >= opts.min_gm_db
-        and measured["gain_margin_db"] >= opts.min_gm_db,
+        and measured.gain_margin_db >= opts.min_gm_db,
         phase_margin=model_m.phase_margin_deg >= opts.min_pm_deg
-        and measured["phase_margin_deg"] >= opts.min_pm_deg,
+        and measured.phase_margin_deg >= opts.min_pm_deg,
         model_agreement=agree,
         residual_oscillation=step.residual_oscillation <= opts.max_residual,
     )
@@ -183,8 +183,8 @@ def run_verify(
         gain_margin_hz=model_m.gm_freq_hz,
         phase_margin_deg=model_m.phase_margin_deg,
         phase_margin_hz=model_m.pm_freq_hz,
-        measured=Margins.from_dict(measured),
-        model_as_measured=Margins.from_dict(predicted),
+        measured=measured,
+        model_as_measured=predicted,
         resolution_limited=resolution_limited,
         speed_quantum_rad_s=quantum,
         warnings=tuple(warnings),
@@ -217,12 +217,12 @@ def run_verify(
             + step_capture.lost_count
             + (load_capture.lost_count if load_capture is not None else 0)
         ),
-        open_loop=measured["frf"],
+        open_loop=loop_measured.frf,
         model_open_loop=analysis.model_open_loop_frf(
-            model, loop, gains, comp, measured["frf"]["freq_hz"]
+            model, loop, gains, comp, loop_measured.frf["freq_hz"]
         ),
         model_open_loop_uncompensated=analysis.model_open_loop_frf(
-            model, loop, gains, NoCompensator(), measured["frf"]["freq_hz"]
+            model, loop, gains, NoCompensator(), loop_measured.frf["freq_hz"]
         ),
     )
     run.write_result("verify", result.as_dict())
