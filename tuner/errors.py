@@ -1,6 +1,6 @@
 """The tuner's exceptions and the one place where every error becomes an exit code.
 
-Exit codes (architecture.md): 0 done/passed, 1 verification failed,
+Exit codes (docs/architecture.md): 0 done/passed, 1 verification failed,
 2 usage or input error, 3 drive or bus error, 130 interrupted. An exception
 nobody expected is a bug: it exits with 70 (EX_SOFTWARE) and asks for
 ``--debug``.

@@ -1,8 +1,8 @@
 """Plots of one run: Bode plots with coherence, the compensator, the loop with its
 margins, step responses; written as PNGs and one self-contained HTML page.
 
-What the report reads (the session writes its results so)
----------------------------------------------------------
+What the report reads (the ``as_dict()`` of :mod:`tuner.commissioning.results`)
+------------------------------------------------------------------------------
 An FRF is an object ``{freq_hz: [...], re: [...], im: [...], coherence: [...]}``
 (arrays of one length; ``coherence`` optional).
 

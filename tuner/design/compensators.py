@@ -1,6 +1,6 @@
 """Series compensators on the speed controller's output: types and design.
 
-Public API (stable, used by :mod:`tuner.commissioning.identify`):
+Public API (stable, used by :mod:`tuner.commissioning`):
 
 * :class:`NoCompensator`
 * :class:`FirCompensator` ``(delay_s, delay_samples, sample_period_s, w0=0.5, w1=0.5,

@@ -1,6 +1,6 @@
 """Speed-loop gain tuning: the largest Kp that keeps the required margins.
 
-Public API (stable, used by :mod:`tuner.commissioning.identify`):
+Public API (stable, used by :mod:`tuner.commissioning`):
 
 * ``tune_gains(model, loop, compensator, min_gm_db=8, min_pm_deg=45,
   ki_rule="pi_zero", pi_zero_factor=5) -> SpeedGains``

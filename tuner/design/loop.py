@@ -1,6 +1,6 @@
 """The speed loop of the drive as the tuner models it: types and the loop algebra.
 
-Public types (stable, used by :mod:`tuner.commissioning.identify`):
+Public types (stable, used by :mod:`tuner.commissioning`):
 
 * :class:`LoopStructure` - what the drive's profile says about its speed loop:
   control period, current-loop lag, computation delay, feedback side, how the
@@ -12,7 +12,7 @@ Public types (stable, used by :mod:`tuner.commissioning.identify`):
   compensator: call it on frequencies in Hz for its frequency response, ask it
   for the closed-loop state matrices for pole-based stability.
 
-The loop (the virtual drive implements exactly this, issue 3)::
+The loop (the virtual drive, :mod:`drivers.virtual.firmware`, implements exactly this)::
 
     L(z) = PI(z) * C(z) * z^-d * ZOH{lag(s) * plant(s)}
 

@@ -1,6 +1,6 @@
 """Gain and phase margins, the largest stable gain, detuning robustness, bandwidth.
 
-Public API (stable, used by :mod:`tuner.commissioning.identify`):
+Public API (stable, used by :mod:`tuner.commissioning`):
 
 * ``margins(model, loop, gains, compensator) -> Margins`` - from the model's
   open loop (:func:`tuner.design.loop.open_loop`), every crossing considered.
