@@ -13,7 +13,8 @@ from drivers.errors import DriveError, NodeNotFoundError, ProfileError
 from identification.errors import NoResonanceError
 from tuner import __version__
 from tuner.cli import run
-from tuner.cli.options import BusOptions, bus_options, json_option
+from tuner.cli.options import bus_options, json_option
+from tuner.commissioning.options import BusOptions
 from tuner.errors import VerificationFailedError
 
 

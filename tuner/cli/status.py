@@ -11,7 +11,8 @@ from drivers.codes import emcy_text
 from drivers.errors import DriveError
 from drivers.profile import COMPENSATOR_PARAMETERS
 from tuner.cli.formatting import emit_json, emit_table, fmt
-from tuner.cli.options import BusOptions, bus_options, json_option
+from tuner.cli.options import bus_options, json_option
+from tuner.commissioning.options import BusOptions
 
 _COMPENSATORS = {0: "none", 1: "FIR", 2: "notch (K1..K5)", 3: "notch (frequency/damping)"}
 _SETTINGS = ("speed_kp", "speed_ki", "feedback_side", "max_torque_nm", "max_speed_rad_s")
