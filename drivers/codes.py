@@ -9,6 +9,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 _SDO_ABORT_OVERRIDES: dict[int, str] = {
     0x05040000: "SDO protocol timed out",
     0x06020000: "object does not exist in the object dictionary",
+    0x06090011: "sub-index does not exist",  # the standard's spelling, as in our messages
     0x06090030: "invalid value for parameter (download only)",
     0x060A0023: "resource not available: SDO connection",
 }
