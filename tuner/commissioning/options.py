@@ -3,7 +3,8 @@
 The command line (:mod:`tuner.cli.options`) builds these from its option groups; the
 commissioning procedures take them. Each checks in ``__post_init__`` that every number
 is finite and inside its physical range and raises :class:`tuner.errors.InputError`
-with a one-line message naming the command-line option otherwise: click's ``FloatRange``
+with a one-line message naming the command-line option (or the field, where no option
+sets it) otherwise: click's ``FloatRange``
 lets NaN through, a NaN safety window would never trip.
 """
 
@@ -29,19 +30,19 @@ DEFAULT_ALLOWANCE = 0.05
 MAX_ALLOWANCE = 0.3
 
 
-def _number(option: str, value: Any, unit: str = "") -> float:
+def _number(option: str, value: Any) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError):
         raise InputError(f"{option} must be a number, got {value!r}") from None
     if not math.isfinite(x):
-        raise InputError(f"{option} must be a finite number{unit}, got {value!r}")
+        raise InputError(f"{option} must be a finite number, got {value!r}")
     return x
 
 
 def check_positive(option: str, value: Any, unit: str = "") -> float:
     """``value`` as a finite float > 0, else :class:`InputError` naming ``option``."""
-    x = _number(option, value, unit)
+    x = _number(option, value)
     if x <= 0.0:
         raise InputError(f"{option} must be > 0{unit}, got {x:g}")
     return x
@@ -51,7 +52,7 @@ def check_range(
     option: str, value: Any, lo: float, hi: float, unit: str = "", lo_open: bool = False
 ) -> float:
     """``value`` as a finite float in [lo, hi] (``(lo, hi]`` with ``lo_open``)."""
-    x = _number(option, value, unit)
+    x = _number(option, value)
     if x > hi or x < lo or (lo_open and x == lo):
         bracket = "(" if lo_open else "["
         raise InputError(f"{option} must be in {bracket}{lo:g}, {hi:g}]{unit}, got {x:g}")
@@ -165,14 +166,14 @@ class IdentifyOptions:
             check_positive("--amplitude", self.amplitude_nm, " N m")
         check_range("--duration", self.duration_s, 0.1, 600.0, " s")
         if self.band_hz is not None:
-            lo = _number("--band", self.band_hz[0], " Hz")
-            hi = _number("--band", self.band_hz[1], " Hz")
+            lo = _number("--band", self.band_hz[0])
+            hi = _number("--band", self.band_hz[1])
             if not 0.0 < lo < hi:
                 raise InputError(f"--band needs 0 < F1 < F2, got {lo:g}:{hi:g}")
         if self.loop_gain is not None:
             check_range("--loop-gain", self.loop_gain, 0.0, 1.0, lo_open=True)
         check_limits(self.limits)
-        speed = _number("--speed", self.speed_rad_s, " rad/s")
+        speed = _number("--speed", self.speed_rad_s)
         if abs(speed) >= self.limits.speed_rad_s:
             raise InputError(
                 f"--speed {speed:g} is outside the speed window "
@@ -289,13 +290,13 @@ class VerifyOptions:
     def __post_init__(self) -> None:
         check_range("--min-gm", self.min_gm_db, 0.0, 60.0, " dB")
         check_range("--min-pm", self.min_pm_deg, 0.0, 180.0, " deg")
-        check_positive("--max-model-mismatch", self.max_model_mismatch_db, " dB")
+        check_positive("max_model_mismatch_db", self.max_model_mismatch_db, " dB")
         check_range("--max-residual", self.max_residual, 0.0, 1.0)
-        step = _number("--step", self.step_rad_s, " rad/s")
+        step = _number("--step", self.step_rad_s)
         if step == 0.0:
             raise InputError("--step must not be 0 rad/s")
         if self.load_step_nm is not None:
-            _number("--load-step", self.load_step_nm, " N m")
+            _number("load_step_nm", self.load_step_nm)
 
     def check_window(self, identify: IdentifyOptions) -> None:
         """Raise :class:`InputError` when the stepped speed leaves the speed window."""
