@@ -4,8 +4,8 @@ The command line (:mod:`tuner.cli.options`) builds these from its option groups;
 commissioning procedures take them. Each checks in ``__post_init__`` that every number
 is finite and inside its physical range and raises :class:`tuner.errors.InputError`
 with a one-line message naming the command-line option (or the field, where no option
-sets it) otherwise: click's ``FloatRange``
-lets NaN through, a NaN safety window would never trip.
+sets it) otherwise: click's ``FloatRange`` lets NaN through, and a NaN safety window
+would never trip.
 """
 
 from __future__ import annotations
