@@ -1,14 +1,15 @@
 """From captures to numbers: the identification of a capture and the measured open loop.
 
 The glue between :mod:`drivers.capture` (what the drive sent) and
-:mod:`identification` / :mod:`tuner.design.margins` (what it means); results are plain
-JSON-ready dicts in the shape :mod:`tuner.report` reads.
+:mod:`identification` / :mod:`tuner.design.margins` (what it means); an identification is
+an :class:`tuner.commissioning.results.IdentifyResult`, intermediate margins are plain dicts.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,14 @@ from identification.frf import Frf, closed_loop_frf
 from identification.identify import identify
 from identification.resonance import fit_ringdown
 from identification.twomass import SpeedLoop, TwoMassParams
+from tuner.commissioning.results import (
+    Antiresonance,
+    IdentifyResult,
+    Margins,
+    Mode,
+    Model,
+    Ringdown,
+)
 from tuner.design.compensators import FirCompensator, NotchCompensator
 from tuner.design.loop import Compensator, LoopStructure, SpeedGains, open_loop
 from tuner.design.margins import margins_from_frf
@@ -58,7 +67,26 @@ def _valid(capture: Capture, skip: int) -> slice:
     return slice(skip, capture.t_s.size)
 
 
-def measured_open_loop(capture: Capture, skip: int = 0) -> dict[str, Any]:
+@dataclass(frozen=True)
+class MeasuredOpenLoop:
+    """The open loop measured by an injected torque offset.
+
+    Attributes
+    ----------
+    margins : Margins
+        Its gain (dB) and phase (deg) margins with their frequencies (Hz).
+    frf : dict
+        The hold-corrected open loop with coherence (:func:`frf_dict`).
+    plant_frf : dict
+        The plant estimated from the same record.
+    """
+
+    margins: Margins
+    frf: dict[str, list[float]]
+    plant_frf: dict[str, list[float]]
+
+
+def measured_open_loop(capture: Capture, skip: int = 0) -> MeasuredOpenLoop:
     """Margins of the open loop measured by a torque offset injected into the speed loop.
 
     The loop gain seen at the SYNC period is corrected for the host's hold of
@@ -79,14 +107,11 @@ def measured_open_loop(capture: Capture, skip: int = 0) -> dict[str, Any]:
     usable = ol.freq_hz <= 0.8 * 0.5 / capture.sample_period_s
     coherence = np.where(usable, ol.coherence, 0.0)
     m = margins_from_frf(ol.freq_hz, loop, coherence, OPEN_LOOP_COHERENCE_MIN)
-    return {
-        "gain_margin_db": m.gain_margin_db,
-        "gain_margin_hz": m.gm_freq_hz,
-        "phase_margin_deg": m.phase_margin_deg,
-        "phase_margin_hz": m.pm_freq_hz,
-        "frf": frf_dict(ol.freq_hz, loop, ol.coherence),
-        "plant_frf": frf_dict(est.plant.freq_hz, est.plant.response, est.plant.coherence),
-    }
+    return MeasuredOpenLoop(
+        margins=Margins.of(m),
+        frf=frf_dict(ol.freq_hz, loop, ol.coherence),
+        plant_frf=frf_dict(est.plant.freq_hz, est.plant.response, est.plant.coherence),
+    )
 
 
 def _fill(x: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -130,28 +155,22 @@ def model_agreement(
     loop: LoopStructure,
     gains: SpeedGains,
     comp: Compensator,
-    measured: Mapping[str, Any],
+    measured: MeasuredOpenLoop,
     sample_period_s: float,
-) -> dict[str, float]:
+) -> Margins:
     """Margins of the model seen the way the host sees the drive, for a like-for-like check.
 
     The model's as-measured loop (:func:`model_as_measured`) goes through the same
     hold correction and coherence mask as the measurement, so a difference in the
     margins is a difference between model and drive, not a sampling artefact.
     """
-    freq, _, coherence = frf_from_dict(measured["frf"])
+    freq, _, coherence = frf_from_dict(measured.frf)
     predicted = deembed_open_loop(
         freq, model_as_measured(model, loop, gains, comp, freq, sample_period_s), sample_period_s
     )
     usable = freq <= 0.8 * 0.5 / sample_period_s
     mask = np.where(usable, coherence if coherence is not None else 1.0, 0.0)
-    m = margins_from_frf(freq, predicted, mask, OPEN_LOOP_COHERENCE_MIN)
-    return {
-        "gain_margin_db": m.gain_margin_db,
-        "gain_margin_hz": m.gm_freq_hz,
-        "phase_margin_deg": m.phase_margin_deg,
-        "phase_margin_hz": m.pm_freq_hz,
-    }
+    return Margins.of(margins_from_frf(freq, predicted, mask, OPEN_LOOP_COHERENCE_MIN))
 
 
 def speed_quantum(speed_rad_s: ArrayLike) -> float | None:
@@ -347,7 +366,7 @@ def identify_records(
     loop: LoopStructure | None = None,
     compensator: Compensator | None = None,
     coefficients: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
-) -> dict[str, Any]:
+) -> IdentifyResult:
     """Resonance, modes and two-mass model of one or more excitation records.
 
     Parameters
@@ -402,47 +421,51 @@ def identify_records(
     p = fit.params
     frf = found.plant_frf
     warnings = list(found.warnings)
-    result: dict[str, Any] = {
-        "resonance_hz": fit.resonance_hz,
-        "resonance_ci_hz": list(fit.resonance_ci_hz),
-        "antiresonance_hz": fit.antiresonance_hz,
-        "antiresonance_ci_hz": list(fit.antiresonance_ci_hz),
-        "damping": fit.zeta_p,
-        "damping_ci": list(fit.zeta_p_ci),
-        "t_osc_s": fit.t_osc_s,
-        "t_osc_ci_s": list(fit.t_osc_ci_s),
-        "resonance_ratio": fit.resonance_ratio,
-        "coherence": found.coherence_at_resonance,
-        "modes": [
-            {
-                "hz": m.frequency_hz,
-                "damping": m.zeta,
-                "prominence_db": m.prominence_db,
-                "damping_resolved": m.damping_resolved,
-            }
-            for m in found.modes
-        ],
-        "antiresonances": [{"hz": m.frequency_hz, "damping": m.zeta} for m in found.antiresonances],
-        "model": {"jm": p.jm, "jl": p.jl, "ks": p.ks, "kv": p.kv},
-        "j_total": fit.j_total,
-        "delay_s": fit.delay_s,
-        "feedback": feedback,
-        "closed_loop": found.closed_loop,
-        "sample_period_s": period,
-        "samples": int(d.size),
-        "frf": frf_of(frf),
-        "model_frf": frf_dict(frf.freq_hz, fit.response(frf.freq_hz)),
-        "warnings": warnings,
-    }
+    ringdown = None
     if excitation == "step":
         try:
             ring = fit_ringdown(y, period, band_hz=band_hz)
-            result["ringdown"] = {
-                "hz": ring.frequency_hz,
-                "hz_ci": list(ring.frequency_ci_hz),
-                "damping": ring.zeta,
-                "damping_ci": list(ring.zeta_ci),
-            }
+            ringdown = Ringdown(
+                hz=ring.frequency_hz,
+                hz_ci=ring.frequency_ci_hz,
+                damping=ring.zeta,
+                damping_ci=ring.zeta_ci,
+            )
         except IdentificationError as exc:
             warnings.append(f"ring-down fit failed: {exc}")
-    return result
+    return IdentifyResult(
+        resonance_hz=fit.resonance_hz,
+        resonance_ci_hz=fit.resonance_ci_hz,
+        antiresonance_hz=fit.antiresonance_hz,
+        antiresonance_ci_hz=fit.antiresonance_ci_hz,
+        damping=fit.zeta_p,
+        damping_ci=fit.zeta_p_ci,
+        t_osc_s=fit.t_osc_s,
+        t_osc_ci_s=fit.t_osc_ci_s,
+        resonance_ratio=fit.resonance_ratio,
+        coherence=found.coherence_at_resonance,
+        modes=tuple(
+            Mode(
+                hz=m.frequency_hz,
+                damping=m.zeta,
+                prominence_db=m.prominence_db,
+                damping_resolved=m.damping_resolved,
+            )
+            for m in found.modes
+        ),
+        antiresonances=tuple(
+            Antiresonance(hz=m.frequency_hz, damping=m.zeta) for m in found.antiresonances
+        ),
+        model=Model(jm=p.jm, jl=p.jl, ks=p.ks, kv=p.kv),
+        j_total=fit.j_total,
+        delay_s=fit.delay_s,
+        feedback=feedback,
+        closed_loop=found.closed_loop,
+        sample_period_s=period,
+        samples=int(d.size),
+        frf=frf_of(frf),
+        model_frf=frf_dict(frf.freq_hz, fit.response(frf.freq_hz)),
+        warnings=tuple(warnings),
+        ringdown=ringdown,
+        has_ringdown=ringdown is not None,
+    )
