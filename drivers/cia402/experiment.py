@@ -65,6 +65,11 @@ QUICK_STOP_WAIT_S = 1.5
 SHUTDOWN_SDO_TIMEOUT_S = 1.0
 #: Fixed period: no cycle at all for this long means the bus or the drive is gone.
 STALL_TIMEOUT_S = 0.5
+#: Cycles per block handed to ``run(on_block=...)`` (0.25 s at 1 kHz).
+BLOCK_CYCLES = 250
+
+#: ``on_block`` callback: one block of samples, signal name -> array of the block's cycles.
+BlockCallback = Callable[[dict[str, NDArray[Any]]], None]
 
 
 @dataclass(frozen=True)
@@ -270,6 +275,8 @@ class Experiment:
         load_torque_nm: ArrayLike | None = None,
         n_cycles: int | None = None,
         progress: Callable[[int, int], None] | None = None,
+        on_block: BlockCallback | None = None,
+        block_cycles: int = BLOCK_CYCLES,
     ) -> Capture:
         """Run one setpoint sequence, one sample per SYNC cycle.
 
@@ -287,6 +294,18 @@ class Experiment:
             Number of cycles when every setpoint is a scalar.
         progress : callable, optional
             ``progress(done_cycles, total_cycles)``, called about 100 times.
+        on_block : callable, optional
+            ``on_block(block)`` with each finished block of ``block_cycles``
+            cycles (the last one shorter), as they complete: ``block`` maps the
+            names of the returned capture's arrays (``t_s``, ``speed_rad_s``,
+            ``statusword``, ``lost``, ...) to that block's slices of them, so the
+            blocks joined equal the capture. Called on this thread between
+            cycles (keep it to milliseconds: in lockstep it delays the next
+            SYNC); what it raises ends the experiment (quick stop) and
+            propagates. When the experiment fails, the cycles received since the
+            last block are handed over first.
+        block_cycles : int
+            Cycles per block (default :data:`BLOCK_CYCLES`).
 
         Returns
         -------
@@ -328,17 +347,29 @@ class Experiment:
         setpoints = np.column_stack([tv, to, tt, lt])
         n_rx = sum(len(p.signals) for p in self._rx)
         setpoints = setpoints[:, :n_rx]
+        if block_cycles < 1:
+            raise ExperimentError(f"block_cycles must be >= 1, got {block_cycles}")
+        rows: list[list[float] | None] = [None] * n
+        lost = np.zeros(n, dtype=bool)
+        blocks = _Blocks(self, rows, lost, setpoints, on_block, block_cycles)
         self._faults.clear()
         self.drive.add_fault_listener(self._on_fault)
         try:
             if self.lockstep:
-                rows, lost = self._run_lockstep(setpoints, progress)
+                self._run_lockstep(setpoints, progress, rows, lost, blocks)
             else:
-                rows, lost = self._run_fixed(setpoints, progress)
+                self._run_fixed(setpoints, progress, rows, lost, blocks)
+            blocks.flush(n)
         except (can.CanError, OSError) as exc:
+            if blocks.failed:
+                raise  # the callback's own error (a full disk is no bus failure)
+            blocks.flush_on_error()
             raise BusError(
                 f"the bus failed during the experiment ({self.drive.channel_label}): {exc}"
             ) from None
+        except BaseException:
+            blocks.flush_on_error()
+            raise
         finally:
             self.drive.remove_fault_listener(self._on_fault)
             self._unsubscribe()
@@ -410,8 +441,13 @@ class Experiment:
                 )
 
     def _run_lockstep(
-        self, setpoints: NDArray[np.float64], progress: Callable[[int, int], None] | None
-    ) -> tuple[list[list[float] | None], NDArray[np.bool_]]:
+        self,
+        setpoints: NDArray[np.float64],
+        progress: Callable[[int, int], None] | None,
+        rows: list[list[float] | None],
+        lost: NDArray[np.bool_],
+        blocks: _Blocks,
+    ) -> None:
         n = len(setpoints)
         n_tx = len(self._tx)
         frames: dict[int, bytes] = {}
@@ -424,8 +460,6 @@ class Experiment:
 
         self._subscribe(on_tpdo)
         names = self._tx_names()
-        rows: list[list[float] | None] = [None] * n
-        lost = np.zeros(n, dtype=bool)
         start: dict[str, float] = {}
         sync = self.drive.network.sync
         step = max(1, n // 100)
@@ -448,14 +482,19 @@ class Experiment:
                 quiet = 0
                 rows[k] = values
                 self._check(k, values, names, start)
+            blocks.advance(k + 1)
             if progress is not None and (k % step == 0 or k == n - 1):
                 progress(k + 1, n)
         self._check_lost(lost)
-        return rows, lost
 
     def _run_fixed(
-        self, setpoints: NDArray[np.float64], progress: Callable[[int, int], None] | None
-    ) -> tuple[list[list[float] | None], NDArray[np.bool_]]:
+        self,
+        setpoints: NDArray[np.float64],
+        progress: Callable[[int, int], None] | None,
+        rows: list[list[float] | None],
+        lost: NDArray[np.bool_],
+        blocks: _Blocks,
+    ) -> None:
         n = len(setpoints)
         period = self.sample_period_s
         setpoint_rows = [tuple(row) for row in setpoints]
@@ -475,8 +514,6 @@ class Experiment:
             self._subscribed.append((SYNC_COB_ID, slots.on_sync))
         tx_cobs = {p.cob_id for p in self._tx}
         names = self._tx_names()
-        rows: list[list[float] | None] = [None] * n
-        lost = np.zeros(n, dtype=bool)
         start: dict[str, float] = {}
         step = max(1, n // 100)
         k = -1
@@ -506,12 +543,12 @@ class Experiment:
                 self._check(k, values, names, start)
             if lost[: k + 1].any():
                 self._check_lost(lost, final=False)
+            blocks.advance(k + 1)  # later TPDOs of slots <= k are ignored: these are final
             if progress is not None and k % step == 0:
                 progress(k + 1, n)
         if progress is not None:
             progress(n, n)
         self._check_lost(lost)
-        return rows, lost
 
     def _stop_sync(self) -> None:
         if self._sync_running:
@@ -541,6 +578,21 @@ class Experiment:
         lost: NDArray[np.bool_],
         setpoints: NDArray[np.float64],
     ) -> Capture:
+        return Capture(
+            sample_period_s=self.sample_period_s,
+            mode=self.mode,
+            inputs_echoed=not self.lockstep,
+            **self._columns(rows, lost, setpoints, 0),
+        )
+
+    def _columns(
+        self,
+        rows: list[list[float] | None],
+        lost: NDArray[np.bool_],
+        setpoints: NDArray[np.float64],
+        first_cycle: int,
+    ) -> dict[str, NDArray[Any]]:
+        """The capture's arrays for the cycles ``first_cycle ...`` (``None`` ones left out)."""
         n = len(rows)
         names = self._tx_names()
         table = np.full((n, len(names)), np.nan)
@@ -564,22 +616,20 @@ class Experiment:
 
         status = np.nan_to_num(col["statusword"], nan=0.0).astype(np.uint16)
         zeros = np.zeros(n)
-        return Capture(
-            sample_period_s=self.sample_period_s,
-            mode=self.mode,
-            t_s=np.arange(n, dtype=np.float64) * self.sample_period_s,
-            torque_offset_nm=_or(applied("torque_offset_nm"), zeros),
-            target_velocity_rad_s=_or(applied("target_velocity_rad_s"), zeros),
-            target_torque_nm=_or(applied("target_torque_nm"), zeros),
-            torque_demand_nm=col["torque_demand_nm"],
-            speed_rad_s=col["speed_rad_s"],
-            statusword=status,
-            lost=lost,
-            load_speed_rad_s=col.get("load_speed_rad_s"),
-            position_rad=col.get("position_rad"),
-            load_torque_nm=applied("load_torque_nm"),
-            inputs_echoed=not self.lockstep,
-        )
+        columns: dict[str, NDArray[Any] | None] = {
+            "t_s": (first_cycle + np.arange(n, dtype=np.float64)) * self.sample_period_s,
+            "torque_offset_nm": _or(applied("torque_offset_nm"), zeros),
+            "target_velocity_rad_s": _or(applied("target_velocity_rad_s"), zeros),
+            "target_torque_nm": _or(applied("target_torque_nm"), zeros),
+            "torque_demand_nm": col["torque_demand_nm"],
+            "speed_rad_s": col["speed_rad_s"],
+            "statusword": status,
+            "lost": lost,
+            "load_speed_rad_s": col.get("load_speed_rad_s"),
+            "position_rad": col.get("position_rad"),
+            "load_torque_nm": applied("load_torque_nm"),
+        }
+        return {name: value for name, value in columns.items() if value is not None}
 
     # -- the way out ------------------------------------------------------------------------
 
@@ -645,6 +695,64 @@ class Experiment:
                 time.sleep(0.005)
             if self.drive.statusword & 0x6F != 0x07:
                 return
+
+
+class _Blocks:
+    """Hands the finished cycles of a run to its ``on_block`` callback, block by block."""
+
+    def __init__(
+        self,
+        experiment: Experiment,
+        rows: list[list[float] | None],
+        lost: NDArray[np.bool_],
+        setpoints: NDArray[np.float64],
+        callback: BlockCallback | None,
+        block_cycles: int,
+    ) -> None:
+        self._experiment = experiment
+        self._rows = rows
+        self._lost = lost
+        self._setpoints = setpoints
+        self._callback = callback
+        self._block_cycles = block_cycles
+        self._sent = 0  # cycles handed over
+        self._final = 0  # cycles that will not change any more
+        self.failed = False  # the callback raised: never call it again
+
+    def advance(self, final_cycles: int) -> None:
+        """Cycles ``[0, final_cycles)`` are final: hand over every full block among them."""
+        self._final = final_cycles
+        while self._final - self._sent >= self._block_cycles:
+            self._emit(self._sent + self._block_cycles)
+
+    def flush(self, final_cycles: int) -> None:
+        """The run is over: hand over the rest, up to ``final_cycles``."""
+        self.advance(final_cycles)
+        if self._final > self._sent:
+            self._emit(self._final)
+
+    def flush_on_error(self) -> None:
+        """The run failed: hand over what was final, without masking the failure."""
+        if not self.failed:
+            with contextlib.suppress(Exception):
+                self.flush(self._final)
+
+    def _emit(self, stop: int) -> None:
+        if self._callback is None or self.failed:
+            self._sent = stop
+            return
+        first, self._sent = self._sent, stop
+        block = self._experiment._columns(
+            self._rows[first:stop],
+            self._lost[first:stop].copy(),
+            self._setpoints[first:stop],
+            first,
+        )
+        try:
+            self._callback(block)
+        except BaseException:
+            self.failed = True
+            raise
 
 
 class _SyncSlots:

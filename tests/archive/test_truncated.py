@@ -147,7 +147,7 @@ def test_recover_command_and_refusals(
     assert "is complete; nothing to recover" in capsys.readouterr().err
 
 
-def test_damaged_chunk_is_reported_and_recoverable(archive: Path) -> None:
+def test_damaged_chunk_is_reported_and_recovery_keeps_what_follows(archive: Path) -> None:
     with (
         RunWriter.create(archive, "identify", 1, []) as run,
         run.open_capture("c", ["t_s"], 1e-3, block_samples=100) as capture,
@@ -155,6 +155,7 @@ def test_damaged_chunk_is_reported_and_recoverable(archive: Path) -> None:
         for k in range(10):
             capture.append({"t_s": np.arange(k * 100, (k + 1) * 100) * 1e-3})
             run.flush()
+        run.write_result("identify", {"resonance_hz": 157.6})
     with open(run.path, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
@@ -165,6 +166,11 @@ def test_damaged_chunk_is_reported_and_recoverable(archive: Path) -> None:
     run.path.write_bytes(bytes(data))
     with pytest.raises(ArchiveError, match=r"is damaged .*servotune runs recover"):
         read_run(run.path)
-    got = read_run(recover_run(run.path)).captures["c"].signals["t_s"]
-    assert 0 < got.size < 1000
-    np.testing.assert_array_equal(got, np.arange(got.size) * 1e-3)
+    recovered = read_run(recover_run(run.path))
+    got = recovered.captures["c"].signals["t_s"]
+    assert got.size == 900  # one block of 100 lost, the rest kept
+    lost_block = set(range(1000)) - {round(t * 1e3) for t in got}
+    assert len(lost_block) == 100 and max(lost_block) - min(lost_block) == 99
+    assert recovered.results["identify"] == {"resonance_hz": 157.6}  # written after it
+    assert recovered.end is not None and recovered.end["damaged_chunks"] == 1
+    assert recovered.end["original_end"]["status"] == "ok"

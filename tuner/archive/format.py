@@ -74,6 +74,7 @@ SCHEMA_END: dict[str, Any] = {
         "finished": {"type": "string", "description": "ISO 8601, UTC"},
         "error": {"type": ["string", "null"]},
         "original_end": {"type": ["object", "null"]},
+        "damaged_chunks": {"type": "integer", "description": "recovery: chunks skipped"},
     },
     "required": ["status", "exit_code", "finished"],
 }

@@ -5,19 +5,25 @@ The API is documented in :mod:`tuner.archive`, which re-exports it.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import mmap
 import os
+import struct
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Generator, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import can
 import numpy as np
-from mcap.reader import NonSeekingReader, SeekingReader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from tuner import __version__
@@ -454,32 +460,183 @@ def resolve_run(archive_dir: str | os.PathLike[str], run: str) -> Path:
     raise InputError(f"run {run!r} is ambiguous: {shown}{more}")
 
 
-def _iter_salvage(path: Path) -> Iterator[tuple[Channel, Message]]:
-    """Messages of a possibly truncated file, in file order, up to the last whole chunk."""
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f, validate_crcs=True)
-        messages = reader.iter_messages(log_time_order=False)
-        while True:
-            try:
-                _schema, channel, message = next(messages)
-            except StopIteration:
-                return
-            except Exception:  # mcap, zstd or struct errors: the torn tail; keep what came before
-                return
-            yield channel, message
+# Chunk record body: start time, end time, uncompressed size (8 each), CRC (4),
+# compression (4 + n), data (8 + n).
+_CHUNK_HEAD = struct.Struct("<QQQII")
+_COMPRESSIONS = (b"zstd", b"lz4", b"")
+_MAX_CHUNK_BYTES = 1 << 30  # a bigger size field is damage (the writer's chunks are ~256 KiB)
+_RECORD_HEAD = 9  # opcode (1) + length (8)
+_FOOTER_RECORD = _RECORD_HEAD + 20
 
 
-def _schemas_of(path: Path) -> dict[int, Schema]:
-    # NonSeekingReader keeps schemas private; read them from the record stream again.
-    schemas: dict[int, Schema] = {}
-    with open(path, "rb") as f:
+class _Salvage:
+    """Reads what survives of a run file, record by record (not via its index).
+
+    MCAP records are self-delimiting (opcode, length, body) and chunks carry a
+    CRC of their content, so a damaged chunk is skipped and reading goes on
+    with the next one; where a length itself is damaged, the next record is
+    found by scanning for a chunk header that parses. A torn tail (the file
+    of a killed run) ends the reading. Channels and schemas whose own chunk
+    was lost are taken from the summary section, if the file has one.
+
+    Attributes
+    ----------
+    damaged : int
+        Damaged regions skipped (chunks that failed their CRC or did not parse).
+    dropped_messages : int
+        Messages read whose channel definition was lost with a damaged chunk.
+    torn : bool
+        The file ends inside a record (it was not closed).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.damaged = 0
+        self.dropped_messages = 0
+        self.torn = False
+        self._summary_read = False
+
+    def messages(self) -> Generator[tuple[Channel, Message], None, None]:
+        """Every readable message, in file order, with its channel."""
         try:
-            for record in StreamReader(f, validate_crcs=True).records:
+            with open(self.path, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                if size <= len(MCAP_MAGIC):
+                    return
+                with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                    if data[: len(MCAP_MAGIC)] != MCAP_MAGIC:
+                        return
+                    yield from self._records(data, len(MCAP_MAGIC))
+        except OSError as exc:
+            raise ArchiveError(f"cannot read run file {self.path}: {exc}") from exc
+
+    def _records(self, data: mmap.mmap, pos: int) -> Iterator[tuple[Channel, Message]]:
+        size = len(data)
+        while pos + _RECORD_HEAD <= size:
+            opcode = data[pos]
+            length = int.from_bytes(data[pos + 1 : pos + _RECORD_HEAD], "little")
+            end = pos + _RECORD_HEAD + length
+            if opcode == Opcode.FOOTER and end <= size:
+                return
+            records = self._parse(data, opcode, pos + _RECORD_HEAD, end)
+            if records is None:  # not a record boundary any more: find the next chunk
+                found = self._next_chunk(data, pos + 1)
+                if found is None:
+                    self.torn = True
+                    return
+                self.damaged += 1
+                pos = found
+                continue
+            for record in records:
                 if isinstance(record, Schema):
-                    schemas[record.id] = record
-        except Exception:  # stop at the torn tail, as _iter_salvage does
-            pass
-    return schemas
+                    self.schemas.setdefault(record.id, record)
+                elif isinstance(record, Channel):
+                    self.channels.setdefault(record.id, record)
+                elif isinstance(record, Message):
+                    channel = self._channel(record.channel_id, data)
+                    if channel is None:
+                        self.dropped_messages += 1
+                    else:
+                        yield channel, record
+            pos = end
+
+    def _parse(self, data: mmap.mmap, opcode: int, start: int, end: int) -> list[Any] | None:
+        """The records of one top-level record; ``[]`` to skip it, ``None`` if not one."""
+        if end > len(data) or opcode not in _KNOWN_OPCODES:
+            return None
+        if opcode == Opcode.CHUNK and not _is_chunk_head(data, start, end - start):
+            return None
+        body = data[start:end]
+        if opcode == Opcode.CHUNK:
+            try:
+                chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+                return list(breakup_chunk(chunk, validate_crc=True))
+            except Exception:  # zstd, CRC or struct errors: a damaged chunk; skip it only
+                self.damaged += 1
+                return []
+        readers: dict[int, Callable[[ReadDataStream], Any]] = {
+            Opcode.SCHEMA: Schema.read,
+            Opcode.CHANNEL: Channel.read,
+            Opcode.MESSAGE: lambda stream: Message.read(stream, len(body)),
+        }
+        read = readers.get(opcode)
+        if read is None:
+            return []  # header, indexes, statistics...: nothing to copy
+        try:
+            return [read(ReadDataStream(io.BytesIO(body)))]
+        except Exception:  # a damaged record outside chunks
+            return None
+
+    def _next_chunk(self, data: mmap.mmap, pos: int) -> int | None:
+        """Offset of the next chunk record whose header parses, from ``pos`` on."""
+        size = len(data)
+        while True:
+            pos = data.find(bytes([Opcode.CHUNK]), pos)
+            if pos < 0 or pos + _RECORD_HEAD > size:
+                return None
+            length = int.from_bytes(data[pos + 1 : pos + _RECORD_HEAD], "little")
+            if pos + _RECORD_HEAD + length <= size and _is_chunk_head(
+                data, pos + _RECORD_HEAD, length
+            ):
+                return pos
+            pos += 1
+
+    def _channel(self, channel_id: int, data: mmap.mmap) -> Channel | None:
+        channel = self.channels.get(channel_id)
+        if channel is None and not self._summary_read:
+            self._read_summary(data)
+            channel = self.channels.get(channel_id)
+        return channel
+
+    def _read_summary(self, data: mmap.mmap) -> None:
+        """Schemas and channels of the summary section (complete files only)."""
+        self._summary_read = True
+        size = len(data)
+        footer = size - len(MCAP_MAGIC) - _FOOTER_RECORD
+        if footer < 0 or data[size - len(MCAP_MAGIC) :] != MCAP_MAGIC:
+            return
+        if data[footer] != Opcode.FOOTER:
+            return
+        pos = int.from_bytes(data[footer + _RECORD_HEAD : footer + _RECORD_HEAD + 8], "little")
+        while pos > 0 and pos + _RECORD_HEAD <= footer:
+            opcode = data[pos]
+            length = int.from_bytes(data[pos + 1 : pos + _RECORD_HEAD], "little")
+            end = pos + _RECORD_HEAD + length
+            if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                records = self._parse(data, opcode, pos + _RECORD_HEAD, end)
+                if records is None:
+                    return
+                for record in records:
+                    if isinstance(record, Schema):
+                        self.schemas.setdefault(record.id, record)
+                    else:
+                        self.channels.setdefault(record.id, record)
+            pos = end
+
+
+_KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
+
+
+def _is_chunk_head(data: mmap.mmap, start: int, length: int) -> bool:
+    """True if the ``length`` bytes at ``start`` begin like a chunk record body and fit it."""
+    head = data[start : start + min(length, _CHUNK_HEAD.size + 4 + 8)]
+    if len(head) < _CHUNK_HEAD.size:
+        return False
+    _start_ns, _end_ns, uncompressed, _crc, comp_len = _CHUNK_HEAD.unpack_from(head)
+    at = _CHUNK_HEAD.size
+    if comp_len > 4 or uncompressed > _MAX_CHUNK_BYTES or len(head) < at + comp_len + 8:
+        return False
+    if head[at : at + comp_len] not in _COMPRESSIONS:
+        return False
+    data_len = int.from_bytes(head[at + comp_len : at + comp_len + 8], "little")
+    return at + comp_len + 8 + data_len <= length
+
+
+def _iter_salvage(path: Path) -> Generator[tuple[Channel, Message], None, None]:
+    """Messages of a possibly truncated or damaged file, in file order (see _Salvage)."""
+    return _Salvage(path).messages()
 
 
 def _new_exclusive(path: Path) -> BinaryIO:
@@ -514,11 +671,13 @@ def _default_recovery_target(path: Path) -> tuple[Path, BinaryIO]:
 
 
 def recover_run(path: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> Path:
-    """Copy what a truncated run file holds into a new, valid run file.
+    """Copy what a truncated or damaged run file holds into a new, valid run file.
 
-    Reads up to the last whole chunk, writes every message again and a
-    ``/run/end`` with status ``recovered`` (the original end, if it survived,
-    goes into ``original_end``).
+    Reads record by record up to the torn tail, skipping damaged chunks (their
+    messages are lost, everything after them is kept), writes every message
+    again and a ``/run/end`` with status ``recovered`` (the original end, if it
+    survived, goes into ``original_end``; ``damaged_chunks`` counts what was
+    skipped).
 
     Parameters
     ----------
@@ -536,17 +695,18 @@ def recover_run(path: str | os.PathLike[str], out: str | os.PathLike[str] | None
     Raises
     ------
     ArchiveError
-        The file is missing, complete already, or holds no run metadata.
+        The file is missing, complete already, holds no run metadata, or the
+        copy cannot be written.
     """
     path = Path(path)
     if not path.is_file():
         raise ArchiveError(f"no run file {path}")
     if is_complete(path) and _reads_cleanly(path):
         raise ArchiveError(f"run file {path} is complete; nothing to recover")
-    first = next(_iter_salvage(path), None)  # the writer puts /run/meta first
+    with contextlib.closing(_iter_salvage(path)) as messages:
+        first = next(messages, None)  # the writer puts /run/meta first
     if first is None or first[0].topic != TOPIC_META:
         raise ArchiveError(f"run file {path} holds nothing recoverable (no /run/meta)")
-    schemas = _schemas_of(path)
     if out is None:
         target, stream = _default_recovery_target(path)
     else:
@@ -554,14 +714,16 @@ def recover_run(path: str | os.PathLike[str], out: str | os.PathLike[str] | None
         stream = _new_exclusive(target)
     try:
         with stream:
-            _copy_salvaged(path, stream, schemas)
-    except BaseException:
+            _copy_salvaged(path, stream)
+    except BaseException as exc:
         target.unlink(missing_ok=True)  # no half-written copy left behind
+        if isinstance(exc, OSError):
+            raise ArchiveError(f"cannot write {target}: {exc.strerror or exc}") from exc
         raise
     return target
 
 
-def _copy_salvaged(path: Path, stream: BinaryIO, schemas: Mapping[int, Schema]) -> None:
+def _copy_salvaged(path: Path, stream: BinaryIO) -> None:
     """Stream the salvageable messages of ``path`` into a new file, then a recovered end."""
     writer = Writer(stream, compression=CompressionType.ZSTD)
     writer.start(profile="", library=f"servotune {__version__} (recovered)")
@@ -569,12 +731,14 @@ def _copy_salvaged(path: Path, stream: BinaryIO, schemas: Mapping[int, Schema]) 
     channel_ids: dict[int, int] = {}
     original_end: Any = None
     last_log_time = 0
-    for channel, message in _iter_salvage(path):
+    salvage = _Salvage(path)
+    for channel, message in salvage.messages():
         if channel.topic == TOPIC_END:
-            original_end = json.loads(message.data)
+            with contextlib.suppress(ValueError):
+                original_end = json.loads(message.data)
             continue
         if channel.id not in channel_ids:
-            schema = schemas.get(channel.schema_id)
+            schema = salvage.schemas.get(channel.schema_id)
             new_schema = 0
             if schema is not None:
                 if schema.id not in schema_ids:
@@ -593,6 +757,11 @@ def _copy_salvaged(path: Path, stream: BinaryIO, schemas: Mapping[int, Schema]) 
             sequence=message.sequence,
         )
         last_log_time = max(last_log_time, message.log_time)
+    what = "truncated" if salvage.torn else "damaged"
+    if salvage.damaged:
+        what += f", {salvage.damaged} damaged chunk(s) skipped"
+    if salvage.dropped_messages:
+        what += f", {salvage.dropped_messages} message(s) without a channel dropped"
     end_schema = writer.register_schema("servotune.RunEnd", "jsonschema", schema_bytes(SCHEMA_END))
     end_channel = writer.register_channel(TOPIC_END, "json", end_schema)
     now = time.time_ns()
@@ -600,8 +769,9 @@ def _copy_salvaged(path: Path, stream: BinaryIO, schemas: Mapping[int, Schema]) 
         "status": STATUS_RECOVERED,
         "exit_code": None,
         "finished": iso_utc(last_log_time or now),
-        "error": f"recovered from the truncated file {path.name}",
+        "error": f"recovered from {path.name} ({what})",
         "original_end": original_end,
+        "damaged_chunks": salvage.damaged,
     }
     writer.add_message(
         end_channel, log_time=max(last_log_time, now), data=encode(end), publish_time=now

@@ -6,6 +6,7 @@ The format and the API are described in :mod:`tuner.archive`.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import platform
 import socket
@@ -92,6 +93,20 @@ def _frame_record(msg: can.Message, direction: str) -> dict[str, Any]:
     }
 
 
+class ArchiveWriteError(ArchiveError):
+    """Writing a run file failed (disk full, I/O error); the run stopped recording.
+
+    An :class:`~tuner.errors.ArchiveError`, so exit code 2: the fix is the
+    user's (free space, another ``--archive``), as for an unwritable directory.
+    """
+
+
+def _os_error_text(exc: OSError) -> str:
+    name = errno.errorcode.get(exc.errno or 0)
+    text = exc.strerror or str(exc) or type(exc).__name__
+    return f"{text} ({name})" if name else text
+
+
 class _FrameListener(can.Listener):
     """python-can listener that hands every received frame to a :class:`RunWriter`."""
 
@@ -136,6 +151,8 @@ class CaptureStream:
         self._written = 0
         self._block = 0
         self._closed = False
+        # Appends may come from an experiment's callback while the owner closes.
+        self._lock = threading.Lock()
 
     @property
     def samples_written(self) -> int:
@@ -149,7 +166,16 @@ class CaptureStream:
         ----------
         arrays : mapping of str to array_like, each shape (n,)
             Exactly the capture's signals.
+
+        Raises
+        ------
+        ArchiveWriteError
+            The run file can no longer be written (disk full, ...).
         """
+        with self._lock:
+            self._append(arrays)
+
+    def _append(self, arrays: Mapping[str, ArrayLike]) -> None:
         if self._closed:
             raise ArchiveError("capture already closed")
         if set(arrays) != set(self.signals):
@@ -203,13 +229,88 @@ class CaptureStream:
 
     def close(self) -> None:
         """Write the last partial block; later appends are errors."""
-        if self._closed:
-            return
-        if self._pending_count:
-            self._emit(self._pending_count)
-        self._closed = True
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            if self._pending_count:
+                self._emit(self._pending_count)
 
     def __enter__(self) -> CaptureStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class CaptureSink:
+    """A capture fed block by block from a callback, e.g. ``Experiment.run(on_block=sink)``.
+
+    Made by :meth:`RunWriter.capture_sink`. The first block decides the
+    capture's signals, their dtypes and the message size (its length), so
+    each block the caller hands over becomes one message that reaches the
+    file with the next flush. Thread-safe; a context manager that closes the
+    capture on exit.
+    """
+
+    def __init__(
+        self,
+        writer: RunWriter,
+        name: str,
+        sample_period_s: float,
+        meta: Mapping[str, Any] | None,
+        start_ns: int | None,
+        preview_hz: float | None,
+    ) -> None:
+        self._writer = writer
+        self.name = name
+        self.sample_period_s = sample_period_s
+        self._meta = dict(meta or {})
+        self._start_ns = start_ns
+        self._preview_hz = preview_hz
+        self._stream: CaptureStream | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def samples_written(self) -> int:
+        """Number of samples handed over so far."""
+        return self._stream.samples_written if self._stream is not None else 0
+
+    def __call__(self, block: Mapping[str, ArrayLike]) -> None:
+        """Append one block: a 1-D array per signal, equally long, same signals every time.
+
+        Raises
+        ------
+        ArchiveWriteError
+            The run file can no longer be written; the caller should stop.
+        """
+        with self._lock:
+            if self._stream is None:
+                columns = {s: np.asarray(v).reshape(-1) for s, v in block.items()}
+                count = len(next(iter(columns.values()), ()))
+                start_ns = self._start_ns
+                if start_ns is None:  # the block's samples have just arrived: date sample 0 back
+                    start_ns = time.time_ns() - round(count * self.sample_period_s * 1e9)
+                self._stream = self._writer.open_capture(
+                    self.name,
+                    list(columns),
+                    self.sample_period_s,
+                    self._meta,
+                    start_ns=start_ns,
+                    block_samples=max(1, count),
+                    dtypes={s: c.dtype.str for s, c in columns.items()},
+                    preview_hz=self._preview_hz,
+                )
+                block = columns
+            self._stream.append(block)
+
+    def close(self) -> None:
+        """Write what is pending; a sink that never got a block writes nothing."""
+        with self._lock:
+            if self._stream is not None:
+                self._stream.close()
+
+    def __enter__(self) -> CaptureSink:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -243,6 +344,9 @@ class RunWriter:
         self._frames_since = 0.0
         self._closed = False
         self._seq = 0
+        # The first write error; once set nothing more is written (see _writing).
+        self._error: ArchiveWriteError | None = None
+        self._dir_synced = False
         self._channel(TOPIC_META, SCHEMA_META)
         self._add(self._channels[TOPIC_META], encode(to_jsonable(meta)), meta["started_ns"])
         self._flush_writer()
@@ -311,12 +415,41 @@ class RunWriter:
 
     # --- writing -------------------------------------------------------------------------
 
+    @property
+    def error(self) -> ArchiveWriteError | None:
+        """The first write error, if writing failed (nothing was written after it)."""
+        return self._error
+
+    def _failed(self, exc: OSError) -> ArchiveWriteError:
+        with self._lock:
+            if self._error is None:
+                self._error = ArchiveWriteError(
+                    f"cannot write run file {self.path}: {_os_error_text(exc)}; recording "
+                    f"stopped there (`servotune runs recover {self.path}` saves the rest)"
+                )
+            return self._error
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Guard every write: the first OSError stops all writing and is kept.
+
+        The MCAP writer's state is undefined after a failed write, so later
+        calls raise the kept error instead of writing half a record more.
+        """
+        if self._error is not None:
+            raise self._error
+        try:
+            yield
+        except OSError as exc:
+            raise self._failed(exc) from exc
+
     def _channel(self, topic: str, schema: Mapping[str, Any], **metadata: str) -> int:
         channel_id = self._channels.get(topic)
         if channel_id is None:
             title = str(schema.get("title", topic))
-            schema_id = self._writer.register_schema(title, "jsonschema", schema_bytes(schema))
-            channel_id = self._writer.register_channel(topic, "json", schema_id, dict(metadata))
+            with self._lock, self._writing():
+                schema_id = self._writer.register_schema(title, "jsonschema", schema_bytes(schema))
+                channel_id = self._writer.register_channel(topic, "json", schema_id, dict(metadata))
             self._channels[topic] = channel_id
         return channel_id
 
@@ -325,13 +458,14 @@ class RunWriter:
             if self._closed:
                 raise ArchiveError(f"run file {self.path} is already closed")
             now = time.time_ns()
-            self._writer.add_message(
-                channel_id,
-                log_time=now if log_time_ns is None else log_time_ns,
-                data=data,
-                publish_time=now,
-                sequence=self._seq,
-            )
+            with self._writing():
+                self._writer.add_message(
+                    channel_id,
+                    log_time=now if log_time_ns is None else log_time_ns,
+                    data=data,
+                    publish_time=now,
+                    sequence=self._seq,
+                )
             self._seq += 1
 
     def _write_json(self, topic: str, schema: Mapping[str, Any], obj: Any) -> None:
@@ -362,8 +496,11 @@ class RunWriter:
         if timestamp is not None:
             record["timestamp"] = timestamp
         with self._lock:
-            if self._closed:
-                return  # frames still arriving after the end of the run are not part of it
+            if self._closed or self._error is not None:
+                # Frames after the end are not part of the run; after a write error the
+                # error is kept for the main thread, and raising here would kill
+                # python-can's notifier thread (the host would go blind) or a send.
+                return
             if not self._frames:
                 self._frames_since = time.monotonic()
             self._frames.append(record)
@@ -371,7 +508,8 @@ class RunWriter:
                 len(self._frames) >= FRAMES_PER_BATCH
                 or time.monotonic() - self._frames_since >= FRAME_BATCH_S
             ):
-                self._emit_frames()
+                with contextlib.suppress(ArchiveWriteError):
+                    self._emit_frames()
 
     def _emit_frames(self) -> None:
         if not self._frames:
@@ -419,11 +557,26 @@ class RunWriter:
         """Write the drive's identity (vendor, product, revision, serial, name...)."""
         self._write_json(TOPIC_IDENTITY, SCHEMA_IDENTITY, {"identity": dict(identity)})
 
-    def write_parameters(self, tag: str, parameters: Mapping[str, Any]) -> None:
-        """Write a parameter snapshot: ``tag`` is ``before``, ``after``, ``backup``, ..."""
+    def write_parameters(
+        self, tag: str, parameters: Mapping[str, Any], *, durable: bool = False
+    ) -> None:
+        """Write a parameter snapshot: ``tag`` is ``before``, ``after``, ``backup``, ...
+
+        Parameters
+        ----------
+        tag : str
+            What the snapshot is.
+        parameters : mapping
+            Parameter values by name (SI units).
+        durable : bool
+            Also :meth:`sync`: the snapshot is on disk when this returns (for a
+            backup taken before the drive is changed).
+        """
         self._write_json(
             TOPIC_PARAMETERS, SCHEMA_PARAMETERS, {"tag": tag, "parameters": dict(parameters)}
         )
+        if durable:
+            self.sync()
 
     def write_result(self, kind: str, result: Mapping[str, Any]) -> None:
         """Write a result object on ``/result/<kind>`` (identify, apply, verify, ...)."""
@@ -498,6 +651,25 @@ class RunWriter:
             preview,
         )
 
+    def capture_sink(
+        self,
+        name: str,
+        sample_period_s: float,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        start_ns: int | None = None,
+        preview_hz: float | None = PREVIEW_HZ,
+    ) -> CaptureSink:
+        """A :class:`CaptureSink` for ``/capture/<name>``, to pass as a block callback.
+
+        ``Experiment.run(on_block=run.capture_sink("identify", period, meta))``
+        writes the samples as the blocks complete, so a killed run keeps all
+        but the last block and flush interval. Signals and dtypes come from the
+        first block; ``start_ns`` (wall time of sample 0, ns) defaults to that
+        block's arrival less its duration.
+        """
+        return CaptureSink(self, name, float(sample_period_s), meta, start_ns, preview_hz)
+
     def write_capture(
         self,
         name: str,
@@ -520,24 +692,58 @@ class RunWriter:
             capture.append(columns)
 
     def flush(self) -> None:
-        """Write pending frames, close the chunk and hand everything to the OS."""
+        """Write pending frames, close the chunk and hand everything to the OS.
+
+        Raises
+        ------
+        ArchiveWriteError
+            Writing failed now or earlier.
+        """
         with self._lock:
             if self._closed:
                 return
             self._emit_frames()
             self._flush_writer()
 
+    def sync(self) -> None:
+        """Make everything written so far durable now: :meth:`flush`, then ``os.fsync``.
+
+        After it returns, a killed process (or a power cut) leaves a file that
+        :func:`~tuner.archive.recover_run` restores with all of it. Costs a
+        chunk and a disk round trip (ms): for what must survive, such as
+        the parameter backup before the drive is changed.
+
+        Raises
+        ------
+        ArchiveWriteError
+            Writing failed now or earlier.
+        ArchiveError
+            The run is closed already.
+        """
+        with self._lock:
+            if self._closed:
+                raise ArchiveError(f"run file {self.path} is already closed")
+            self._emit_frames()
+            self._flush_writer()
+            with self._writing():
+                os.fsync(self._stream.fileno())
+                if not self._dir_synced:  # a new file's name is durable with its directory
+                    self._dir_synced = _fsync_directory(self.path.parent)
+
     def _flush_writer(self) -> None:
-        if hasattr(self._writer, "flush"):  # mcap >= 1.6
-            self._writer.flush()
-        else:  # older mcap has no public way to close the open chunk
-            self._writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
-            self._stream.flush()
+        with self._lock, self._writing():
+            if hasattr(self._writer, "flush"):  # mcap >= 1.6
+                self._writer.flush()
+            else:  # older mcap has no public way to close the open chunk
+                self._writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
+                self._stream.flush()
 
     def _flush_loop(self, interval_s: float) -> None:
         while not self._stop.wait(interval_s):
             try:
                 self.flush()
+            except ArchiveError:
+                return  # kept in self._error; the next call on the main thread raises it
             except (OSError, ValueError):
                 return  # the file went away under us; close() will report it
 
@@ -554,29 +760,43 @@ class RunWriter:
             The command's exit code.
         error : str, optional
             The one-line error message, if any.
+
+        Raises
+        ------
+        ArchiveWriteError
+            Writing failed, now or earlier (the file is then truncated: what
+            reached the disk can be recovered).
         """
+        failure: ArchiveWriteError | None = None
         with self._lock:
             if self._closed:
                 return
-            self._emit_frames()
-            end = {
-                "status": status,
-                "exit_code": exit_code,
-                "finished": iso_utc(time.time_ns()),
-                "error": error,
-            }
-            self._add(self._channel(TOPIC_END, SCHEMA_END), encode(end))
-            self._closed = True
-            self.status = status
-            self._stop.set()
             try:
-                self._writer.finish()
-                self._stream.flush()
-                os.fsync(self._stream.fileno())
+                self._emit_frames()
+                end = {
+                    "status": status,
+                    "exit_code": exit_code,
+                    "finished": iso_utc(time.time_ns()),
+                    "error": error,
+                }
+                self._add(self._channel(TOPIC_END, SCHEMA_END), encode(end))
+                with self._writing():
+                    self._writer.finish()
+                    self._stream.flush()
+                    os.fsync(self._stream.fileno())
+            except ArchiveWriteError as exc:
+                failure = exc
             finally:
-                self._stream.close()
+                self._closed = True
+                self.status = status
+                self._stop.set()
+                # Closing flushes Python's buffer: after a failure that fails again.
+                with contextlib.suppress(OSError):
+                    self._stream.close()
         if self._flusher is not threading.current_thread():
             self._flusher.join()
+        if failure is not None:
+            raise failure
 
     def __enter__(self) -> RunWriter:
         return self
@@ -589,10 +809,31 @@ class RunWriter:
     ) -> None:
         if exc is None:
             self.close(STATUS_OK, 0)
-        elif isinstance(exc, KeyboardInterrupt):
-            self.close(STATUS_INTERRUPTED, EXIT_INTERRUPTED, "interrupted")
-        else:
-            self.close(STATUS_FAILED, exit_code_for(exc), one_line_message(exc))
+            return
+        try:
+            if isinstance(exc, KeyboardInterrupt):
+                self.close(STATUS_INTERRUPTED, EXIT_INTERRUPTED, "interrupted")
+            else:
+                self.close(STATUS_FAILED, exit_code_for(exc), one_line_message(exc))
+        except ArchiveWriteError as failure:
+            # The error already on its way says more (and has the right exit code).
+            if failure is not exc and hasattr(exc, "add_note"):  # Python >= 3.11
+                exc.add_note(str(failure))
+
+
+def _fsync_directory(directory: Path) -> bool:
+    """fsync a directory (so a new file's entry is durable); False where unsupported."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        os.fsync(fd)
+    except OSError:
+        return False  # some file systems refuse fsync on directories; the file itself is synced
+    finally:
+        os.close(fd)
+    return True
 
 
 def _create_exclusive(directory: Path, stem: str) -> tuple[Path, BinaryIO]:

@@ -88,7 +88,7 @@ def run_apply(
             f"compensator: {', '.join(missing)}"
         )
     backup = snapshot(drive)
-    run.write_parameters("backup", backup)
+    run.write_parameters("backup", backup, durable=True)  # on disk before the drive changes
     # Switch the stage off while its coefficients change, so no half-written filter runs.
     order = {
         "compensator_type": 0.0,
