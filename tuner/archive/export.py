@@ -4,10 +4,13 @@ The CSV has one header row of signal names (with units, e.g. ``t_s``,
 ``speed_rad_s``) and one row per sample; floats are written with ``repr`` so
 they read back exactly. Frames go through python-can's own writers, chosen
 by the file extension, so every CAN tool that reads those formats reads them.
+An output that cannot be written (no such directory, disk full) is an
+:class:`~tuner.errors.InputError` of one line, and a partial file is removed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import heapq
 import math
@@ -45,6 +48,21 @@ def _refuse_existing(out: Path) -> None:
         raise InputError(f"{out} exists; not overwriting it (choose another file name)")
 
 
+@contextlib.contextmanager
+def _writing_export(out: Path, created: list[bool]) -> Iterator[None]:
+    """Turn an OSError while writing ``out`` into one line; remove a partial file.
+
+    ``created[0]`` says whether ``out`` was made here (only then is it removed).
+    """
+    try:
+        yield
+    except OSError as exc:
+        if created[0]:
+            with contextlib.suppress(OSError):
+                out.unlink()
+        raise InputError(f"cannot write {out}: {exc.strerror or exc}") from exc
+
+
 def choose_capture(captures: dict[str, RunCapture], name: str | None, run: str) -> RunCapture:
     """The capture called ``name``, or the only one when ``name`` is ``None``."""
     if not captures:
@@ -76,7 +94,9 @@ def export_samples_csv(
     chosen = choose_capture(run.captures, capture, run.name)
     names = list(chosen.signals)
     columns = [chosen.signals[n].tolist() for n in names]
-    with open(out, "x", newline="", encoding="utf-8") as f:
+    created = [False]
+    with _writing_export(out, created), open(out, "x", newline="", encoding="utf-8") as f:
+        created[0] = True
         writer = csv.writer(f)
         writer.writerow(names)
         writer.writerows(zip(*columns, strict=True))
@@ -125,7 +145,9 @@ def export_frames(run_path: str | os.PathLike[str], out: str | os.PathLike[str])
     frames = time_ordered(iter_frames(run_path))  # checks the run before making the file
     first = next(frames, None)
     count = 0
-    with writer_cls(out) as writer:
+    created = [False]
+    with _writing_export(out, created), writer_cls(out) as writer:
+        created[0] = True
         if first is not None:
             writer.on_message_received(_loggable(first))
             count = 1
