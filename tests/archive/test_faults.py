@@ -116,6 +116,19 @@ def test_one_flipped_bit_in_a_chunk_loses_that_chunk_only(
     assert recovered.end is not None and recovered.end["damaged_chunks"] >= 1
 
 
+def test_a_run_whose_end_is_damaged_is_listed_as_damaged(archive: Path) -> None:
+    path = _multi_chunk_run(archive)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    last = summary.chunk_indexes[-1]  # the verify result and /run/end
+    data = bytearray(path.read_bytes())
+    data[last.chunk_start_offset + last.chunk_length // 2] ^= 0x04
+    path.write_bytes(bytes(data))
+    (listed,) = list_runs(archive)
+    assert (listed.result, listed.command, listed.run) == ("damaged", "identify", path.stem)
+
+
 def test_a_torn_and_damaged_file_keeps_the_chunks_between(archive: Path, tmp_path: Path) -> None:
     path = _multi_chunk_run(archive)
     with open(path, "rb") as f:
@@ -213,6 +226,12 @@ def test_disk_full_while_writing_raises_on_that_call_and_on_close(tmp_path: Path
         run.write_parameters("backup", {"speed_kp": 0.8}, durable=True)
     with pytest.raises(ArchiveWriteError):
         run.close()
+
+
+@pytest.mark.parametrize("limit", [0, 8, 300])
+def test_disk_full_at_the_start_of_a_run_is_an_archive_error(tmp_path: Path, limit: int) -> None:
+    with pytest.raises(ArchiveWriteError, match=r"full\.mcap: No space left on device"):
+        _writer_on_full_disk(tmp_path, limit=limit)
 
 
 def test_disk_full_under_a_failing_command_keeps_the_command_error(tmp_path: Path) -> None:

@@ -59,7 +59,8 @@ Reading (:mod:`tuner.archive.reader`, re-exported here)::
         # reads record by record: skips damaged chunks (CRC, compression, length) and
         # keeps what follows; /run/end says how many ("damaged_chunks")
     list_runs(archive_dir) -> list[RunSummary]   # oldest first
-    RunSummary: path, run, command, node, started, started_ns, result (the status),
+    RunSummary: path, run, command, node, started, started_ns, result (the status;
+        also "truncated" for a killed run, "damaged" where a chunk it reads fails),
         results (tuple of result kinds), summary (one line), as_json()
     newest_run(archive_dir, *, command=None, node=None, status="ok", has_result=None)
         -> RunSummary | None       # e.g. has_result="identify" also finds tune runs

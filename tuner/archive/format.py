@@ -40,6 +40,8 @@ STATUS_RECOVERED = "recovered"
 # Not written by anybody: what a reader calls a file without a /run/end message.
 STATUS_UNFINISHED = "unfinished"
 STATUS_TRUNCATED = "truncated"
+# Also a reader's word: a closed file with a chunk that fails its CRC (or does not parse).
+STATUS_DAMAGED = "damaged"
 
 _NAME_PART = re.compile(r"[^A-Za-z0-9_.]+")
 

@@ -33,6 +33,7 @@ from tuner.archive.format import (
     PREVIEW_SUFFIX,
     RESULT_PREFIX,
     SCHEMA_END,
+    STATUS_DAMAGED,
     STATUS_RECOVERED,
     STATUS_TRUNCATED,
     STATUS_UNFINISHED,
@@ -341,23 +342,29 @@ def _summarise(path: Path) -> RunSummary:
     meta: dict[str, Any] = {}
     end: dict[str, Any] | None = None
     results: dict[str, dict[str, Any]] = {}
+    damaged = False
     if is_complete(path):
-        for channel, message in _iter_complete(path, _is_summary_topic):
-            topic = channel.topic
-            obj = _decode(message, path)
-            if topic == TOPIC_META:
-                meta = obj
-            elif topic == TOPIC_END:
-                end = obj
-            else:
-                results[topic[len(RESULT_PREFIX) :]] = obj
+        try:
+            for channel, message in _iter_complete(path, _is_summary_topic):
+                topic = channel.topic
+                obj = _decode(message, path)
+                if topic == TOPIC_META:
+                    meta = obj
+                elif topic == TOPIC_END:
+                    end = obj
+                else:
+                    results[topic[len(RESULT_PREFIX) :]] = obj
+        except ArchiveError:
+            damaged = True  # still listed, so that `runs recover` can be found for it
+            meta, end, results = {}, None, {}
         status = str(end["status"]) if end else STATUS_UNFINISHED
-    else:
-        status = STATUS_TRUNCATED
-        for channel, message in _iter_salvage(path):
-            if channel.topic == TOPIC_META:
-                meta = _decode(message, path)
-                break
+    if damaged or not is_complete(path):
+        status = STATUS_DAMAGED if damaged else STATUS_TRUNCATED
+        with contextlib.closing(_iter_salvage(path)) as messages:
+            for channel, message in messages:
+                if channel.topic == TOPIC_META:
+                    meta = _decode(message, path)
+                    break
     return RunSummary(
         path=path,
         run=path.stem,

@@ -337,16 +337,17 @@ class RunWriter:
         self.status: str | None = None
         self._stream = stream
         self._lock = threading.RLock()
+        # The first write error; once set nothing more is written (see _writing).
+        self._error: ArchiveWriteError | None = None
+        self._dir_synced = False
         self._writer = Writer(stream, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"servotune {__version__}")
+        with self._writing():
+            self._writer.start(profile="", library=f"servotune {__version__}")
         self._channels: dict[str, int] = {}
         self._frames: list[dict[str, Any]] = []
         self._frames_since = 0.0
         self._closed = False
         self._seq = 0
-        # The first write error; once set nothing more is written (see _writing).
-        self._error: ArchiveWriteError | None = None
-        self._dir_synced = False
         self._channel(TOPIC_META, SCHEMA_META)
         self._add(self._channels[TOPIC_META], encode(to_jsonable(meta)), meta["started_ns"])
         self._flush_writer()
@@ -410,7 +411,9 @@ class RunWriter:
         try:
             return cls(path, stream, meta, flush_interval_s)
         except BaseException:
-            stream.close()
+            with contextlib.suppress(OSError):  # a full disk fails the close's flush too
+                stream.close()
+            path.unlink(missing_ok=True)  # a run file without its metadata is no run
             raise
 
     # --- writing -------------------------------------------------------------------------
