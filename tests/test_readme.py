@@ -180,10 +180,10 @@ def run_background_block(block: Block, workdir: Path, env: dict[str, str]) -> st
         start_new_session=True,
     )
     try:
-        out, err = proc.communicate(timeout=6 * LINE_TIMEOUT_S)
+        _, err = proc.communicate(timeout=6 * LINE_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
-        out, err = proc.communicate()
+        _, err = proc.communicate()
         return f"block at README line {block.first_line} timed out: {err[-500:]}"
     if proc.returncode != 0:
         return f"block at README line {block.first_line} exited {proc.returncode}: {err[-800:]}"
