@@ -40,6 +40,18 @@ class SafetyAbortError(DriveError):
     """An experiment was stopped because a safety window was left."""
 
 
+class DriveStateUnknownError(DriveError):
+    """Stopping the drive could not be confirmed: it may still produce torque (exit 3)."""
+
+
+class SecondMasterError(DriveError):
+    """Another SDO client or NMT master talks to the node: refused before enabling (exit 3)."""
+
+
+class LimitsError(DriveError, ValueError):
+    """Safety limits that are not positive finite numbers (an input error, exit code 2)."""
+
+
 class ExperimentError(DriveError):
     """An experiment did not produce usable data (e.g. too many lost cycles)."""
 

@@ -8,7 +8,7 @@ nobody expected is a bug: it exits with 70 (EX_SOFTWARE) and asks for
 
 from __future__ import annotations
 
-from drivers.errors import DriveError, ProfileError
+from drivers.errors import DriveError, LimitsError, ProfileError
 from identification.errors import IdentificationError
 
 EXIT_OK = 0
@@ -43,6 +43,7 @@ class VerificationFailedError(TuningError):
 _EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
     (VerificationFailedError, EXIT_VERIFICATION_FAILED),
     (ProfileError, EXIT_USAGE),
+    (LimitsError, EXIT_USAGE),
     (DriveError, EXIT_DRIVE),
     (IdentificationError, EXIT_USAGE),
     (TuningError, EXIT_USAGE),

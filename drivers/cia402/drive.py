@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import struct
 import threading
@@ -13,7 +14,7 @@ import canopen
 from canopen.emcy import EmcyError
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from drivers.cia402.experiment import Experiment, SafetyLimits
+from drivers.cia402.experiment import REST_SPEED_RAD_S, Experiment, SafetyLimits
 from drivers.cia402.states import (
     CW_DISABLE_VOLTAGE,
     CW_ENABLE_OPERATION,
@@ -35,6 +36,7 @@ from drivers.errors import (
     NodeNotFoundError,
     NotADriveError,
     SdoError,
+    SecondMasterError,
 )
 from drivers.profile import DATA_TYPES, LoopStructure, Parameter, Profile
 
@@ -79,6 +81,61 @@ class _HeartbeatProducer:
         """Stop sending (returns when the thread has ended)."""
         self._stop.set()
         self._thread.join(timeout=1.0)
+
+
+class _MasterWatch:
+    """Frames for the drive that this host did not send: a second SDO client or NMT master.
+
+    A bus hands a host none of its own frames, so any received frame on the
+    watched COB-IDs (SDO request 0x600+node, NMT 0x000) is foreign; on a bus
+    that echoes them (``own_echo``) each sent frame is counted on its way out
+    and its echo cancels one. Heartbeats of another consumer named in the
+    drive's 0x1016:1 are foreign too.
+    """
+
+    def __init__(self, network: canopen.Network, node_id: int, own_echo: bool) -> None:
+        self._lock = threading.Lock()
+        self._own: collections.Counter[tuple[int, bytes]] = collections.Counter()
+        self.seen: list[str] = []
+        self._sdo_cob = 0x600 + node_id
+        self._node_id = node_id
+        self._network = network
+        self._heartbeat_cob: int | None = None
+        if own_echo:
+            original = network.send_message
+
+            def send_message(can_id: int, data: bytes, remote: bool = False) -> None:
+                if can_id in (0, self._sdo_cob):
+                    with self._lock:
+                        self._own[(can_id, bytes(data))] += 1
+                original(can_id, data, remote)
+
+            # Instance attribute: canopen's SDO client and NMT master call it.
+            network.send_message = send_message  # type: ignore[method-assign]
+        network.subscribe(self._sdo_cob, self._on_frame)
+        network.subscribe(0, self._on_frame)
+
+    def watch_heartbeat(self, node_id: int) -> None:
+        """Treat heartbeats of ``node_id`` (another master watched by the drive) as foreign."""
+        self._heartbeat_cob = 0x700 + node_id
+        self._network.subscribe(self._heartbeat_cob, self._on_frame)
+
+    def _on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        key = (can_id, bytes(data))
+        with self._lock:
+            if self._own[key] > 0:
+                self._own[key] -= 1
+                return
+            if can_id == 0 and len(data) >= 2 and data[1] not in (0, self._node_id):
+                return  # an NMT command for another node: none of our business
+            if can_id == self._heartbeat_cob:
+                what = f"heartbeat of node {can_id - 0x700} (a consumer in 0x1016:1 of the drive)"
+            elif can_id == 0:
+                what = f"NMT command {bytes(data).hex()} (COB-ID 0x000)"
+            else:
+                what = f"SDO request {bytes(data).hex()} on COB-ID 0x{can_id:03X}"
+            if len(self.seen) < 16:
+                self.seen.append(what)
 
 
 def _emcy_to_fault(emcy: EmcyError) -> Fault:
@@ -147,6 +204,7 @@ class Drive:
         self._producer_ms: int | None = None
         self._request_heartbeat = request_heartbeat
         self._nmt_commanded = False
+        self._master_watch = _MasterWatch(network, self.node_id, sync_echo)
         self.identity = self._wait_and_identify()
         # Read now so that range checks of torque parameters never need the bus.
         with contextlib.suppress(DriveError):
@@ -195,6 +253,12 @@ class Drive:
                 self.network, self.host_id, HOST_HEARTBEAT_PERIOD_S
             )
         consumer = (self.host_id << 16) | round(CONSUMER_HEARTBEAT_TIME_S * 1000)
+        with contextlib.suppress(DriveError):
+            before = int(self._upload(self.profile.parameter("consumer_heartbeat")))
+            other = (before >> 16) & 0xFF
+            if before & 0xFFFF and 1 <= other <= 127 and other != self.host_id:
+                # Another master asked the drive to watch it: if it still beats, it is alive.
+                self._master_watch.watch_heartbeat(other)
         self._download(self.profile.parameter("consumer_heartbeat"), consumer)
         # Monitoring starts with the first heartbeat after 0x1016 is set (CiA 301): send it now.
         self._heartbeat_task.beat()
@@ -535,6 +599,7 @@ class Drive:
         disables; an exception, KeyboardInterrupt, EMCY or safety abort
         first sends a quick stop. The exception is re-raised.
         """
+        self.check_single_master()  # before any SDO of ours can meet its responses
         if reset_fault and self.cia402_state == "FAULT":
             self.fault_reset()
         exp = Experiment(
@@ -546,9 +611,48 @@ class Drive:
         )
         try:
             exp.prepare()
+            self.check_single_master()
+            self.check_at_rest(exp.limits)
             self.enable(mode)
             yield exp
-        except BaseException:
-            exp.shutdown(quick=True)
+        except BaseException as exc:
+            exp.shutdown(quick=True, cause=exc)
             raise
         exp.shutdown(quick=False)
+
+    def check_single_master(self) -> None:
+        """Refuse to go on when another SDO client or NMT master talks to the drive.
+
+        Raises
+        ------
+        SecondMasterError
+            Frames for the node that this host did not send were seen since
+            connecting (SDO requests on 0x600+node, NMT commands), or the
+            heartbeat of another consumer the drive watches; the message names them.
+        """
+        seen = list(self._master_watch.seen)
+        if seen:
+            raise SecondMasterError(
+                f"another master is talking to node {self.node_id} on {self.channel_label}: "
+                f"{'; '.join(seen[:3])}; stop it before enabling the drive (nothing was enabled)"
+            )
+
+    def check_at_rest(self, limits: SafetyLimits | None = None) -> float:
+        """Refuse to enable an axis that still turns; return the measured speed, rad/s.
+
+        Raises
+        ------
+        DriveError
+            The measured speed is above :data:`REST_SPEED_RAD_S` (or 5% of the
+            speed window, whichever is larger): the axis is coasting.
+        """
+        window = (limits or SafetyLimits()).speed_rad_s
+        rest = max(REST_SPEED_RAD_S, 0.05 * window)
+        speed = self.read(self.profile.signals["speed"])
+        if abs(speed) > rest:
+            raise DriveError(
+                f"the axis of node {self.node_id} is not at rest ({speed:.1f} rad/s, "
+                f"at rest means below {rest:g} rad/s): wait until it has stopped; "
+                "the drive was not enabled"
+            )
+        return speed

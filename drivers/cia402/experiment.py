@@ -41,7 +41,9 @@ from drivers.errors import (
     BusError,
     DriveError,
     DriveFaultError,
+    DriveStateUnknownError,
     ExperimentError,
+    LimitsError,
     NodeNotFoundError,
     SafetyAbortError,
 )
@@ -65,6 +67,11 @@ QUICK_STOP_WAIT_S = 1.5
 SHUTDOWN_SDO_TIMEOUT_S = 1.0
 #: Fixed period: no cycle at all for this long means the bus or the drive is gone.
 STALL_TIMEOUT_S = 0.5
+#: States in which the drive produces no torque: a stop is confirmed when it reads one.
+TORQUE_OFF_STATES = ("SWITCH ON DISABLED", "FAULT")
+#: An axis slower than this is "at rest" for starting an experiment, rad/s (above
+#: a speed sensor's quantisation and noise, far below any excitation).
+REST_SPEED_RAD_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,22 @@ class SafetyLimits:
     torque_nm: float | None = None
     speed_rad_s: float = 60.0
     travel_rad: float | None = 20.0 * math.pi
+
+    def __post_init__(self) -> None:
+        # A NaN limit compares False with everything: every window check would pass.
+        for name in ("torque_nm", "speed_rad_s", "travel_rad"):
+            value = getattr(self, name)
+            if value is None and name != "speed_rad_s":
+                continue
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not math.isfinite(value)
+                or value <= 0.0
+            ):
+                raise LimitsError(
+                    f"safety limit {name} must be a positive finite number, got {value!r}"
+                )
 
 
 @dataclass
@@ -202,13 +225,21 @@ class Experiment:
         self._tx = _pack(tx, 0x180, drive.node_id)
         for pdo in (*self._rx, *self._tx):
             pdo.factors = tuple(p.factor(rated if p.relative_to else None) for _, p in pdo.signals)
-        for name in ("target_velocity_rad_s", "torque_offset_nm", "target_torque_nm"):
+        for name in self._setpoint_names():
             drive.write(name, 0.0)
         drive.set_nmt("PRE-OPERATIONAL")
         self._map(drive.node.rpdo, self._rx)
         self._map(drive.node.tpdo, self._tx)
         drive.set_nmt("OPERATIONAL")
         self._send_setpoints((0.0,) * len(rx))
+
+    def _setpoint_names(self) -> list[str]:
+        """Every setpoint and offset the profile has (load torque only if mapped)."""
+        names = ["torque_offset_nm", "target_torque_nm", "target_velocity_rad_s"]
+        load = self.drive.profile.signals.get("load_torque")
+        if load is not None:
+            names.append(load)
+        return names
 
     def _map(self, maps: Any, layout: list[_Pdo]) -> None:
         from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
@@ -325,6 +356,7 @@ class Experiment:
                 f"target velocity up to {np.max(np.abs(tv)):g} rad/s exceeds the speed window "
                 f"of {self.limits.speed_rad_s:g} rad/s; nothing was sent"
             )
+        self._check_speed_before_run()
         setpoints = np.column_stack([tv, to, tt, lt])
         n_rx = sum(len(p.signals) for p in self._rx)
         setpoints = setpoints[:, :n_rx]
@@ -343,6 +375,16 @@ class Experiment:
             self.drive.remove_fault_listener(self._on_fault)
             self._unsubscribe()
         return self._capture(rows, lost, setpoints)
+
+    def _check_speed_before_run(self) -> None:
+        """Refuse to excite an axis that already turns outside the speed window."""
+        speed = self.drive.read(self.drive.profile.signals["speed"])
+        if abs(speed) > self.limits.speed_rad_s:
+            raise ExperimentError(
+                f"the axis of node {self.drive.node_id} already turns at {speed:.1f} rad/s, "
+                f"outside the speed window of +-{self.limits.speed_rad_s:g} rad/s; "
+                "nothing was sent"
+            )
 
     def _tx_names(self) -> list[str]:
         return [name for pdo in self._tx for name, _ in pdo.signals]
@@ -583,13 +625,31 @@ class Experiment:
 
     # -- the way out ------------------------------------------------------------------------
 
-    def shutdown(self, *, quick: bool) -> None:
-        """Quick stop, wait for the axis to stop, zero the setpoints and disable.
+    def shutdown(self, *, quick: bool, cause: BaseException | None = None) -> None:
+        """Stop the drive in a sequence that ends in a confirmed torque-off state.
 
-        Runs on every way out of :meth:`drivers.cia402.Drive.experiment`. SYNC
-        keeps running during the quick stop (the virtual drive's time advances
-        only on SYNC). With ``quick`` (an error is already on its way) nothing
-        is raised here; otherwise the first failure is.
+        Zero every setpoint and offset (torque offset, target torque, target
+        velocity, load torque where the profile has it), quick stop and wait for
+        the drive to leave QUICK STOP ACTIVE, disable voltage, and read the
+        statusword back after each command. Runs on every way out of
+        :meth:`drivers.cia402.Drive.experiment`. SYNC keeps running during the
+        quick stop (the virtual drive's time advances only on SYNC).
+
+        Parameters
+        ----------
+        quick : bool
+            An error is already on its way: a failure to *command* the stop is
+            not raised (the first error stays the one reported).
+        cause : BaseException, optional
+            That error, named in the message when the stop cannot be confirmed.
+
+        Raises
+        ------
+        DriveStateUnknownError
+            The drive's state could not be confirmed as torque-off (with or
+            without ``quick``: that is the more important news).
+        DriveError
+            Without ``quick``: the first failure of a stop that was confirmed.
         """
         self._unsubscribe()
         drive = self.drive
@@ -599,39 +659,57 @@ class Experiment:
         # A drive that is behind on SYNCs answers late; still better than giving up.
         sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, SHUTDOWN_SDO_TIMEOUT_S)
         try:
-            self._shutdown(quick, errors)
+            state = self._shutdown(errors)
         finally:
             sdo.RESPONSE_TIMEOUT = normal_timeout_s
+        if state not in TORQUE_OFF_STATES:
+            why = f"it reads {state}" if state is not None else "; ".join(map(str, errors[:1]))
+            after = f" (stopping after: {' '.join(str(cause).split())})" if cause else ""
+            raise DriveStateUnknownError(
+                f"could not confirm the drive is disabled: node {drive.node_id}: {why}{after}; "
+                "check the drive before going near the axis"
+            ) from cause
         if errors and not quick:
             raise errors[0]
 
-    def _shutdown(self, quick: bool, errors: list[DriveError]) -> None:
+    def _shutdown(self, errors: list[DriveError]) -> str | None:
+        """Run the stop sequence; return the confirmed final state (``None``: unknown)."""
         drive = self.drive
 
-        def attempt(action: Callable[[], None]) -> None:
+        def attempt(action: Callable[[], Any]) -> Any:
             if any(isinstance(e, NodeNotFoundError) for e in errors):
-                return  # the drive does not answer: further SDOs would only time out
+                return None  # the drive does not answer: further SDOs would only time out
             try:
-                action()
+                return action()
             except DriveError as exc:
                 errors.append(exc)
+                return None
 
+        # 1. No excitation left: the quick stop must brake, not keep the last torque.
+        if self._rx:
+            with contextlib.suppress(Exception):  # the SDO writes below are what counts
+                self._send_setpoints((0.0,) * sum(len(p.signals) for p in self._rx))
+        for name in self._setpoint_names():
+            attempt(lambda name=name: drive.write(name, 0.0))  # type: ignore[misc]
         if not self.lockstep and not self._sync_running and self.sample_period_s > 0:
             with contextlib.suppress(Exception):
                 drive.network.sync.start(self.sample_period_s)
                 self._sync_running = True
-        attempt(lambda: drive.controlword(CW_QUICK_STOP))
-        if not errors:
+        # 2. Quick stop, confirmed by the drive leaving OPERATION ENABLED.
+        state = attempt(lambda: drive.cia402_state)
+        if state in ("OPERATION ENABLED", "QUICK STOP ACTIVE"):
+            attempt(lambda: drive.controlword(CW_QUICK_STOP))
             attempt(self._wait_quick_stop)
         self._stop_sync()
-        for name in ("target_velocity_rad_s", "torque_offset_nm", "target_torque_nm"):
-            attempt(lambda name=name: drive.write(name, 0.0))  # type: ignore[misc]
+        # 3. Disable, confirmed by the statusword.
         attempt(lambda: drive.controlword(CW_DISABLE_VOLTAGE))
+        final: str | None = attempt(lambda: drive.cia402_state)
         if any(isinstance(e, NodeNotFoundError) for e in errors):
             # Unconfirmed, but it needs no answer: leaving OPERATIONAL stops the PDOs,
             # and a CiA 402 drive reacts to that by its abort connection option (0x6007).
             with contextlib.suppress(DriveError):
                 drive.set_nmt("PRE-OPERATIONAL")
+        return final
 
     def _wait_quick_stop(self) -> None:
         """Poll until the drive has left QUICK STOP ACTIVE (it brakes, then disables)."""

@@ -101,4 +101,5 @@ def drive_objects(device_type: int = 0x00020192) -> dict[Key, bytes]:
         (0x1006, 0): struct.pack("<I", 1000),
         (0x6076, 0): struct.pack("<I", 2000),  # 2 N m rated
         (0x6041, 0): struct.pack("<H", 0x0240),
+        (0x606C, 0): struct.pack("<i", 0),  # velocity actual value: at rest
     }

@@ -15,6 +15,7 @@ from drivers.cia402 import open_drive
 from drivers.cia402.experiment import SafetyLimits
 from drivers.errors import (
     DriveFaultError,
+    DriveStateUnknownError,
     ExperimentError,
     ProfileError,
     SafetyAbortError,
@@ -224,7 +225,12 @@ def test_a_drive_that_goes_silent_ends_the_experiment_quickly(tmp_path: Path) ->
 
         started = time.monotonic()
         with (
-            pytest.raises(ExperimentError, match=r"no TPDO from node 3 .* drive or bus lost"),
+            # The drive's state after the stop is unknown: that is the news, with the cause.
+            pytest.raises(
+                DriveStateUnknownError,
+                match=r"could not confirm the drive is disabled: .* no TPDO from node 3 .* "
+                r"drive or bus lost",
+            ),
             drive.experiment("velocity") as ex,
         ):
             ex.run(target_velocity_rad_s=1.0, n_cycles=5000, progress=vanish)

@@ -1,0 +1,115 @@
+"""Stopping ends in a confirmed state, coasting axes and second masters are refused (issue 16)."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import canopen
+import pytest
+
+from drivers.cia402.experiment import SafetyLimits
+from drivers.errors import DriveError, LimitsError, SecondMasterError
+from drivers.virtual.node import EDS_PATH
+from tuner.errors import EXIT_USAGE, exit_code_for
+
+from .conftest import owned_sim
+
+NODE = 4
+
+
+def test_the_stop_removes_the_excitation_before_braking(tmp_path: Path) -> None:
+    # A very low loop gain: the speed loop hardly brakes, only the setpoints matter.
+    with owned_sim(tmp_path, node=NODE) as (drive, _):
+        drive.write("speed_kp", 0.001)
+        drive.write("speed_ki", 0.0)
+        with drive.experiment("velocity", SafetyLimits(torque_nm=0.5)) as ex:
+            cap = ex.run(torque_offset_nm=0.5, n_cycles=100)
+        speed_at_end = float(cap.speed_rad_s[-1])
+        assert speed_at_end > 20.0  # the excitation did accelerate the axis
+        # Before the fix the quick stop kept the 0.5 N m for a second: ~350 rad/s more.
+        assert abs(drive.read("speed_rad_s")) <= speed_at_end + 1.0
+        assert drive.cia402_state == "SWITCH ON DISABLED"
+        for name in ("torque_offset_nm", "target_torque_nm", "target_velocity_rad_s"):
+            assert drive.read(name) == 0.0
+        assert drive.read("load_torque_nm") == 0.0
+
+
+def test_an_experiment_on_a_coasting_axis_is_refused(tmp_path: Path) -> None:
+    with owned_sim(tmp_path, node=NODE) as (drive, _):
+        drive.write("speed_kp", 0.001)
+        drive.write("speed_ki", 0.0)
+        with drive.experiment("velocity", SafetyLimits(torque_nm=0.5)) as ex:
+            ex.run(torque_offset_nm=0.5, n_cycles=100)
+        # The axis still turns (the virtual time stands still without SYNC).
+        with (
+            pytest.raises(DriveError, match=r"not at rest \(\d+\.\d rad/s.*not enabled"),
+            drive.experiment("velocity"),
+        ):
+            pass
+        assert drive.cia402_state == "SWITCH ON DISABLED"
+
+
+def test_a_second_sdo_client_on_the_node_is_refused(tmp_path: Path) -> None:
+    with owned_sim(tmp_path, node=NODE) as (drive, virtual):
+        channel = virtual.bus.channel_id  # type: ignore[attr-defined]
+        other = canopen.Network()
+        other.connect(interface="virtual", channel=channel)
+        try:
+            intruder = other.add_node(NODE, str(EDS_PATH))
+            assert intruder.sdo.upload(0x1000, 0)  # the other master reads the device type
+            time.sleep(0.1)  # our receive thread has seen its request (and the response)
+            with (
+                pytest.raises(SecondMasterError, match=r"SDO request 40001000.* COB-ID 0x604"),
+                drive.experiment("velocity"),
+            ):
+                pass
+        finally:
+            other.disconnect()
+        assert drive.cia402_state == "SWITCH ON DISABLED"
+
+
+def test_a_second_nmt_master_is_refused(tmp_path: Path) -> None:
+    with owned_sim(tmp_path, node=NODE) as (drive, virtual):
+        other = canopen.Network()
+        other.connect(interface="virtual", channel=virtual.bus.channel_id)  # type: ignore[attr-defined]
+        try:
+            other.send_message(0x000, bytes([0x80, NODE]))  # NMT pre-operational, not ours
+            drive.read("statusword")  # the frame has arrived once an SDO round trip is done
+            with (
+                pytest.raises(SecondMasterError, match=r"NMT command 8004"),
+                drive.experiment("velocity"),
+            ):
+                pass
+        finally:
+            other.disconnect()
+
+
+def test_one_master_alone_is_not_refused(tmp_path: Path) -> None:
+    with owned_sim(tmp_path, node=NODE) as (drive, _):
+        drive.set_nmt("PRE-OPERATIONAL")  # our own NMT commands are not foreign
+        with drive.experiment("velocity") as ex:
+            cap = ex.run(target_velocity_rad_s=1.0, n_cycles=50)
+        assert cap.lost_count == 0
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("speed_rad_s", math.nan),
+        ("speed_rad_s", math.inf),
+        ("speed_rad_s", 0.0),
+        ("speed_rad_s", -5.0),
+        ("torque_nm", math.nan),
+        ("torque_nm", -1.0),
+        ("travel_rad", math.inf),
+        ("travel_rad", 0.0),
+    ],
+)
+def test_non_physical_safety_limits_are_input_errors(field: str, value: float) -> None:
+    with pytest.raises(
+        LimitsError, match=f"safety limit {field} must be a positive finite"
+    ) as info:
+        SafetyLimits(**{field: value})
+    assert exit_code_for(info.value) == EXIT_USAGE
