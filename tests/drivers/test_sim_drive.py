@@ -16,7 +16,6 @@ from drivers.cia402.experiment import SafetyLimits
 from drivers.errors import (
     DriveFaultError,
     DriveStateUnknownError,
-    ExperimentError,
     ProfileError,
     SafetyAbortError,
     SdoError,
