@@ -60,5 +60,9 @@ class ProfileError(DriveError):
     """A drive profile or a parameter request is invalid (an input error, exit code 2)."""
 
 
+class DriveStateFileError(ProfileError):
+    """The virtual drive's stored-parameter file is corrupt (an input error, exit code 2)."""
+
+
 class PlantFileError(ProfileError):
     """A virtual-drive plant file is invalid (an input error, exit code 2)."""

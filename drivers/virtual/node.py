@@ -27,10 +27,13 @@ readable over the bus.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
+import os
 import struct
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -43,7 +46,7 @@ import canopen
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
-from drivers.errors import BusError, DriveError
+from drivers.errors import BusError, DriveError, DriveStateFileError
 from drivers.virtual import od as odmod
 from drivers.virtual.firmware import ERR_HEARTBEAT, MODE_CST, MODE_CSV, Firmware
 from drivers.virtual.plant import PlantConfig, default_plant, load_plant
@@ -78,6 +81,10 @@ QUICK_STOP_SPEED_RAD_S = 0.5
 QUICK_STOP_STANDSTILL_S = 0.05
 QUICK_STOP_MAX_S = 1.0
 WATCHDOG_PERIOD_S = 0.005
+#: CiA 301 EMCY "internal software": a drive thread could not go on.
+ERR_INTERNAL_SOFTWARE = 0x6100
+#: Consecutive failed watchdog rounds after which the watchdog faults the drive.
+WATCHDOG_MAX_FAILURES = 3
 NOTIFIER_CYCLE_S = 0.05  # how long stop() may wait for the receive thread
 
 _Getter = Callable[[], bytes]
@@ -304,7 +311,13 @@ class VirtualDrive:
             with self._lock:
                 self._rebuild_pdos()
         if can_id == self._sync_cob_id:
-            self._on_sync()
+            try:
+                self._on_sync()
+            except Exception:
+                # Half a cycle done: the drive cannot know what it applied. Torque off.
+                logger.exception("virtual drive: SYNC handling failed; faulting the drive")
+                with self._lock:
+                    self._fault(ERR_INTERNAL_SOFTWARE)
         elif can_id == self._hb_cob_id:
             self._hb_last = time.monotonic()
         elif can_id in self._rpdo_by_cob:
@@ -408,23 +421,42 @@ class VirtualDrive:
         self._hb_last = None
 
     def _watch(self) -> None:
+        """Heartbeat consumer thread: survives every exception (it is the host-loss guard)."""
+        failures = 0
         while not self._stop_event.wait(WATCHDOG_PERIOD_S):
-            last = self._hb_last
-            if last is None or self._hb_cob_id < 0:
-                continue
-            if time.monotonic() - last > self._hb_time_s:
-                with self._lock:
-                    if self._hb_last == last:  # no heartbeat arrived meanwhile
-                        self._hb_last = None  # monitoring restarts with the next heartbeat
-                        self._fault(ERR_HEARTBEAT)
+            try:
+                self._watch_once()
+                failures = 0
+            except Exception:
+                failures += 1
+                logger.exception("virtual drive: heartbeat watchdog round failed")
+                if failures >= WATCHDOG_MAX_FAILURES:
+                    # Watching no longer works: a drive that cannot watch its host stops.
+                    with contextlib.suppress(Exception), self._lock:
+                        self._fault(ERR_INTERNAL_SOFTWARE)
+                    failures = 0
+
+    def _watch_once(self) -> None:
+        last = self._hb_last
+        if last is None or self._hb_cob_id < 0:
+            return
+        if time.monotonic() - last > self._hb_time_s:
+            with self._lock:
+                if self._hb_last == last:  # no heartbeat arrived meanwhile
+                    self._hb_last = None  # monitoring restarts with the next heartbeat
+                    self._fault(ERR_HEARTBEAT)
 
     # -- faults ----------------------------------------------------------------------------------
     def _fault(self, code: int) -> None:
+        """Torque off and FAULT first, then the EMCY (whose send may fail)."""
         self.fw.trip_code = None
         self.fw.set_operation(0)
         self.cia402.fault()
         self._error_code = code
-        self._emcy(code)
+        try:
+            self._emcy(code)
+        except Exception:  # the state is what counts; the host reads 0x603F
+            logger.exception("virtual drive: EMCY 0x%04X could not be sent", code)
 
     def _emcy(self, code: int) -> None:
         if self._network is not None:
@@ -609,12 +641,12 @@ class VirtualDrive:
                     values[f"{index:04X}:{var.subindex:02X}"] = self.local.get_data(
                         index, var.subindex
                     ).hex()
-        self._stored_memory = values
         if self.state_file is not None:
             try:
-                self.state_file.write_text(json.dumps(values, indent=1), encoding="utf-8")
+                write_atomically(self.state_file, json.dumps(values, indent=1).encode("utf-8"))
             except OSError as exc:
                 raise SdoAbortedError(odmod.ABORT_CANNOT_STORE) from exc
+        self._stored_memory = values
 
     def _clear_store(self) -> None:
         self._stored_memory = {}
@@ -625,15 +657,58 @@ class VirtualDrive:
                 raise SdoAbortedError(odmod.ABORT_CANNOT_STORE) from exc
 
     def _load_stored(self) -> dict[str, str]:
-        if self.state_file is None or not self.state_file.exists():
+        path = self.state_file
+        if path is None or not path.exists():
             return dict(self._stored_memory)
+        fix = "delete it to start from the defaults, or restore it from a backup"
         try:
-            data = json.loads(self.state_file.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise DriveError(f"state file {self.state_file} is unreadable: {exc}") from exc
-        if not isinstance(data, dict):
-            raise DriveError(f"state file {self.state_file} is not a JSON object")
-        return {str(k): str(v) for k, v in data.items()}
+            data = json.loads(path.read_bytes().decode("utf-8"))
+        except OSError as exc:
+            raise DriveStateFileError(
+                f"state file {path} cannot be read: {exc.strerror or exc}"
+            ) from None
+        except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError
+            what = "is empty" if path.stat().st_size == 0 else f"is not valid JSON ({exc})"
+            raise DriveStateFileError(f"state file {path} {what}; {fix}") from None
+        if not isinstance(data, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in data.items()
+        ):
+            raise DriveStateFileError(
+                f"state file {path} is not a JSON object of object -> hex data; {fix}"
+            )
+        return dict(data)
+
+
+def write_atomically(path: Path, data: bytes) -> None:
+    """Replace ``path`` by ``data`` so that a crash leaves the old or the new file.
+
+    Write a temporary file in the same directory, fsync it, rename it over
+    ``path`` (:func:`os.replace`), then fsync the directory so that the rename
+    itself is on disk.
+
+    Raises
+    ------
+    OSError
+        Writing failed (disk full, no permission); ``path`` is unchanged.
+    """
+    folder = path.parent
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as tmp:
+            tmp.write(data)
+            tmp.flush()
+            os.fsync(tmp.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp_name)
+        raise
+    with contextlib.suppress(OSError):  # not every file system can open a directory
+        dir_fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
 
 
 def _wrap_i32(value: float) -> int:
