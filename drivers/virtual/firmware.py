@@ -39,6 +39,10 @@ TORQUE_LIMIT_TRIP_S = 0.1
 ERR_OVERSPEED = 0x8400  # CiA 402: velocity speed controller (overspeed)
 ERR_TORQUE_LIMIT = 0x8311  # CiA 402: excess torque
 ERR_HEARTBEAT = 0x8130  # CiA 301: life guard / heartbeat error
+ERR_PARAMETER = 0x6320  # CiA 301: parameter error (an unstable compensator diverged)
+#: A compensator output beyond this many torque limits has diverged (unstable K1..K5):
+#: trip long before the filter state overflows to inf/NaN.
+DIVERGED_LIMITS = 1e3
 
 
 def notch_coefficients(
@@ -222,6 +226,10 @@ class Firmware:
             self._ny2, self._ny1 = self._ny1, y
         else:
             y = xin
+        if not abs(y) <= DIVERGED_LIMITS * limit:  # also catches NaN
+            self._trip(ERR_PARAMETER)
+            self.compensator_changed()  # no inf/NaN left in the filter state
+            return
         y += self.torque_offset_nm
         if y > limit or y < -limit:
             y = limit if y > 0.0 else -limit

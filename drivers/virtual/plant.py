@@ -155,36 +155,57 @@ def _key_of(field_name: str) -> str:
     return field_name
 
 
+#: Accepted range of every number of a plant file: field -> (low, high, unit). Physical
+#: bounds, wide enough for any servo axis, narrow enough that the discretisation and
+#: the firmware's REAL32 objects stay finite.
+PLANT_RANGES: dict[str, tuple[float, float, str]] = {
+    "jm": (1e-7, 1e3, "kg m^2"),
+    "jl": (1e-7, 1e3, "kg m^2"),
+    "ks": (1e-3, 1e8, "N m/rad"),
+    "kv": (0.0, 1e4, "N m s/rad"),
+    "quantum_rad_s": (0.0, 100.0, "rad/s"),
+    "noise_rad_s": (0.0, 100.0, "rad/s"),
+    "control_period_s": (10e-6, 10e-3, "s"),
+    "current_loop_pole_rad_s": (1.0, 1e6, "rad/s"),
+    "torque_limit_nm": (1e-3, 1e5, "N m"),
+    "rated_torque_nm": (1e-3, 1e5, "N m"),
+    "speed_kp": (0.0, 1e3, "N m s/rad"),  # the range of object 0x2000:1
+    "speed_ki": (0.0, 1e6, "N m/rad"),  # the range of object 0x2000:2
+}
+#: Largest plant file read, bytes (a plant file is a few hundred bytes).
+MAX_PLANT_FILE_BYTES = 1 << 20
+
+
 def _check_config(cfg: PlantConfig) -> None:
     def bad(name: str, why: str) -> PlantFileError:
         return PlantFileError(f"{_key_of(name)} {why}, got {getattr(cfg, name)!r}")
 
-    for name in ("jm", "jl", "ks", "control_period_s", "current_loop_pole_rad_s"):
+    for name, (low, high, unit) in PLANT_RANGES.items():
         value = getattr(cfg, name)
-        if not (math.isfinite(value) and value > 0.0):
-            raise bad(name, "must be positive and finite")
-    for name in ("kv", "quantum_rad_s", "noise_rad_s"):
-        value = getattr(cfg, name)
-        if not (math.isfinite(value) and value >= 0.0):
-            raise bad(name, "must be non-negative and finite")
-    for name in ("torque_limit_nm", "rated_torque_nm"):
-        value = getattr(cfg, name)
-        if not (math.isfinite(value) and value > 0.0):
-            raise bad(name, "must be positive and finite")
-    for name in ("speed_kp", "speed_ki"):
-        value = getattr(cfg, name)
-        if value is not None and not (math.isfinite(value) and value >= 0.0):
-            raise bad(name, "must be non-negative and finite")
+        if value is None:
+            continue
+        # "not (low <= value <= high)" is also true for NaN.
+        if not (math.isfinite(value) and low <= value <= high):
+            raise PlantFileError(
+                f"{_key_of(name)} = {value!r} is outside the accepted range "
+                f"{low:g}..{high:g} {unit}"
+            )
     if cfg.feedback not in ("motor", "load"):
         raise bad("feedback", 'must be "motor" or "load"')
     if not 0 <= cfg.computation_delay_samples <= 255:
         raise bad("computation_delay_samples", "must be 0..255")
-    if cfg.control_period_s > 0.01:
-        raise bad("control_period_s", "must be at most 0.01 s")
     if cfg.torque_limit_nm / cfg.rated_torque_nm * 1000.0 > 65535:
         raise bad("torque_limit_nm", "must be at most 65.535 x rated_torque_nm")
     if not 0 <= cfg.seed < 2**63:
         raise bad("seed", "must be a non-negative integer")
+    # A resonance near Nyquist cannot be simulated, measured or compensated at this period.
+    highest = math.pi / (2.0 * cfg.control_period_s)
+    if cfg.omega_p_rad_s >= highest:
+        raise PlantFileError(
+            f"plant.ks, plant.jm, plant.jl: the resonance sqrt(ks (jm+jl)/(jm jl)) = "
+            f"{cfg.omega_p_rad_s:.6g} rad/s must be below half the Nyquist frequency of "
+            f"drive.control_period_s = {cfg.control_period_s:g} s ({highest:.6g} rad/s)"
+        )
 
 
 def _value(section: str, key: str, kind: str, raw: Any) -> Any:
@@ -247,13 +268,24 @@ def load_plant(path: str | Path) -> PlantConfig:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as file:
+            raw = file.read(MAX_PLANT_FILE_BYTES + 1)
     except OSError as exc:
-        raise PlantFileError(f"cannot read plant file {path}: {exc.strerror}") from exc
+        raise PlantFileError(f"cannot read plant file {path}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_PLANT_FILE_BYTES:
+        raise PlantFileError(f"plant file {path} is larger than {MAX_PLANT_FILE_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise PlantFileError(
+            f"plant file {path} is not UTF-8 text (byte {exc.start}: {exc.reason})"
+        ) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise PlantFileError(f"plant file {path} is not valid TOML: {exc}") from exc
+        raise PlantFileError(f"plant file {path} is not valid TOML: {exc}") from None
+    except RecursionError:
+        raise PlantFileError(f"plant file {path} is nested too deeply") from None
     try:
         return plant_from_dict(data)
     except PlantFileError as exc:
