@@ -90,6 +90,18 @@ _PARAM_KEYS = {
     "description",
 }
 _TOP_KEYS = {"profile", "loop", "fir", "signals", "parameters"}
+#: Largest profile file read, bytes.
+MAX_PROFILE_BYTES = 1 << 20
+#: Accepted magnitude of a parameter's scale (SI units per raw unit).
+SCALE_RANGE = (1e-9, 1e9)
+#: Accepted numeric [loop] values: key -> (low, high, unit).
+LOOP_RANGES: dict[str, tuple[float, float, str]] = {
+    "control_period_s": (10e-6, 10e-3, "s"),
+    "current_loop_pole_rad_s": (1.0, 1e6, "rad/s"),
+    "computation_delay_samples": (0.0, 255.0, "samples"),
+}
+#: An integer speed object must represent at least +-this, rad/s (about 95 r/min).
+MIN_SPEED_FULL_SCALE_RAD_S = 10.0
 
 #: Compensator and loop parameters ``apply`` writes (names every profile uses).
 COMPENSATOR_PARAMETERS = (
@@ -374,11 +386,20 @@ def load_profile(name_or_path: str | Path | None) -> Profile:
             )
         path = shipped
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        with path.open("rb") as file:
+            raw = file.read(MAX_PROFILE_BYTES + 1)
     except OSError as exc:
         raise ProfileError(f"cannot read profile {path}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_PROFILE_BYTES:
+        raise ProfileError(f"{path}: larger than {MAX_PROFILE_BYTES} bytes, not a profile")
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ProfileError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ProfileError(f"{path}: nested too deeply") from None
     return parse_profile(data, path)
 
 
@@ -416,6 +437,16 @@ def parse_profile(data: Mapping[str, Any], path: Path | None = None) -> Profile:
         merged[pname] = {**base, **entry}
     for pname, entry in merged.items():
         params[pname] = _parameter(pname, entry, fail)
+    owner: dict[tuple[int, int], str] = {}
+    for pname, param in params.items():
+        other = owner.setdefault((param.index, param.subindex), pname)
+        if other != pname:
+            # One object cannot hold two settings: apply would write one into the other.
+            raise fail(
+                f"parameters.{pname}",
+                f"maps object {param.address}, which parameters.{other} maps already "
+                "(each object may hold one parameter)",
+            )
 
     loop: dict[str, float | str] = {}
     for k, v in _table(data, "loop", fail).items():
@@ -426,6 +457,12 @@ def parse_profile(data: Mapping[str, Any], path: Path | None = None) -> Profile:
                 raise fail(f"loop.{k}", f"names parameter {v!r}, which the profile does not define")
         elif not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
             raise fail(f"loop.{k}", "must be a non-negative number or a parameter name")
+        else:
+            low, high, unit = LOOP_RANGES[k]
+            if not (math.isfinite(v) and low <= v <= high):
+                raise fail(
+                    f"loop.{k}", f"{v!r} is outside the accepted range {low:g}..{high:g} {unit}"
+                )
         loop[k] = v if isinstance(v, str) else float(v)
 
     fir = _table(data, "fir", fail)
@@ -469,6 +506,17 @@ def _parameter(name: str, entry: Mapping[str, Any], fail: Any) -> Parameter:
     scale = entry.get("scale", 1.0)
     if not isinstance(scale, (int, float)) or isinstance(scale, bool) or scale == 0:
         raise fail(f"{key}.scale", "must be a non-zero number")
+    low, high = SCALE_RANGE
+    if not (math.isfinite(scale) and low <= abs(scale) <= high):
+        raise fail(f"{key}.scale", f"{scale!r} is outside the accepted magnitude {low:g}..{high:g}")
+    if entry.get("unit") == "rad/s" and entry["type"] in _INT_RANGES and entry["type"] != "BOOLEAN":
+        full_scale = abs(scale) * _INT_RANGES[entry["type"]][1]
+        if full_scale < MIN_SPEED_FULL_SCALE_RAD_S:
+            raise fail(
+                f"{key}.scale",
+                f"{scale!r} rad/s per unit in {entry['type']} reaches only {full_scale:.3g} rad/s "
+                f"(at least {MIN_SPEED_FULL_SCALE_RAD_S:g} rad/s needed): is the unit right?",
+            )
     relative = entry.get("relative_to")
     if relative not in (None, "rated_torque"):
         raise fail(f"{key}.relative_to", "must be 'rated_torque' if given")
@@ -477,6 +525,8 @@ def _parameter(name: str, entry: Mapping[str, Any], fail: Any) -> Parameter:
         v = entry.get(b)
         if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
             raise fail(f"{key}.{b}", "must be a number")
+        if v is not None and not math.isfinite(v):
+            raise fail(f"{key}.{b}", f"must be finite, got {v!r} (leave it out for no bound)")
         bounds.append(None if v is None else float(v))
     if bounds[0] is not None and bounds[1] is not None and bounds[0] > bounds[1]:
         raise fail(key, "min is greater than max")

@@ -72,6 +72,8 @@ TORQUE_OFF_STATES = ("SWITCH ON DISABLED", "FAULT")
 #: An axis slower than this is "at rest" for starting an experiment, rad/s (above
 #: a speed sensor's quantisation and noise, far below any excitation).
 REST_SPEED_RAD_S = 2.0
+#: A run must move the axis at least this far for the speed/position scale check, rad.
+MIN_SCALE_CHECK_TRAVEL_RAD = 0.5
 
 
 @dataclass(frozen=True)
@@ -374,7 +376,38 @@ class Experiment:
         finally:
             self.drive.remove_fault_listener(self._on_fault)
             self._unsubscribe()
-        return self._capture(rows, lost, setpoints)
+        capture = self._capture(rows, lost, setpoints)
+        self._check_speed_scale(capture)
+        return capture
+
+    def _check_speed_scale(self, capture: Capture) -> None:
+        """Refuse a run whose speed and position disagree: a profile scale is wrong.
+
+        The drive measures both; over a run that moves the axis, the integral
+        of the speed must match the change of position (within a factor of 2,
+        as the speed may be the load's). A wrong ``scale`` in the profile
+        otherwise gives a plausible but wrong resonance.
+        """
+        pos = capture.position_rad
+        if pos is None:
+            return
+        ok = ~capture.lost & np.isfinite(pos) & np.isfinite(capture.speed_rad_s)
+        if np.count_nonzero(ok) < 2:
+            return
+        t, p = capture.t_s[ok], pos[ok]
+        moved_rad = float(p[-1] - p[0])
+        if abs(moved_rad) < MIN_SCALE_CHECK_TRAVEL_RAD:
+            return
+        integrated_rad = float(np.mean(capture.speed_rad_s[ok])) * float(t[-1] - t[0])
+        ratio = integrated_rad / moved_rad
+        if not 0.5 <= ratio <= 2.0:
+            sig = self.drive.profile.signals
+            raise ExperimentError(
+                f"speed and position of node {self.drive.node_id} disagree: the speed adds "
+                f"up to {integrated_rad:.4g} rad while the position moved {moved_rad:.4g} rad "
+                f"(ratio {ratio:.3g}); check parameters.{sig['speed']}.scale and "
+                f"parameters.{sig['position']}.scale of profile {self.drive.profile.name!r}"
+            )
 
     def _check_speed_before_run(self) -> None:
         """Refuse to excite an axis that already turns outside the speed window."""
