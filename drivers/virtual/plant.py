@@ -198,14 +198,8 @@ def _check_config(cfg: PlantConfig) -> None:
         raise bad("torque_limit_nm", "must be at most 65.535 x rated_torque_nm")
     if not 0 <= cfg.seed < 2**63:
         raise bad("seed", "must be a non-negative integer")
-    # A resonance near Nyquist cannot be simulated, measured or compensated at this period.
-    highest = math.pi / (2.0 * cfg.control_period_s)
-    if cfg.omega_p_rad_s >= highest:
-        raise PlantFileError(
-            f"plant.ks, plant.jm, plant.jl: the resonance sqrt(ks (jm+jl)/(jm jl)) = "
-            f"{cfg.omega_p_rad_s:.6g} rad/s must be below half the Nyquist frequency of "
-            f"drive.control_period_s = {cfg.control_period_s:g} s ({highest:.6g} rad/s)"
-        )
+    # No rule on the resonance against Nyquist: a rigid coupling (resonance above it)
+    # is a real machine, for which identify must say "no resonance".
 
 
 def _value(section: str, key: str, kind: str, raw: Any) -> Any:

@@ -64,8 +64,6 @@ def test_the_good_file_and_every_shipped_plant_load() -> None:
         ("kv", "-inf", r"plant.kv = -inf is outside"),
         ("noise_rad_s", "nan", r"sensor.noise_rad_s = nan is outside"),
         ("current_loop_pole_rad_s", "nan", r"current_loop_pole_rad_s = nan is outside"),
-        # A resonance of 2.6 kHz at 125 us (Nyquist/2 = 2 kHz).
-        ("ks", "2.4e5", r"resonance .* must be below half the Nyquist frequency"),
     ],
 )
 def test_non_physical_values_are_refused_naming_key_and_range(
