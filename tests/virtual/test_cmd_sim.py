@@ -91,7 +91,7 @@ def test_sim_serves_a_host_in_another_process(remote_url: str, tmp_path: Path) -
         assert any(m.arbitration_id == 0x700 + NODE_ID and m.data[0] == 0 for m in boot)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
-        assert proc.returncode == 0, err
+        assert proc.returncode == 130, err
         assert "stopped" in out
         assert (tmp_path / "state.json").exists()
     finally:

@@ -77,8 +77,10 @@ def run(argv: Sequence[str] | None = None, group: click.Group = cli) -> int:
 
 def main() -> None:
     """Console-script entry point."""
-    if hasattr(signal, "SIGTERM"):
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGHUP (the terminal or ssh session went away) ends a command like SIGTERM.
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), _raise_interrupt)
     sys.exit(run())
 
 

@@ -2,7 +2,8 @@
 
 The node reacts to the host's SYNC (each SYNC advances its simulated time by
 the communication cycle period), so the same node runs in real time on a bus
-driven by a real-time host. Ends on Ctrl-C or SIGTERM with exit code 0.
+driven by a real-time host. Ends on Ctrl-C, SIGTERM or SIGHUP with exit code 130
+(interrupted), after leaving the bus.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from drivers.bus import NO_BUS_MESSAGE, open_bus
 from drivers.errors import BusError
 from drivers.virtual.node import VirtualDrive
 from drivers.virtual.plant import default_plant, load_plant
+from tuner.errors import EXIT_INTERRUPTED
 
 POLL_S = 0.1
 
@@ -58,10 +60,14 @@ def sim(
 
     The drive advances its simulation by one communication cycle per SYNC
     from the host. Stored parameters survive a restart with --state-file.
+    Ctrl-C, SIGTERM and SIGHUP end it with exit code 130.
     """
     config = load_plant(plant) if plant is not None else default_plant()
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+        # A closed terminal (SIGHUP) or a service manager (SIGTERM) stops it like Ctrl-C.
+        for name in ("SIGTERM", "SIGHUP"):
+            if hasattr(signal, name):
+                signal.signal(getattr(signal, name), _raise_interrupt)
     try:
         bus = open_bus(interface, channel, bitrate)
     except BusError as exc:
@@ -89,4 +95,5 @@ def sim(
                 click.echo(f"node {node}: stopped after {drive.time_s:.3f} s simulated")
     finally:
         bus.shutdown()
-    return 0
+    # Only a signal ends it: the exit code says "interrupted", as for every command.
+    return EXIT_INTERRUPTED
