@@ -23,7 +23,9 @@ lockstep=False, channel_label=None, request_heartbeat=True, own_echo=False)``
     ``store_parameters()``, ``nmt_state``, ``statusword``, ``cia402_state``, ``mode``,
     ``faults`` (list of :class:`Fault`), ``fault_text()``, ``loop_structure``
     (:class:`drivers.profile.LoopStructure`), ``rated_torque_nm``, ``sample_period_s``,
-    ``enable(mode)``, ``disable()``, ``quick_stop()``, ``fault_reset()``, and
+    ``enable(mode)``, ``disable()``, ``quick_stop()``, ``fault_reset()``,
+    ``clear_fault(timeout_s=None) -> FaultReset`` (what the fault was, then reset),
+    ``check_at_rest(limits=None)``, ``check_single_master()``, and
     ``experiment(mode="velocity"|"torque", limits=SafetyLimits(torque_nm=None,
     speed_rad_s=60.0, travel_rad=20*pi), *, max_lost_fraction=0.01, lockstep=None,
     reset_fault=False)`` -> context manager yielding a

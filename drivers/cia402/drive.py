@@ -8,6 +8,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 
 import can
 import canopen
@@ -81,6 +82,49 @@ class _HeartbeatProducer:
         """Stop sending (returns when the thread has ended)."""
         self._stop.set()
         self._thread.join(timeout=1.0)
+
+
+@dataclass(frozen=True)
+class FaultReset:
+    """What :meth:`Drive.clear_fault` saw and did.
+
+    Attributes
+    ----------
+    state_before, state_after : str
+        CiA 402 state before and after the reset.
+    error_code : int or None
+        Error code 0x603F before the reset (``None``: not in the profile or refused).
+    error_text : str or None
+        Its meaning (``None`` when the code is 0 or unknown).
+    faults : list of Fault
+        EMCYs with a non-zero code received on this link, oldest first.
+    problem : str
+        Why the reset did not reach SWITCH ON DISABLED ("" when it did or was not needed).
+    """
+
+    state_before: str
+    state_after: str
+    error_code: int | None
+    error_text: str | None
+    faults: list[Fault]
+    problem: str = ""
+
+    @property
+    def cleared(self) -> bool:
+        """True when the drive ends in SWITCH ON DISABLED."""
+        return self.state_after == "SWITCH ON DISABLED"
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain dict for JSON."""
+        return {
+            "state_before": self.state_before,
+            "state_after": self.state_after,
+            "error_code": self.error_code,
+            "error": self.error_text,
+            "faults": [f.to_dict() for f in self.faults],
+            "problem": self.problem,
+            "cleared": self.cleared,
+        }
 
 
 class _MasterWatch:
@@ -531,6 +575,53 @@ class Drive:
         self.controlword(CW_FAULT_RESET)
         self.wait_state("SWITCH ON DISABLED")
         self.controlword(CW_DISABLE_VOLTAGE)
+
+    def clear_fault(self, timeout_s: float | None = None) -> FaultReset:
+        """Record what the fault is, then clear it (controlword fault reset).
+
+        Only a drive in FAULT is touched: a rising edge of controlword bit 7,
+        then disable voltage, and the statusword read back. A drive in any
+        other state is left as it is.
+
+        Parameters
+        ----------
+        timeout_s : float, optional
+            How long to wait for SWITCH ON DISABLED, s (default: the link's timeout).
+
+        Returns
+        -------
+        FaultReset
+            The state before and after, the error code 0x603F (if the profile
+            has it and the drive answers) and the EMCYs received on this link.
+        """
+        before = self.cia402_state
+        code: int | None = None
+        if self.has("error_code"):
+            with contextlib.suppress(SdoError):
+                code = int(self.read_raw("error_code"))
+        faults = [f for f in self.faults if f.code != 0]
+        problem = ""
+        if before == "FAULT":
+            try:
+                self.controlword(CW_DISABLE_VOLTAGE)  # bit 7 low: the edge needs it
+                self.controlword(CW_FAULT_RESET)
+                self.wait_state("SWITCH ON DISABLED", timeout_s)
+                self.controlword(CW_DISABLE_VOLTAGE)
+            except DriveFaultError:
+                problem = "the fault is still present (its cause remains)"
+            except NodeNotFoundError:
+                raise
+            except DriveError as exc:
+                problem = str(exc)
+        after = self.cia402_state
+        return FaultReset(
+            state_before=before,
+            state_after=after,
+            error_code=code,
+            error_text=emcy_text(code) if code else None,
+            faults=faults,
+            problem=problem,
+        )
 
     def enable(self, mode: str) -> None:
         """Select ``mode`` and walk the state machine to OPERATION ENABLED."""

@@ -21,6 +21,7 @@ import click
 from tuner import __version__
 from tuner.cli.commission import apply, identify, tune, verify
 from tuner.cli.report import report
+from tuner.cli.reset import reset
 from tuner.cli.runs import runs
 from tuner.cli.sim import sim
 from tuner.cli.status import status
@@ -49,6 +50,7 @@ cli.add_command(identify)
 cli.add_command(apply)
 cli.add_command(verify)
 cli.add_command(tune)
+cli.add_command(reset)
 
 
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
