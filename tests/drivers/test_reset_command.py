@@ -58,9 +58,9 @@ def remote_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 
 
 def _reset(url: str, *extra: str) -> subprocess.CompletedProcess[str]:
+    argv = [sys.executable, "-m", "tuner", "reset", "-i", "remote", "-c", url, "-n", str(NODE)]
     return subprocess.run(
-        [sys.executable, "-m", "tuner", "reset", "-i", "remote", "-c", url, "-n", str(NODE)]
-        + list(extra),
+        [*argv, *extra],
         capture_output=True,
         text=True,
         timeout=60,
