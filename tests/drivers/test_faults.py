@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
+import uuid
 from pathlib import Path
 
+import can
 import canopen
 import pytest
 
+from drivers.cia402 import connect_drive
 from drivers.cia402.experiment import SafetyLimits
 from drivers.errors import DriveError, LimitsError, SecondMasterError
-from drivers.virtual.node import EDS_PATH
+from drivers.virtual.node import EDS_PATH, VirtualDrive
 from tuner.errors import EXIT_USAGE, exit_code_for
 
 from .conftest import owned_sim
@@ -113,3 +117,38 @@ def test_non_physical_safety_limits_are_input_errors(field: str, value: float) -
     ) as info:
         SafetyLimits(**{field: value})
     assert exit_code_for(info.value) == EXIT_USAGE
+
+
+def test_another_heartbeat_consumer_that_is_alive_is_refused(tmp_path: Path) -> None:
+    channel = f"test-{uuid.uuid4().hex}"
+    node_bus = can.Bus(interface="virtual", channel=channel)
+    other_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    virtual = VirtualDrive(node_bus, node_id=NODE, state_file=tmp_path / "state.json").start()
+    other = canopen.Network(other_bus)
+    other.connect()
+    stop = threading.Event()
+
+    def beat() -> None:  # the other master's heartbeat, node id 0x50
+        while not stop.wait(0.02):
+            other.send_message(0x750, b"\x05")
+
+    beating = threading.Thread(target=beat, daemon=True)
+    try:
+        other.add_node(NODE, str(EDS_PATH)).sdo[0x1016][1].raw = 0x50 << 16 | 500
+        beating.start()
+        with connect_drive(host_bus, node=NODE, profile="virtual", lockstep=True) as drive:
+            time.sleep(0.1)
+            with (
+                pytest.raises(SecondMasterError, match=r"heartbeat of node 80"),
+                drive.experiment("velocity"),
+            ):
+                pass
+    finally:
+        stop.set()
+        beating.join()
+        other.bus = None
+        other.disconnect()
+        virtual.stop()
+        for bus in (other_bus, host_bus, node_bus):
+            bus.shutdown()
