@@ -79,12 +79,12 @@ def sim(
         raise
     try:
         with VirtualDrive(bus, node_id=node, plant=config, state_file=state_file) as drive:
-            click.echo(
-                f"servotune sim: node {node} on {bus.channel_info} "
-                f"(plant {plant.name if plant else 'paper.toml'}); Ctrl-C to stop",
-            )
-            shown = ""
-            try:
+            try:  # from the banner on: a signal may come as soon as it is out
+                click.echo(
+                    f"servotune sim: node {node} on {bus.channel_info} "
+                    f"(plant {plant.name if plant else 'paper.toml'}); Ctrl-C to stop",
+                )
+                shown = ""
                 while True:
                     status = f"NMT {drive.nmt_state}, CiA 402 {drive.state.name}"
                     if status != shown:
