@@ -22,6 +22,7 @@ from tuner import __version__
 from tuner.cli.apply import apply
 from tuner.cli.identify import identify
 from tuner.cli.report import report
+from tuner.cli.reset import reset
 from tuner.cli.runs import runs
 from tuner.cli.sim import sim
 from tuner.cli.status import status
@@ -51,6 +52,7 @@ cli.add_command(identify)
 cli.add_command(apply)
 cli.add_command(verify)
 cli.add_command(tune)
+cli.add_command(reset)
 
 
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
@@ -79,8 +81,10 @@ def run(argv: Sequence[str] | None = None, group: click.Group = cli) -> int:
 
 def main() -> None:
     """Console-script entry point."""
-    if hasattr(signal, "SIGTERM"):
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGHUP (the terminal or ssh session went away) ends a command like SIGTERM.
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), _raise_interrupt)
     sys.exit(run())
 
 
