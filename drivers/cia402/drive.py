@@ -47,6 +47,10 @@ HOST_HEARTBEAT_PERIOD_S = 0.1
 DRIVE_HEARTBEAT_PERIOD_S = 0.1
 #: The drive disables itself when the host's heartbeat is missing this long.
 CONSUMER_HEARTBEAT_TIME_S = 0.5
+#: The same for a drive in lockstep with this process (the in-process virtual drive):
+#: host and drive die together and its plant waits for each SYNC, so the watchdog only
+#: has to tell a stopped host from a starved one on a loaded machine.
+LOCKSTEP_CONSUMER_HEARTBEAT_TIME_S = 1.5
 _STORE_SIGNATURE = 0x65766173  # "save"
 
 
@@ -296,7 +300,8 @@ class Drive:
             self._heartbeat_task = _HeartbeatProducer(
                 self.network, self.host_id, HOST_HEARTBEAT_PERIOD_S
             )
-        consumer = (self.host_id << 16) | round(CONSUMER_HEARTBEAT_TIME_S * 1000)
+        watch_s = LOCKSTEP_CONSUMER_HEARTBEAT_TIME_S if self.lockstep else CONSUMER_HEARTBEAT_TIME_S
+        consumer = (self.host_id << 16) | round(watch_s * 1000)
         with contextlib.suppress(DriveError):
             before = int(self._upload(self.profile.parameter("consumer_heartbeat")))
             other = (before >> 16) & 0xFF

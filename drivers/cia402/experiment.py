@@ -56,7 +56,13 @@ if TYPE_CHECKING:
 SW_OPERATION_ENABLED_MASK, SW_OPERATION_ENABLED = 0x6F, 0x27
 PDO_BITS = 64
 N_PDOS = 4
+#: Lockstep: the drive answers each SYNC before the next is sent. A cycle whose answer is
+#: incomplete after LOCKSTEP_TIMEOUT_S, and still after LOCKSTEP_LATE_S more, is lost; one
+#: with no answer at all is waited for up to LOCKSTEP_STALL_S (a loaded machine makes the
+#: drive late, and a late answer must never be taken for the next cycle's).
 LOCKSTEP_TIMEOUT_S = 0.1
+LOCKSTEP_LATE_S = 0.5
+LOCKSTEP_STALL_S = 1.0
 SYNC_COB_ID = 0x80
 #: Fixed period with SYNC echo: a SYNC without TPDOs after this many periods is lost.
 LATE_AFTER_PERIODS = 50
@@ -538,23 +544,27 @@ class Experiment:
         start: dict[str, float] = {}
         sync = self.drive.network.sync
         step = max(1, n // 100)
-        quiet = 0  # consecutive lost cycles
         for k in range(n):
             self._send_setpoints(tuple(setpoints[k]))
             frames = {}
             done.clear()
             sync.transmit()
-            values = self._decode(frames) if done.wait(LOCKSTEP_TIMEOUT_S) else None
+            answered = done.wait(LOCKSTEP_TIMEOUT_S)
+            if not answered:
+                answered = done.wait(
+                    LOCKSTEP_LATE_S if frames else LOCKSTEP_STALL_S - LOCKSTEP_TIMEOUT_S
+                )
+                if not answered and not frames:
+                    if self._faults:
+                        self._check(k, [0.0], ["statusword"], start)
+                    raise self._stalled(k, LOCKSTEP_STALL_S)
+            values = self._decode(frames) if answered else None
             if values is None:
                 lost[k] = True
                 if self._faults:
                     self._check(k, [0.0], ["statusword"], start)
                 self._check_lost(lost, final=False)
-                quiet += 1
-                if quiet * LOCKSTEP_TIMEOUT_S >= STALL_TIMEOUT_S:
-                    raise self._stalled(k)
             else:
-                quiet = 0
                 rows[k] = values
                 self._check(k, values, names, start)
             blocks.advance(k + 1)
@@ -641,10 +651,10 @@ class Experiment:
                 f"limit {100.0 * self.max_lost_fraction:g}%) on {self.drive.channel_label}"
             )
 
-    def _stalled(self, k: int) -> ExperimentError:
+    def _stalled(self, k: int, after_s: float = STALL_TIMEOUT_S) -> ExperimentError:
         return ExperimentError(
             f"no TPDO from node {self.drive.node_id} on {self.drive.channel_label} for "
-            f"{STALL_TIMEOUT_S:g} s at cycle {k}: drive or bus lost"
+            f"{after_s:g} s at cycle {k}: drive or bus lost"
         )
 
     def _capture(

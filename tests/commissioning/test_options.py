@@ -16,6 +16,7 @@ from tuner.commissioning.options import (
     DesignOptions,
     IdentifyOptions,
     VerifyOptions,
+    safety_limits,
 )
 from tuner.errors import InputError
 
@@ -25,10 +26,10 @@ NAN = math.nan
 @pytest.mark.parametrize(
     ("build", "option"),
     [
-        (lambda: IdentifyOptions(limits=SafetyLimits(speed_rad_s=NAN)), "--max-speed"),
-        (lambda: IdentifyOptions(limits=SafetyLimits(travel_rad=NAN)), "--max-travel"),
-        (lambda: IdentifyOptions(limits=SafetyLimits(torque_nm=NAN)), "--max-torque"),
-        (lambda: IdentifyOptions(limits=SafetyLimits(torque_nm=-1.0)), "--max-torque"),
+        (lambda: IdentifyOptions(limits=safety_limits(None, NAN, None)), "--max-speed"),
+        (lambda: IdentifyOptions(limits=safety_limits(None, 60.0, NAN)), "--max-travel"),
+        (lambda: IdentifyOptions(limits=safety_limits(NAN, 60.0, None)), "--max-torque"),
+        (lambda: IdentifyOptions(limits=safety_limits(-1.0, 60.0, None)), "--max-torque"),
         (lambda: IdentifyOptions(speed_rad_s=NAN), "--speed"),
         (lambda: IdentifyOptions(speed_rad_s=-60.0), "--speed"),
         (lambda: IdentifyOptions(amplitude_nm=math.inf), "--amplitude"),
@@ -125,3 +126,13 @@ def test_tune_takes_allowance_and_exact_fir(cli: CliRunner) -> None:
     assert applied["robust_fir"] is False
     lo, hi = applied["design_interval_hz"]
     assert hi / lo == pytest.approx(1.03 / 0.97, rel=0.01)
+
+
+def test_safety_limits_themselves_refuse_non_physical_values() -> None:
+    # The drive link's own guard, below the options: exit 2 as well.
+    from drivers.errors import LimitsError
+    from tuner.errors import exit_code_for
+
+    with pytest.raises(LimitsError) as info:
+        SafetyLimits(speed_rad_s=NAN)
+    assert exit_code_for(info.value) == 2

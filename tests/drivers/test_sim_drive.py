@@ -233,4 +233,4 @@ def test_a_drive_that_goes_silent_ends_the_experiment_quickly(tmp_path: Path) ->
             drive.experiment("velocity") as ex,
         ):
             ex.run(target_velocity_rad_s=1.0, n_cycles=5000, progress=vanish)
-        assert time.monotonic() - started < 3.0
+        assert time.monotonic() - started < 4.0

@@ -27,7 +27,6 @@ from typing import Any, TypeVar
 
 import click
 
-from drivers.cia402.experiment import SafetyLimits
 from tuner.archive.format import ARCHIVE_ENVVAR, DEFAULT_ARCHIVE_DIR
 from tuner.commissioning.options import (
     COMPENSATOR_MODES,
@@ -39,6 +38,7 @@ from tuner.commissioning.options import (
     DesignOptions,
     IdentifyOptions,
     VerifyOptions,
+    safety_limits,
 )
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -152,11 +152,7 @@ def _identify_opts(values: dict[str, Any]) -> IdentifyOptions:
         speed_rad_s=values["speed_rad_s"],
         loop_gain=values.get("loop_gain"),
         open_loop=bool(values.get("open_loop", False)),
-        limits=SafetyLimits(
-            torque_nm=values["max_torque"],
-            speed_rad_s=values["max_speed"],
-            travel_rad=values["max_travel"],
-        ),
+        limits=safety_limits(values["max_torque"], values["max_speed"], values["max_travel"]),
     )
 
 

@@ -59,6 +59,19 @@ def check_range(
     return x
 
 
+def safety_limits(
+    torque_nm: float | None, speed_rad_s: float, travel_rad: float | None
+) -> SafetyLimits:
+    """The experiment's safety windows from the options, each checked under its option's name."""
+    return SafetyLimits(
+        torque_nm=None if torque_nm is None else check_positive("--max-torque", torque_nm, " N m"),
+        speed_rad_s=check_positive("--max-speed", speed_rad_s, " rad/s"),
+        travel_rad=None
+        if travel_rad is None
+        else check_positive("--max-travel", travel_rad, " rad"),
+    )
+
+
 def check_limits(limits: SafetyLimits) -> None:
     """Check the safety windows of an experiment (torque clamp, speed and travel window)."""
     if limits.torque_nm is not None:
