@@ -84,14 +84,23 @@ def readme_blocks(text: str) -> list[Block]:
 
 
 def table_commands(text: str) -> list[str]:
-    """Inline ``servotune ...`` commands in the first column of the command table."""
+    """Inline ``servotune ...`` commands in the first column of the command table.
+
+    A command that starts a line of an ``sh`` block (``servotune sim`` ...) runs there.
+    """
+    in_blocks = [line for block in readme_blocks(text) for line in block.lines]
     commands = []
-    for line in text.splitlines():
+    lines = text.splitlines()
+    start = lines.index("| command | what it does |")
+    for line in lines[start:]:
+        if not line.strip():
+            break
         if not line.startswith("| `servotune"):
             continue
         first_cell = line.split("|")[1]
         for code in re.findall(r"`([^`]+)`", first_cell):
-            if code.startswith("servotune"):
+            shown_in_a_block = any(b.startswith(code + " ") for b in in_blocks)
+            if code.startswith("servotune") and not shown_in_a_block:
                 commands.append(code)
     return commands
 
