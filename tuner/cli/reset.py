@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
-from drivers.cia402 import open_drive
 from drivers.cia402.drive import FaultReset
 from drivers.errors import DriveError
 from tuner.cli.formatting import emit_json, emit_table
-from tuner.cli.options import BusOptions, bus_options, json_option
+from tuner.cli.options import BusOptions, archive_option, bus_options, json_option
+from tuner.commissioning.run import connect
 
 
 def _print(node: int, result: FaultReset) -> None:
@@ -26,15 +28,16 @@ def _print(node: int, result: FaultReset) -> None:
 
 @click.command("reset")
 @bus_options
+@archive_option
 @json_option
-def reset(bus: BusOptions, as_json: bool) -> int:
+def reset(bus: BusOptions, archive: Path, as_json: bool) -> int:
     """Show the drive's fault (error code 0x603F, EMCYs seen), then clear it.
 
     Sends the CiA 402 fault reset only to a drive in FAULT; a drive in any other
     state is left alone. Exit code 0 when the drive ends in SWITCH ON DISABLED,
     3 otherwise.
     """
-    with open_drive(**bus.drive_kwargs()) as drive:
+    with connect(bus, archive) as drive:
         result = drive.clear_fault()
         node = drive.node_id
     if as_json:

@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import click
 
-from drivers.cia402 import Drive, open_drive
+from drivers.cia402 import Drive
 from drivers.codes import emcy_text
 from drivers.errors import DriveError
 from drivers.profile import COMPENSATOR_PARAMETERS
 from tuner.cli.formatting import emit_json, emit_table, fmt
-from tuner.cli.options import bus_options, json_option
+from tuner.cli.options import archive_option, bus_options, json_option
 from tuner.commissioning.options import BusOptions
+from tuner.commissioning.run import connect
 
 _COMPENSATORS = {0: "none", 1: "FIR", 2: "notch (K1..K5)", 3: "notch (frequency/damping)"}
 _SETTINGS = ("speed_kp", "speed_ki", "feedback_side", "max_torque_nm", "max_speed_rad_s")
@@ -134,10 +136,11 @@ def _print(status: dict[str, Any]) -> None:
 
 @click.command("status")
 @bus_options
+@archive_option
 @json_option
-def status(bus: BusOptions, as_json: bool) -> int:
+def status(bus: BusOptions, archive: Path, as_json: bool) -> int:
     """Show the drive: identity, NMT and CiA 402 state, mode, gains, compensator, faults."""
-    with open_drive(**bus.drive_kwargs()) as drive:
+    with connect(bus, archive) as drive:
         result = collect_status(drive)
     if as_json:
         emit_json(result)

@@ -8,6 +8,7 @@ the run file is closed readable (status ``interrupted`` or ``error`` on an excep
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -16,6 +17,7 @@ import can
 
 from drivers.cia402 import Drive, open_drive
 from tuner.archive import RunWriter
+from tuner.archive.format import clean_name
 from tuner.commissioning import drive_state
 from tuner.commissioning.options import BusOptions
 
@@ -49,12 +51,32 @@ def sim_state_file(bus: BusOptions, archive: Path) -> Path | None:
     """Where the in-process virtual drive keeps its "flash" (``None`` off ``--sim``).
 
     It lives in the archive, so that ``apply --sim --store`` and a later
-    ``verify --sim`` see the same drive.
+    ``verify --sim`` (or ``status --sim``) see the same drive; one per node and
+    plant file, so that a drive set up on one plant never leaks into another's.
     """
     if not bus.sim:
         return None
     archive.mkdir(parents=True, exist_ok=True)
-    return archive / f".sim-state-node{bus.node}.json"
+    if bus.sim_plant is None:
+        plant = "default"
+    else:
+        try:
+            digest = hashlib.sha256(Path(bus.sim_plant).read_bytes()).hexdigest()[:12]
+        except OSError:  # the drive's own loader names the problem
+            digest = "unreadable"
+        plant = f"{clean_name(Path(bus.sim_plant).stem)}-{digest}"
+    return archive / f".sim-state-node{bus.node}-{plant}.json"
+
+
+@contextlib.contextmanager
+def connect(
+    bus: BusOptions, archive: Path, listeners: Sequence[can.Listener] = ()
+) -> Iterator[Drive]:
+    """Open the drive the options name (with ``--sim``: the archive's virtual drive)."""
+    with open_drive(
+        **bus.drive_kwargs(), sim_state_file=sim_state_file(bus, archive), listeners=listeners
+    ) as drive:
+        yield drive
 
 
 @contextlib.contextmanager
@@ -76,11 +98,7 @@ def drive_run(
     """
     frames = FrameBuffer()
     with (
-        open_drive(
-            **bus.drive_kwargs(),
-            sim_state_file=sim_state_file(bus, archive),
-            listeners=[frames],
-        ) as drive,
+        connect(bus, archive, listeners=[frames]) as drive,
         RunWriter.create(archive, command, bus.node, list(argv)) as run,
     ):
         frames.attach(run)
