@@ -10,7 +10,8 @@
 * ``@csv_options``: the columns of ``identify --from-csv`` as ``csv``.
 * ``@design_options``: ``--compensator --notch-damping --allowance --exact-fir`` as
   ``design`` (:class:`~tuner.commissioning.options.DesignOptions`).
-* ``@verify_options``: the pass criteria and the speed step as ``verify_opts``.
+* ``@verify_options``: the pass criteria (``--min-gm --min-pm --max-residual
+  --min-drift --model-only``) and the speed step as ``verify_opts``.
 * ``@json_option`` adds ``--json`` as ``as_json``, ``@archive_option`` ``--archive``,
   ``@store_option`` ``--store`` (apply, tune).
 
@@ -364,8 +365,29 @@ def verify_options(func: F) -> F:
             metavar="RAD/S",
             help="Speed reference step.",
         ),
+        click.option(
+            "--min-drift",
+            type=click.FloatRange(0.0, MAX_ALLOWANCE),
+            default=None,
+            metavar="FRACTION",
+            help="Resonance drift either way over which the margins must hold to pass "
+            f"[the design allowance, {DEFAULT_ALLOWANCE:g}].",
+        ),
+        click.option(
+            "--model-only",
+            is_flag=True,
+            help="A margin the open-loop measurement cannot locate passes on the model "
+            "alone (the verdict says so); without it, it fails as not measured.",
+        ),
     ]
-    names = ("min_gm_db", "min_pm_deg", "max_residual", "step_rad_s")
+    names = (
+        "min_gm_db",
+        "min_pm_deg",
+        "max_residual",
+        "step_rad_s",
+        "min_drift",
+        "model_only",
+    )
     return _group(func, options, names, "verify_opts", lambda v: VerifyOptions(**v))
 
 

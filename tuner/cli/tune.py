@@ -1,7 +1,8 @@
-"""``servotune tune``: identify, apply and verify in one run (optionally raise the gain)."""
+"""``servotune tune``: identify, apply, set the gains and verify in one run."""
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -22,32 +23,41 @@ from tuner.cli.options import (
 from tuner.cli.progress import Progress
 from tuner.cli.verify import close_with_verdict, show_verify
 from tuner.commissioning.options import BusOptions, DesignOptions, IdentifyOptions, VerifyOptions
-from tuner.commissioning.results import RaiseGainResult
+from tuner.commissioning.results import GainPoint, RaiseGainResult
 from tuner.commissioning.run import drive_run
 from tuner.commissioning.tune import run_tune
+from tuner.errors import InputError
 
 
 def show_raise_gain(rg: RaiseGainResult) -> None:
-    """Print the gains before and after ``--raise-gain``, for people."""
+    """Print the gain step of ``tune`` (before, after, what and why), for people."""
     b, a = rg.before, rg.after
-    emit_table(
-        [
+
+    def point(p: GainPoint) -> str:
+        return (
+            f"Kp {p.kp:.4g} N m s/rad, Ki {p.ki:.4g} N m/rad, G {p.relative_gain:.3g}, "
+            f"bandwidth {fmt(p.bandwidth_hz, '.1f', 'Hz')}"
+        )
+
+    rows: list[tuple[str, object]] = [("before", point(b))]
+    if rg.action in ("raised", "lowered"):
+        change = rg.bandwidth_change
+        rows.append(("after", point(a)))
+        rows.append(
             (
-                "before",
-                f"Kp {b.kp:.4g}, G {b.relative_gain:.3g}, bandwidth "
-                f"{fmt(b.bandwidth_hz, '.1f', 'Hz')}",
-            ),
-            (
-                "after",
-                f"Kp {a.kp:.4g}, G {a.relative_gain:.3g}, bandwidth "
-                f"{fmt(a.bandwidth_hz, '.1f', 'Hz')}"
-                if rg.raised
-                else f"not raised: the present gains already use the margins "
-                f"(x{rg.multiplier:.2f} possible)",
-            ),
-        ],
-        "raise gain:",
-    )
+                rg.action,
+                f"x{rg.multiplier:.2f} on Kp and Ki; bandwidth "
+                + (
+                    f"{'falls' if change < 0 else 'rises'} by {abs(100 * change):.0f} %"
+                    if math.isfinite(change)
+                    else "-"
+                ),
+            )
+        )
+    else:
+        rows.append(("after", "not changed"))
+    rows.append(("because", rg.reason))
+    emit_table(rows, "gains:")
 
 
 @click.command()
@@ -60,7 +70,13 @@ def show_raise_gain(rg: RaiseGainResult) -> None:
 @click.option(
     "--raise-gain",
     is_flag=True,
-    help="Also set the largest speed-loop gains that keep the margins.",
+    help="Also raise the speed-loop gains to the largest that keep the margins "
+    "(gains that miss them are lowered in any case).",
+)
+@click.option(
+    "--keep-gains",
+    is_flag=True,
+    help="Leave the speed-loop gains as they are, even where they miss the margins.",
 )
 @store_option
 def tune(
@@ -71,9 +87,17 @@ def tune(
     verify_opts: VerifyOptions,
     design: DesignOptions,
     raise_gain: bool,
+    keep_gains: bool,
     store: bool,
 ) -> int:
-    """Identify, apply and verify in one run (optionally raise the gain)."""
+    """Identify, apply, set the gains that keep the margins, verify, in one run.
+
+    Gains that miss the margins or the drift allowance are lowered to the largest
+    that meet them (--raise-gain also raises gains with room; --keep-gains leaves
+    them).
+    """
+    if raise_gain and keep_gains:
+        raise InputError("--raise-gain and --keep-gains exclude each other")
     verify_opts.check_window(identify_opts)
     with (
         Progress(not as_json) as progress,
@@ -89,6 +113,7 @@ def tune(
             design,
             verify_opts,
             raise_gain=raise_gain,
+            keep_gains=keep_gains,
             store=store,
             progress=progress,
         )

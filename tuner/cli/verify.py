@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -22,53 +23,119 @@ from tuner.commissioning.identify import newest_identification
 from tuner.commissioning.options import BusOptions, IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import VerifyResult
 from tuner.commissioning.run import drive_run
-from tuner.commissioning.verify import run_verify
+from tuner.commissioning.verify import drift_text, run_verify
 from tuner.errors import EXIT_OK, EXIT_VERIFICATION_FAILED
+
+
+def _pct(value: float, spec: str = ".1f") -> str:
+    """A fraction as per cent; non-finite as ``-``."""
+    return fmt(100.0 * value if math.isfinite(value) else math.nan, spec, "%")
+
+
+def _measured(value: float, unit: str) -> str:
+    """A measured margin, or ``not measured`` where the measurement located none."""
+    return "measured " + fmt(value, ".1f", unit) if math.isfinite(value) else "not measured"
+
+
+def _shift(shift: float) -> str:
+    """A relative resonance shift as a signed per cent, never ``-0 %``."""
+    pct = round(100.0 * shift)
+    return "0%" if pct == 0 else f"{pct:+d}%"
 
 
 def show_verify(r: VerifyResult) -> None:
     """Print a verification and its verdict, for people (warnings on stderr)."""
     m = r.measured
-    rows = [
+    rows: list[tuple[str, object]] = [
         ("run", r.run),
+        ("designed from", r.identification or "-"),
         ("compensator", r.compensator),
         (
             "gain margin",
             f"model {fmt(r.gain_margin_db, '.1f', 'dB')}, "
-            f"measured {fmt(m.gain_margin_db, '.1f', 'dB')}",
+            f"{_measured(m.gain_margin_db, 'dB')}"
+            f" (pass >= {r.limits.min_gm_db:g} dB)",
         ),
         (
             "phase margin",
             f"model {fmt(r.phase_margin_deg, '.1f', 'deg')}, "
-            f"measured {fmt(m.phase_margin_deg, '.1f', 'deg')}",
+            f"{_measured(m.phase_margin_deg, 'deg')}"
+            f" (pass >= {r.limits.min_pm_deg:g} deg)",
+        ),
+        (
+            "closed loop",
+            "stable (model poles)" if r.checks.closed_loop_stable else "UNSTABLE (model poles)",
+        ),
+    ]
+    if r.drift is not None:
+        lo, hi = r.drift.stable
+        rows.append(
+            (
+                "drift",
+                f"holds margins for resonance {drift_text(r.drift)}, stable "
+                f"{fmt(100 * lo, '+.1f', '%')} .. {fmt(100 * hi, '+.1f', '%')} "
+                f"(need +-{100 * r.drift.min_drift:g} %)",
+            )
+        )
+    rows += [
+        (
+            "gain G",
+            f"{fmt(r.relative_gain, '.3g')} now (G = Kp / ((Jm + Jl) omega_p), "
+            "the paper's relative gain)",
         ),
         (
             "max stable G",
             f"{fmt(r.max_stable_gain.compensated, '.3g')} compensated, "
-            f"{fmt(r.max_stable_gain.uncompensated, '.3g')} without",
+            f"{fmt(r.max_stable_gain.uncompensated, '.3g')} without (stability limit, "
+            "no margins)",
         ),
-        ("gain multiplier", fmt(r.gain_multiplier, ".3g", "x present gains")),
+        (
+            "gain multiplier",
+            fmt(r.gain_multiplier, ".3g", "x present gains to the stability limit"),
+        ),
+        ("bandwidth", f"{fmt(r.bandwidth_hz, '.1f', 'Hz')} closed loop (-3 dB)"),
         (
             "detuning",
-            "  ".join(f"{d.shift:+.0%}:{d.max_stable_gain:.2g}" for d in r.detuning),
+            "max stable gain multiplier by resonance shift: "
+            + "  ".join(f"{_shift(d.shift)}:{d.max_stable_gain:.2g}" for d in r.detuning),
         ),
         (
             "speed step",
-            f"overshoot {r.step.overshoot:.1%}, residual at f_osc "
-            f"{r.step.residual_oscillation:.2%}",
+            f"{fmt(r.step.step_size, '.3g', 'rad/s')}: overshoot {_pct(r.step.overshoot)}, "
+            f"settled (5 %) after {fmt(r.step.recovery_s * 1e3, '.0f', 'ms')}, residual at "
+            f"f_osc {_pct(r.step.residual_oscillation, '.2f')} of the step "
+            f"(pass <= {100 * r.limits.max_residual:g} %)",
         ),
     ]
     if r.load_step is not None:
+        ls = r.load_step
+        recovery = (
+            fmt(ls.recovery_s * 1e3, ".0f", "ms")
+            if math.isfinite(ls.recovery_s)
+            else "not within the capture"
+        )
         rows.append(
             (
                 "load step",
-                f"speed dip {r.load_step.peak_deviation:.3g} rad/s, "
-                f"residual {r.load_step.residual_amplitude:.3g} rad/s",
+                f"{fmt(ls.step_size, '.3g', 'N m')}: peak speed deviation "
+                f"{fmt(ls.peak_deviation, '.3g', 'rad/s')}, recovered after {recovery}, "
+                f"residual at f_osc {fmt(ls.residual_amplitude, '.3g', 'rad/s')}",
             )
         )
     for w in r.warnings:
         click.echo(f"warning: {w}", err=True)
-    rows.append(("result", "PASSED" if r.passed else "FAILED: " + ", ".join(r.checks.failed)))
+    if r.passed:
+        verdict = "PASSED" + (
+            " (margins not measured taken from the model: --model-only)"
+            if r.model_only
+            and not (math.isfinite(m.gain_margin_db) and math.isfinite(m.phase_margin_deg))
+            else ""
+        )
+        rows.append(("result", verdict))
+    else:
+        rows.append(("result", "FAILED: " + ", ".join(r.checks.failed)))
+        for reason in r.reasons:
+            rows.append(("because", reason))
     emit_table(rows, "verify:")
 
 

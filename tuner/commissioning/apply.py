@@ -5,8 +5,9 @@ Every write is backed up into the run, read back, and restored on any failure.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
-from typing import Any
+from typing import Any, Literal
 
 from drivers.cia402 import Drive
 from drivers.errors import ProfileError
@@ -39,7 +40,7 @@ from tuner.design.compensators import (
 )
 from tuner.design.gains import largest_gain_multiplier
 from tuner.design.loop import SpeedGains
-from tuner.design.margins import Bandwidth, bandwidth
+from tuner.design.margins import Bandwidth, bandwidth, drift_range, margins
 from tuner.errors import InputError
 
 #: Headroom the gain design keeps above the pass limits, so that a measurement's
@@ -166,6 +167,9 @@ def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> RevertResult:
         raise InputError(f"run {apply_run.name} holds no parameter backup")
     apply_result = apply_run.results.get("apply", {})
     names = ApplyResult.written_names_of(apply_result) or list(backup)
+    # A tune run's gain step changed the gains after the backup: restore them too.
+    gain_names = RaiseGainResult.written_names_of(apply_run.results.get("raise_gain", {}))
+    names += [n for n in gain_names if n not in names]
     run.write_parameters("before", snapshot(drive))
     restore_parameters(drive, backup, names)
     after = snapshot(drive)
@@ -180,6 +184,9 @@ def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> RevertResult:
     return result
 
 
+GainMode = Literal["raise", "fit"]
+
+
 def run_raise_gain(
     drive: Drive,
     run: RunWriter,
@@ -187,18 +194,33 @@ def run_raise_gain(
     opts: VerifyOptions,
     design: DesignOptions | None = None,
     store: bool = False,
+    *,
+    mode: GainMode = "raise",
 ) -> RaiseGainResult:
-    """Raise the speed-loop gains as far as the margins allow, with the active compensator.
+    """Set the largest speed-loop gains that keep the margins, with the active compensator.
 
-    Kp and Ki scale together (the drive's PI zero stays), the margins must hold over
-    the design interval with a little headroom, and the gains are never lowered:
-    present gains already at the limit are left as they are, and said so.
+    Kp and Ki scale together (the drive's PI zero stays). The margins must hold,
+    with a little headroom, for a resonance anywhere in the design interval (and at
+    least +-``opts.required_drift``). Where the present gains miss the pass criteria
+    (the margins at the identified resonance, or the drift ``verify`` requires),
+    the largest gains that meet them are set, lower ones; ``mode="raise"`` also
+    raises gains that pass when there is room, ``mode="fit"`` leaves them. When no
+    gain meets the margins the gains stay and the result says so.
+
+    The gains are backed up into the run (``gain_backup``, on disk first), written
+    in the order that keeps every intermediate setting inside the old and new ones
+    (Ki first when lowering, Kp first when raising), read back, and restored on any
+    failure; ``apply --revert`` restores them with the compensator.
     """
     design = design or DesignOptions()
     model = ident.model.params()
     loop = loop_structure(drive)
     before = present_gains(drive)
     comp = active_compensator(drive, loop)
+    need = opts.required_drift
+    lo, hi = design_interval(ident, design.allowance)
+    f0 = model.resonance_hz
+    interval = (min(lo, f0 * (1.0 - need)), max(hi, f0 * (1.0 + need)))
     k = largest_gain_multiplier(
         model,
         loop,
@@ -206,21 +228,63 @@ def run_raise_gain(
         comp,
         min_gm_db=opts.min_gm_db + GAIN_HEADROOM_DB,
         min_pm_deg=opts.min_pm_deg + GAIN_HEADROOM_DEG,
-        resonance_ci_hz=design_interval(ident, design.allowance),
+        resonance_ci_hz=interval,
     )
-    raised = k > 1.0
-    new = before.scaled(k) if raised else before
+    present_ok = margins(model, loop, before, comp).meets(opts.min_gm_db, opts.min_pm_deg)
+    present_ok = present_ok and drift_range(
+        model, loop, before, comp, opts.min_gm_db, opts.min_pm_deg
+    ).covers(need)
+    limits = f"{opts.min_gm_db:g} dB / {opts.min_pm_deg:g} deg over resonance +-{100 * need:g} %"
+    if k <= 0.0:
+        action, reason = "kept", f"no speed-loop gain keeps {limits}: gains left as they are"
+    elif not present_ok and k < 1.0:
+        action = "lowered"
+        reason = f"the present gains miss {limits}: lowered to x{k:.2f}"
+    elif mode == "raise" and k > 1.0:
+        action, reason = "raised", f"raised to x{k:.2f}, the largest keeping {limits}"
+    elif present_ok:
+        action = "kept"
+        room = (
+            f"x{k:.2f} possible with --raise-gain"
+            if k > 1.0
+            else f"no room to raise them: x{k:.2f} with the design headroom "
+            f"of {GAIN_HEADROOM_DB:g} dB / {GAIN_HEADROOM_DEG:g} deg"
+        )
+        reason = f"the present gains keep {limits} ({room})"
+    else:
+        action = "kept"
+        reason = f"the present gains miss {limits} and no lower gain does better (x{k:.2f})"
+    new = before.scaled(k) if action in ("raised", "lowered") else before
     bw_before = bandwidth(model, loop, before, comp)
     bw_after = bandwidth(model, loop, new, comp)
-    if raised:
-        backup = snapshot(drive)
+    # Lowering: Ki first, so the intermediate (old Kp, new Ki) is the old loop with
+    # less integral action; raising: Kp first, the new loop with less integral action.
+    order = ("speed_ki", "speed_kp") if action == "lowered" else ("speed_kp", "speed_ki")
+    values = {"speed_kp": new.kp, "speed_ki": new.ki}
+    old = {"speed_kp": before.kp, "speed_ki": before.ki}
+    writes: tuple[ParameterWrite, ...] = ()
+    if new is not before:
+        writes = tuple(
+            ParameterWrite(
+                name=name,
+                index=drive.profile.parameter(name).index,
+                subindex=drive.profile.parameter(name).subindex,
+                old=old[name],
+                new=float(values[name]),
+            )
+            for name in order
+        )
+        run.write_parameters("gain_backup", snapshot(drive), durable=True)
         try:
-            write_parameters(drive, {"speed_kp": new.kp, "speed_ki": new.ki})
+            write_parameters(drive, {name: values[name] for name in order})
             if store:
                 drive.store_parameters()
         except BaseException:
-            restore_parameters(drive, backup, ["speed_kp", "speed_ki"])
+            # Back in the reverse order, so the intermediate is again between the two.
+            for name in reversed(order):
+                drive.write(name, old[name])
             raise
+        run.write_parameters("after", snapshot(drive))
 
     def point(g: SpeedGains, bw: Bandwidth) -> GainPoint:
         return GainPoint(
@@ -231,12 +295,17 @@ def run_raise_gain(
             crossover_hz=bw.crossover_hz,
         )
 
+    bw_change = bw_after.closed_loop_3db_hz / bw_before.closed_loop_3db_hz - 1.0
     result = RaiseGainResult(
         before=point(before, bw_before),
         after=point(new, bw_after),
         multiplier=k,
-        raised=raised,
-        stored=store and raised,
+        raised=action == "raised",
+        stored=store and bool(writes),
+        action=action,
+        reason=reason,
+        bandwidth_change=bw_change if math.isfinite(bw_change) else math.nan,
+        writes=writes,
     )
     run.write_result("raise_gain", result.as_dict())
     return result

@@ -277,6 +277,13 @@ class VerifyOptions:
         Load torque step where the drive has a load-torque input (default 10 % rated), N m.
     allow_none : bool
         Verify even when no compensator is active in the drive.
+    min_drift : float or None
+        Resonance drift (fraction, 0 .. 0.3) over which the model loop must keep the
+        margins, either way; ``None``: the design allowance (``tune``'s
+        ``--allowance``, else :data:`DEFAULT_ALLOWANCE`), see :attr:`required_drift`.
+    model_only : bool
+        A margin the open-loop measurement could not locate passes on the model's
+        value alone (and the verdict says so); without it, it fails as not measured.
     """
 
     min_gm_db: float = 8.0
@@ -286,9 +293,13 @@ class VerifyOptions:
     step_rad_s: float = 10.5
     load_step_nm: float | None = None
     allow_none: bool = False
+    min_drift: float | None = None
+    model_only: bool = False
 
     def __post_init__(self) -> None:
         check_range("--min-gm", self.min_gm_db, 0.0, 60.0, " dB")
+        if self.min_drift is not None:
+            check_range("--min-drift", self.min_drift, 0.0, MAX_ALLOWANCE)
         check_range("--min-pm", self.min_pm_deg, 0.0, 180.0, " deg")
         check_positive("max_model_mismatch_db", self.max_model_mismatch_db, " dB")
         check_range("--max-residual", self.max_residual, 0.0, 1.0)
@@ -297,6 +308,11 @@ class VerifyOptions:
             raise InputError("--step must not be 0 rad/s")
         if self.load_step_nm is not None:
             _number("load_step_nm", self.load_step_nm)
+
+    @property
+    def required_drift(self) -> float:
+        """The drift (fraction) the margins must cover either way to pass."""
+        return DEFAULT_ALLOWANCE if self.min_drift is None else self.min_drift
 
     def check_window(self, identify: IdentifyOptions) -> None:
         """Raise :class:`InputError` when the stepped speed leaves the speed window."""

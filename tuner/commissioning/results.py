@@ -349,13 +349,35 @@ class GainPoint(Record):
 
 @dataclass(frozen=True)
 class RaiseGainResult(Record):
-    """What ``--raise-gain`` did: gains before and after, the multiplier found."""
+    """What the gain step of ``tune`` did: gains before and after, the multiplier found.
+
+    ``multiplier`` is the largest factor on the present Kp and Ki (together) that
+    keeps the margins, with headroom, over the design interval. ``action`` is
+    ``raised``, ``lowered`` (the present gains missed the margins or the drift
+    allowance) or ``kept``; ``reason`` says why in words; ``bandwidth_change`` is
+    the relative change of the closed-loop bandwidth (-0.2 = 20 % lower);
+    ``writes`` are the parameters written, in bus order.
+    """
 
     before: GainPoint
     after: GainPoint
     multiplier: float
     raised: bool
     stored: bool
+    action: str = "kept"
+    reason: str = ""
+    bandwidth_change: float = 0.0
+    writes: tuple[ParameterWrite, ...] = ()
+
+    @property
+    def lowered(self) -> bool:
+        """True when the gains were lowered to meet the margins."""
+        return self.action == "lowered"
+
+    @staticmethod
+    def written_names_of(data: Mapping[str, Any]) -> list[str]:
+        """Logical names of the gains a gain step wrote, from a run file's result."""
+        return [str(w["name"]) for w in data.get("writes", [])]
 
 
 @dataclass(frozen=True)
@@ -380,17 +402,45 @@ class Margins(Record):
 
 @dataclass(frozen=True)
 class VerifyChecks(Record):
-    """Which of ``verify``'s pass criteria held."""
+    """Which of ``verify``'s pass criteria held.
+
+    ``gain_margin`` and ``phase_margin`` need the model's and the measured margin
+    (the measured one only where it was not measured and ``--model-only``);
+    ``closed_loop_stable`` is the model's closed loop at the present gains;
+    ``drift`` that the margins hold for resonance drift of at least ``--min-drift``
+    either way.
+    """
 
     gain_margin: bool
     phase_margin: bool
     model_agreement: bool
     residual_oscillation: bool
+    closed_loop_stable: bool = True
+    drift: bool = True
 
     @property
     def failed(self) -> list[str]:
         """Names of the criteria that did not hold."""
         return [k for k, ok in self.as_dict().items() if not ok]
+
+
+@dataclass(frozen=True)
+class Drift(Record):
+    """Resonance drift the loop tolerates at the present gains (shifts as fractions).
+
+    ``stable`` and ``margins`` are (lo, hi) relative shifts of the real resonance
+    from the identified one over which the model loop stays stable / keeps the
+    margins (``nan`` when the identified plant itself misses them); ``limit`` the
+    largest shift searched (an edge at +-limit means "at least"); ``min_drift`` the
+    drift the margins must cover either way to pass.
+    """
+
+    stable: tuple[float, float]
+    margins: tuple[float, float]
+    min_gm_db: float
+    min_pm_deg: float
+    limit: float
+    min_drift: float
 
 
 @dataclass(frozen=True)
@@ -420,6 +470,7 @@ class VerifyLimits(Record):
     min_pm_deg: float
     max_model_mismatch_db: float
     max_residual: float
+    min_drift: float = math.nan
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -428,7 +479,10 @@ class VerifyResult(Record):
 
     Model margins at the top level, ``measured`` from the injected open loop,
     ``model_as_measured`` the model seen the way the host sees the drive; the
-    FRFs are there for the report.
+    FRFs are there for the report. ``identification`` is the identify run the
+    model came from. ``drift`` is the resonance drift the loop tolerates,
+    ``model_only`` whether margins that were not measured were taken from the model
+    alone (``--model-only``), ``reasons`` one sentence for every failed check.
     """
 
     node: int
@@ -460,6 +514,9 @@ class VerifyResult(Record):
     open_loop: FrfDict
     model_open_loop: FrfDict
     model_open_loop_uncompensated: FrfDict
+    drift: Drift | None = None
+    model_only: bool = False
+    reasons: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,4 +1,4 @@
-"""``tune``: identify, apply and verify in one run, optionally raising the gains between."""
+"""``tune``: identify, apply, set the gains that keep the margins, and verify in one run."""
 
 from __future__ import annotations
 
@@ -6,11 +6,12 @@ from dataclasses import replace
 
 from drivers.cia402 import Drive
 from tuner.archive import RunWriter
-from tuner.commissioning.apply import run_apply, run_raise_gain
+from tuner.commissioning.apply import GainMode, run_apply, run_raise_gain
 from tuner.commissioning.identify import Progress, run_identify
 from tuner.commissioning.options import DesignOptions, IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import TuneResult
 from tuner.commissioning.verify import run_verify
+from tuner.errors import InputError
 
 
 def run_tune(
@@ -21,18 +22,34 @@ def run_tune(
     vopts: VerifyOptions,
     *,
     raise_gain: bool = False,
+    keep_gains: bool = False,
     store: bool = False,
     progress: Progress | None = None,
 ) -> TuneResult:
-    """Identify, design and write the compensator, optionally raise the gains, verify.
+    """Identify, design and write the compensator, set the gains, verify.
 
+    After the compensator, the gain step (:func:`run_raise_gain`) lowers gains that
+    miss the margins or the drift allowance to the largest that meet them and, with
+    ``raise_gain``, raises gains that have room; ``keep_gains`` skips it. Its result
+    is in the tune result when it was asked for (``raise_gain``) or changed the
+    gains. The drift verify requires defaults to the design allowance.
     Verification designed with ``--compensator none`` is allowed to find no compensator.
     The window of the verify step is checked before the axis first moves.
     """
-    vopts = replace(vopts, allow_none=vopts.allow_none or design.compensator == "none")
+    if raise_gain and keep_gains:
+        raise InputError("--raise-gain and --keep-gains exclude each other")
+    vopts = replace(
+        vopts,
+        allow_none=vopts.allow_none or design.compensator == "none",
+        min_drift=design.allowance if vopts.min_drift is None else vopts.min_drift,
+    )
     vopts.check_window(iopts)
     ident = run_identify(drive, run, iopts, progress)
     applied = run_apply(drive, run, ident, design, store=store)
-    raised = run_raise_gain(drive, run, ident, vopts, design, store=store) if raise_gain else None
+    raised = None
+    if not keep_gains:
+        mode: GainMode = "raise" if raise_gain else "fit"
+        step = run_raise_gain(drive, run, ident, vopts, design, store=store, mode=mode)
+        raised = step if raise_gain or step.writes else None
     verified = run_verify(drive, run, ident, vopts, iopts, progress)
     return TuneResult(identify=ident, apply=applied, raise_gain=raised, verify=verified)

@@ -27,6 +27,7 @@ from tuner.commissioning.identify import (
 from tuner.commissioning.options import IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import (
     DetuningRow,
+    Drift,
     Gains,
     IdentifyResult,
     StableGain,
@@ -34,12 +35,16 @@ from tuner.commissioning.results import (
     VerifyLimits,
     VerifyResult,
 )
+from tuner.commissioning.results import Margins as MeasuredMargins
 from tuner.design.compensators import (
     NoCompensator,
 )
 from tuner.design.margins import (
+    DriftRange,
+    Margins,
     bandwidth,
     detuning_table,
+    drift_range,
     margins,
     max_relative_gain_p,
     max_stable_gain_multiplier,
@@ -138,7 +143,9 @@ def run_verify(
     step = step_metrics(step_capture.speed_rad_s, period, i_step, opts.step_rad_s, f_osc)
     load_metrics = None
     if load_capture is not None:
-        load_metrics = step_metrics(load_capture.speed_rad_s, period, i_step, load_step, f_osc)
+        load_metrics = step_metrics(
+            load_capture.speed_rad_s, period, i_step, load_step, f_osc, kind="load"
+        )
 
     # A speed sensor coarser than the loop's response near the phase crossing makes
     # the measured margin read low: that is the sensor's limit, not a model error.
@@ -164,19 +171,16 @@ def run_verify(
                 f"{f_gm:.0f} Hz against a {quantum:.3f} rad/s step; the model predicts "
                 f"{predicted.gain_margin_db:.1f} dB as measured"
             )
-    checks = VerifyChecks(
-        gain_margin=model_m.gain_margin_db >= opts.min_gm_db
-        and measured.gain_margin_db >= opts.min_gm_db,
-        phase_margin=model_m.phase_margin_deg >= opts.min_pm_deg
-        and measured.phase_margin_deg >= opts.min_pm_deg,
-        model_agreement=agree,
-        residual_oscillation=step.residual_oscillation <= opts.max_residual,
+    drift = drift_range(model, loop, gains, comp, opts.min_gm_db, opts.min_pm_deg)
+    checks, reasons, notes = verdict(
+        model_m, measured, drift, agree, step.residual_oscillation, opts
     )
+    warnings.extend(notes)
     result = VerifyResult(
         node=drive.node_id,
         run=run.name,
         identification=ident.run,
-        passed=all(checks.as_dict().values()),
+        passed=not checks.failed,
         checks=checks,
         compensator=comp.kind,
         gain_margin_db=model_m.gain_margin_db,
@@ -211,6 +215,7 @@ def run_verify(
             min_pm_deg=opts.min_pm_deg,
             max_model_mismatch_db=opts.max_model_mismatch_db,
             max_residual=opts.max_residual,
+            min_drift=opts.required_drift,
         ),
         lost_cycles=int(
             loop_capture.lost_count
@@ -224,6 +229,153 @@ def run_verify(
         model_open_loop_uncompensated=analysis.model_open_loop_frf(
             model, loop, gains, NoCompensator(), loop_measured.frf["freq_hz"]
         ),
+        drift=Drift(
+            stable=drift.stable,
+            margins=drift.margins,
+            min_gm_db=drift.min_gm_db,
+            min_pm_deg=drift.min_pm_deg,
+            limit=drift.limit,
+            min_drift=opts.required_drift,
+        ),
+        model_only=opts.model_only,
+        reasons=tuple(reasons),
     )
     run.write_result("verify", result.as_dict())
     return result
+
+
+def _pct(shift: float) -> str:
+    """A relative shift as a signed percentage; ``nan`` as ``-``."""
+    return "-" if not math.isfinite(shift) else f"{100.0 * shift:+.1f} %"
+
+
+def drift_text(drift: DriftRange | Drift) -> str:
+    """``"-1.4 % .. +30.0 %"``: the shifts over which the margins hold."""
+    lo, hi = drift.margins
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "none (the identified resonance itself misses the margins)"
+    text = f"{_pct(lo)} .. {_pct(hi)}"
+    return text + (" (searched limit)" if max(-lo, hi) >= drift.limit - 1e-9 else "")
+
+
+def verdict(
+    model: Margins,
+    measured: MeasuredMargins,
+    drift: DriftRange,
+    agree: bool,
+    residual: float,
+    opts: VerifyOptions,
+) -> tuple[VerifyChecks, list[str], list[str]]:
+    """The checks of a verification, one sentence for every failed one, and notes.
+
+    A check passes only on numbers it has: a measured margin that is missing or
+    not finite (the open-loop measurement located no crossing with enough
+    coherence) is "not measured" and fails, unless ``opts.model_only``, where the
+    model's margin stands alone and a note says so. A measured margin cannot show
+    the closed loop stable (it covers only the measured band), so stability comes
+    from the model's closed-loop poles; an unstable model never passes.
+
+    Parameters
+    ----------
+    model : Margins
+        The model's margins at the present gains (``closed_loop_stable`` set).
+    measured : tuner.commissioning.results.Margins
+        The margins of the measured open loop.
+    drift : DriftRange
+        The resonance drift the model loop tolerates.
+    agree : bool
+        Whether the model's gain margin agrees with the measured one.
+    residual : float
+        Residual oscillation at f_osc after the speed step, fraction of the step.
+    opts : VerifyOptions
+        The pass criteria.
+
+    Returns
+    -------
+    checks, reasons, notes
+        The checks; why each failed one failed; what the verdict rests on.
+    """
+    reasons: list[str] = []
+    notes: list[str] = []
+    stable = model.closed_loop_stable is not False
+    if not stable:
+        reasons.append(
+            "the model's closed loop is unstable at the present gains "
+            f"(they must fall by {_db(-model.gain_margin_db)} to be stable)"
+            + (
+                "; the axis ran stably through the test, so the model does not describe it"
+                if math.isfinite(measured.gain_margin_db)
+                else ""
+            )
+        )
+
+    def margin_check(name: str, unit: str, limit: float, mod: float, meas: float) -> bool:
+        ok = True
+        if not (math.isfinite(mod) and mod >= limit) and not (math.isinf(mod) and mod > 0):
+            ok = False
+            reasons.append(
+                f"{name}: model {_num(mod, unit)} < {limit:g} {unit}"
+                if math.isfinite(mod)
+                else f"{name}: the model has none (closed loop unstable)"
+            )
+        if math.isfinite(meas):
+            if meas < limit:
+                ok = False
+                reasons.append(f"{name}: measured {meas:.1f} {unit} < {limit:g} {unit}")
+        elif opts.model_only:
+            notes.append(
+                f"{name} not measured (the open loop shows no crossing with enough "
+                f"coherence): the verdict on it rests on the model alone (--model-only)"
+            )
+        else:
+            ok = False
+            reasons.append(
+                f"{name} not measured (the open loop shows no crossing with enough "
+                "coherence); --model-only accepts the model's "
+                f"{_num(mod, unit)}"
+            )
+        return ok
+
+    gm_ok = margin_check(
+        "gain margin", "dB", opts.min_gm_db, model.gain_margin_db, measured.gain_margin_db
+    )
+    pm_ok = margin_check(
+        "phase margin", "deg", opts.min_pm_deg, model.phase_margin_deg, measured.phase_margin_deg
+    )
+    if not agree and opts.model_only and not math.isfinite(measured.gain_margin_db):
+        agree = True  # nothing measured to disagree with; the notes say so
+    if not agree:
+        reasons.append(
+            f"model and measurement disagree by more than {opts.max_model_mismatch_db:g} dB "
+            "in gain margin"
+        )
+    residual_ok = bool(residual <= opts.max_residual)
+    if not residual_ok:
+        reasons.append(
+            f"residual oscillation at f_osc {_num(100.0 * residual, '%')} of the step > "
+            f"{100.0 * opts.max_residual:g} %"
+        )
+    need = opts.required_drift
+    drift_ok = drift.covers(need)
+    if not drift_ok:
+        reasons.append(
+            f"margins hold only for resonance drift {drift_text(drift)}, narrower than "
+            f"--min-drift +-{100.0 * need:g} %"
+        )
+    checks = VerifyChecks(
+        gain_margin=gm_ok,
+        phase_margin=pm_ok,
+        model_agreement=agree,
+        residual_oscillation=residual_ok,
+        closed_loop_stable=stable,
+        drift=drift_ok,
+    )
+    return checks, reasons, notes
+
+
+def _num(value: float, unit: str) -> str:
+    return f"{value:.1f} {unit}" if math.isfinite(value) else f"{value} {unit}"
+
+
+def _db(value: float) -> str:
+    return f"{value:.1f} dB" if math.isfinite(value) else "an unknown amount"

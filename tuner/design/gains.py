@@ -183,7 +183,12 @@ def largest_gain_multiplier(
     """The largest k such that ``gains.scaled(k)`` keeps the margins over the interval.
 
     Kp and Ki scale together, so the PI zero the drive was set up with stays
-    where it is (the paper's "relative gain"). 0 when even tiny gains fail.
+    where it is (the paper's "relative gain"). The gains that pass need not
+    form one interval (with a slow PI zero, very low gains lose phase margin
+    too), so the answer is taken in the range that matters: when the present
+    gains (k = 1) pass, the top of the passing range that holds them (k >= 1);
+    otherwise the top of the nearest passing range below them (k < 1). 0 when no
+    k in 1e-3 .. 1 passes.
 
     Parameters
     ----------
@@ -202,7 +207,8 @@ def largest_gain_multiplier(
             for f in np.linspace(resonance_ci_hz[0], resonance_ci_hz[1], max(2, ci_points))
         ]
         shifts.append(0.0)
-    plants = [detuned(model, sh) if sh else model for sh in shifts]
+    # Extremes first: they fail first.
+    plants = [detuned(model, sh) if sh else model for sh in sorted(shifts, key=lambda x: -abs(x))]
 
     def acceptable(k: float) -> bool:
         g = gains.scaled(k)
@@ -212,20 +218,24 @@ def largest_gain_multiplier(
                 return False
         return True
 
-    # Scan upwards in log steps (stability regions need not be connected), then bisect.
-    grid = np.geomspace(1e-3, k_max, 8 * int(math.log10(k_max / 1e-3)) + 1)
-    best = 0.0
-    upper = None
-    for k in grid:
-        if acceptable(float(k)):
-            best = float(k)
-        elif best > 0.0:
-            upper = float(k)
-            break
-    if best == 0.0 or upper is None:
-        return best
-    lo, hi = best, upper
-    for _ in range(_BISECTION_STEPS):
-        mid = math.sqrt(lo * hi)
-        lo, hi = (mid, hi) if acceptable(mid) else (lo, mid)
-    return lo
+    def refine(lo: float, hi: float) -> float:
+        for _ in range(_BISECTION_STEPS):
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if acceptable(mid) else (lo, mid)
+        return lo
+
+    step = 10.0 ** (1.0 / 8.0)  # eight log steps a decade
+    if acceptable(1.0):
+        k = 1.0
+        while k * step <= k_max:
+            if not acceptable(k * step):
+                return refine(k, k * step)
+            k *= step
+        return k
+    # Downwards from the present gains to the first k that passes.
+    k = 1.0
+    while k / step >= 1e-3:
+        if acceptable(k / step):
+            return refine(k / step, k)
+        k /= step
+    return 0.0

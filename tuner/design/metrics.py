@@ -1,6 +1,6 @@
 """Numbers a commissioning engineer reads off a measured response.
 
-Step metrics (overshoot, settling, residual oscillation at the resonance) and
+Step metrics (overshoot, recovery time, residual oscillation at the resonance) and
 the correction of a measured open loop for the host's setpoint hold.
 """
 
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -17,23 +18,30 @@ ComplexArray = NDArray[np.complex128]
 
 @dataclass(frozen=True)
 class StepMetrics:
-    """What a step response shows.
+    """What a step response shows (a speed-reference step or a load-torque step).
 
     Attributes
     ----------
     step_size : float
-        Size of the commanded change (rad/s for a speed step, N m for a load step).
+        Size of the commanded change: rad/s for a speed step, N m for a load step.
     overshoot : float
-        Peak excursion past the final value, relative to ``step_size`` (0.12 = 12 %).
+        Speed step: peak excursion past the final value relative to the measured
+        change (0.12 = 12 %). ``nan`` for a load step (it commands no speed change,
+        so a ratio to it would divide by noise) and when the speed did not follow.
     residual_oscillation : float
-        Amplitude of the component at ``resonance_hz`` after ``settle_s``,
-        relative to ``step_size``.
+        Amplitude of the component at ``resonance_hz`` after ``settle_s``, relative
+        to ``step_size`` (speed step: fraction; load step: rad/s per N m).
     residual_amplitude : float
-        The same in the response's unit.
+        The same amplitude in the response's unit, rad/s.
     peak_deviation : float
-        Largest deviation from the initial value (load step: the speed dip), response unit.
+        Largest deviation from the initial value, rad/s (load step: the speed dip).
     resonance_hz : float
         Frequency the residual oscillation was measured at, Hz.
+    recovery_s : float
+        Time from the step until the response, averaged over one resonance period,
+        stays within the band of its final value (speed step: 5 % of the step; load
+        step: 10 % of the dip, at least 4x the noise), s. ``nan`` when it never
+        settles within the capture.
     """
 
     step_size: float
@@ -42,6 +50,7 @@ class StepMetrics:
     residual_amplitude: float
     peak_deviation: float
     resonance_hz: float
+    recovery_s: float = math.nan
 
     def as_dict(self) -> dict[str, float]:
         return {
@@ -51,6 +60,7 @@ class StepMetrics:
             "residual_amplitude": self.residual_amplitude,
             "peak_deviation": self.peak_deviation,
             "resonance_hz": self.resonance_hz,
+            "recovery_s": self.recovery_s,
         }
 
 
@@ -77,6 +87,28 @@ def tone_amplitude(values: ArrayLike, sample_period_s: float, freq_hz: float) ->
     return float(math.hypot(coef[2], coef[3]))
 
 
+def _recovery_s(
+    after: NDArray[np.float64],
+    final: float,
+    band: float,
+    sample_period_s: float,
+    resonance_hz: float,
+) -> float:
+    """Time until the response, averaged over one resonance period, stays within ``band``."""
+    n_avg = max(1, round(1.0 / (resonance_hz * sample_period_s))) if resonance_hz > 0 else 1
+    if after.size < n_avg + 1 or not band > 0.0:
+        return math.nan
+    # A centred moving average removes the resonance and most sensor noise.
+    smooth = np.convolve(after, np.ones(n_avg) / n_avg, mode="valid")
+    outside = np.nonzero(~(np.abs(smooth - final) <= band))[0]
+    if outside.size == 0:
+        return 0.0
+    last = int(outside[-1]) + 1
+    if last >= smooth.size - max(1, round(0.05 * smooth.size)):
+        return math.nan  # still outside at the end of the capture
+    return (last + 0.5 * n_avg) * sample_period_s
+
+
 def step_metrics(
     response: ArrayLike,
     sample_period_s: float,
@@ -85,42 +117,54 @@ def step_metrics(
     resonance_hz: float,
     settle_s: float = 0.02,
     tail_s: float = 0.25,
+    kind: Literal["speed", "load"] = "speed",
 ) -> StepMetrics:
     """Metrics of a step response.
 
     Parameters
     ----------
     response : array_like, shape (n,)
-        Measured response (e.g. speed, rad/s), one sample per period.
+        Measured speed, rad/s, one sample per period.
     sample_period_s : float
         Sample period, s.
     step_index : int
         Sample at which the step was commanded.
     step_size : float
-        Size of the commanded change (for a load step: the torque step, and
-        the residual is then per N m).
+        Size of the commanded change: rad/s (speed step) or N m (load step; the
+        residual is then per N m).
     resonance_hz : float
         Where to look for a residual oscillation, Hz.
     settle_s : float
         Time after the step before the residual oscillation is measured, s.
     tail_s : float
         Length of the window the residual is measured in, s.
+    kind : {"speed", "load"}
+        A speed-reference step or a load-torque step (no overshoot ratio: the
+        commanded speed does not change).
     """
     y = np.asarray(response, dtype=float)
     before = y[max(0, step_index - 50) : step_index]
     initial = float(np.nanmean(before)) if before.size else float(y[0])
+    noise = float(np.nanstd(before)) if before.size > 2 else 0.0
     after = y[step_index:]
     n_tail = max(8, round(0.2 * after.size))
     final = float(np.nanmean(after[-n_tail:]))
     change = final - initial
-    direction = math.copysign(1.0, change) if abs(change) > 1e-12 else 1.0
-    peak = float(np.nanmax((after - final) * direction))
+    deviation = float(np.nanmax(np.abs(after - initial)))
     size = abs(step_size) if step_size else 1.0
-    overshoot = max(0.0, peak) / abs(change) if abs(change) > 1e-9 * size else 0.0
+    if kind == "speed":
+        direction = math.copysign(1.0, step_size) if step_size else 1.0
+        peak = float(np.nanmax((after - final) * direction))
+        # A speed that did not follow the step has no meaningful overshoot ratio.
+        followed = change * direction >= 0.5 * size
+        overshoot = max(0.0, peak) / abs(change) if followed else math.nan
+        band = 0.05 * size
+    else:
+        overshoot = math.nan
+        band = max(0.1 * deviation, 4.0 * noise)
     start = step_index + round(settle_s / sample_period_s)
     stop = start + round(tail_s / sample_period_s)
     residual = tone_amplitude(y[start:stop], sample_period_s, resonance_hz)
-    deviation = float(np.nanmax(np.abs(after - initial)))
     return StepMetrics(
         step_size=step_size,
         overshoot=overshoot,
@@ -128,6 +172,7 @@ def step_metrics(
         residual_amplitude=residual,
         peak_deviation=deviation,
         resonance_hz=resonance_hz,
+        recovery_s=_recovery_s(after, final, band, sample_period_s, resonance_hz),
     )
 
 
