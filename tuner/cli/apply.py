@@ -20,7 +20,11 @@ from tuner.errors import InputError
 
 def show_apply(r: ApplyResult) -> None:
     """Print what apply designed and wrote, for people."""
-    rows: list[tuple[str, object]] = [("run", r.run), ("compensator", r.compensator)]
+    rows: list[tuple[str, object]] = [
+        ("run", r.run),
+        ("designed from", r.identification or "-"),
+        ("compensator", r.compensator),
+    ]
     if r.fir_delay_s is not None and r.fir_delay_samples is not None:
         rows.append(
             ("FIR delay", f"{r.fir_delay_s * 1e3:.4f} ms ({r.fir_delay_samples:.2f} samples)")
@@ -28,6 +32,7 @@ def show_apply(r: ApplyResult) -> None:
     if r.notch:
         rows.append(("notch", " ".join(f"{k}={v:.7g}" for k, v in r.notch.items())))
     rows.append(("reason", r.reason))
+    rows.append(("G", "relative gain Kp / ((Jm + Jl) omega_p) each compensator allows"))
     verb = "would write" if r.dry_run else "wrote"
     for w in r.writes:
         rows.append(

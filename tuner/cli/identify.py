@@ -29,20 +29,28 @@ def show_identify(r: IdentifyResult) -> None:
         ("run", r.run),
         (
             "resonance",
-            f"{fmt(r.resonance_hz, '.2f', 'Hz')}  (95 %: {fmt(lo, '.2f')} .. {fmt(hi, '.2f')} Hz)",
+            f"{fmt(r.resonance_hz, '.2f', 'Hz')} two-mass fit  "
+            f"(95 %: {fmt(lo, '.2f')} .. {fmt(hi, '.2f')} Hz)",
         ),
         ("antiresonance", fmt(r.antiresonance_hz, ".2f", "Hz")),
-        ("damping", fmt(r.damping, ".4f")),
-        ("T_osc", fmt(r.t_osc_s * 1e3, ".3f", "ms")),
-        ("coherence", fmt(r.coherence, ".3f")),
-        ("modes", ", ".join(f"{m.hz:.1f} Hz" for m in r.modes) or "-"),
-        ("lost cycles", r.lost_cycles),
+        ("damping", f"{fmt(r.damping, '.4f')} (ratio zeta_p of the fit)"),
+        ("T_osc", f"{fmt(r.t_osc_s * 1e3, '.3f', 'ms')} (period of the resonance)"),
+        ("coherence", f"{fmt(r.coherence, '.3f')} (at the resonance, 0 .. 1)"),
+        (
+            "FRF peaks",
+            ", ".join(f"{m.hz:.1f} Hz" for m in r.modes)
+            + " (peak bins of the Welch FRF, not fitted)"
+            if r.modes
+            else "-",
+        ),
+        ("lost cycles", f"{r.lost_cycles} SYNC periods" if r.lost_cycles is not None else "-"),
     ]
     if r.ringdown is not None:
         rows.append(
             (
                 "ring-down",
-                f"{fmt(r.ringdown.hz, '.2f', 'Hz')}, damping {fmt(r.ringdown.damping, '.4f')}",
+                f"{fmt(r.ringdown.hz, '.2f', 'Hz')}, damping ratio "
+                f"{fmt(r.ringdown.damping, '.4f')} (fit to the free decay)",
             )
         )
     emit_table(rows, "identify:")
