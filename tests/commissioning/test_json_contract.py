@@ -24,6 +24,7 @@ STEP = [
     "residual_amplitude",
     "peak_deviation",
     "resonance_hz",
+    "recovery_s",
 ]
 GAIN_POINT = ["kp", "ki", "relative_gain", "bandwidth_hz", "crossover_hz"]
 
@@ -91,7 +92,17 @@ EXPECTED_KEYS: dict[str, list[str]] = {
         "note",
     ],
     "apply.compensator_frf": FRF,
-    "raise_gain": ["before", "after", "multiplier", "raised", "stored"],
+    "raise_gain": [
+        "before",
+        "after",
+        "multiplier",
+        "raised",
+        "stored",
+        "action",
+        "reason",
+        "bandwidth_change",
+        "writes",
+    ],
     "raise_gain.before": GAIN_POINT,
     "raise_gain.after": GAIN_POINT,
     "verify": [
@@ -124,8 +135,18 @@ EXPECTED_KEYS: dict[str, list[str]] = {
         "open_loop",
         "model_open_loop",
         "model_open_loop_uncompensated",
+        "drift",
+        "model_only",
+        "reasons",
     ],
-    "verify.checks": ["gain_margin", "phase_margin", "model_agreement", "residual_oscillation"],
+    "verify.checks": [
+        "gain_margin",
+        "phase_margin",
+        "model_agreement",
+        "residual_oscillation",
+        "closed_loop_stable",
+        "drift",
+    ],
     "verify.measured": MARGINS,
     "verify.model_as_measured": MARGINS,
     "verify.max_stable_gain": ["uncompensated", "compensated"],
@@ -139,10 +160,17 @@ EXPECTED_KEYS: dict[str, list[str]] = {
     ],
     "verify.step": STEP,
     "verify.load_step": STEP,
-    "verify.limits": ["min_gm_db", "min_pm_deg", "max_model_mismatch_db", "max_residual"],
+    "verify.limits": [
+        "min_gm_db",
+        "min_pm_deg",
+        "max_model_mismatch_db",
+        "max_residual",
+        "min_drift",
+    ],
     "verify.open_loop": [*FRF, "coherence"],
     "verify.model_open_loop": FRF,
     "verify.model_open_loop_uncompensated": FRF,
+    "verify.drift": ["stable", "margins", "min_gm_db", "min_pm_deg", "limit", "min_drift"],
 }
 
 

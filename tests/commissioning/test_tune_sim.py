@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -46,6 +47,49 @@ def test_tune_sim_identifies_applies_and_verifies_the_paper_plant(
     assert run.results["verify"]["passed"] is True
     assert run.captures["identify"].signals["speed_rad_s"].size > 4000
     assert run.parameters["backup"]["compensator_type"] == 0
+    # The paper's FIR holds the margins for a few per cent of drift either way, and
+    # the loop goes unstable when the real resonance is ~8 % lower: reported, not hidden.
+    drift = verified["drift"]
+    assert verified["checks"]["drift"] is True and verified["checks"]["closed_loop_stable"]
+    assert -0.10 < drift["margins"][0] <= -0.05 and drift["margins"][1] >= 0.05
+    assert -0.12 < drift["stable"][0] < drift["margins"][0]
+    assert drift["min_drift"] == 0.05 and verified["reasons"] == []
+
+
+def test_verify_fails_with_the_reason_on_drift_and_on_a_model_that_is_not_this_axis(
+    cli: CliRunner, archive: Path, tmp_path: Path
+) -> None:
+    tuned = cli("tune", "--sim", "--store", "--json")
+    assert tuned.code == 0, tuned.err
+    # The same loop, asked to survive 10 % drift, fails and says why.
+    strict = cli("verify", "--sim", "--min-drift", "0.1")
+    assert strict.code == 1, strict.err
+    assert "FAILED: drift" in strict.out
+    assert "narrower than --min-drift +-10 %" in strict.out
+    assert "holds margins for resonance -6." in strict.out
+    # A model of another axis (the stiff 300 Hz plant) with this drive's FIR and gains
+    # is an unstable loop: verify fails on it although the axis ran stably.
+    other = tmp_path / "other"
+    ident = cli(
+        "identify",
+        "--sim",
+        "--sim-plant",
+        str(PLANTS / "stiff.toml"),
+        "--json",
+        "--archive",
+        str(other),
+        with_archive=False,
+    )
+    assert ident.code == 0, ident.err
+    (stiff_run,) = list_runs(other)
+    shutil.copy(stiff_run.path, archive)
+    wrong = cli("verify", "--sim", "--from", ident.json()["run"], "--json")
+    assert wrong.code == 1, wrong.err
+    out = wrong.json()
+    assert out["passed"] is False and out["identification"] == ident.json()["run"]
+    assert out["checks"]["closed_loop_stable"] is False
+    assert out["gain_margin_db"] < 0.0 and out["phase_margin_deg"] is None
+    assert any("the model does not describe it" in r for r in out["reasons"])
 
 
 def test_identify_apply_verify_as_separate_commands_share_the_stored_state(
@@ -67,19 +111,90 @@ def test_identify_apply_verify_as_separate_commands_share_the_stored_state(
     half_period_s = 0.5 / ident.json()["resonance_hz"]
     assert 1.0 <= a["fir_delay_s"] / half_period_s <= 1.16
     verified = cli("verify", "--sim", "--json")
-    assert verified.code in (0, 1), verified.err
-    assert verified.json()["compensator"] == "fir"
+    assert verified.code == 0, verified.err
+    v = verified.json()
+    assert v["compensator"] == "fir" and v["passed"] is True
+    assert v["identification"] == ident.json()["run"]
 
 
-@pytest.mark.parametrize("plant", ["belt.toml", "stiff.toml", "paper-load.toml"])
-def test_every_shipped_plant_is_identified_and_verified(cli: CliRunner, plant: str) -> None:
-    result = cli("tune", "--sim", "--sim-plant", str(PLANTS / plant), "--json")
+@pytest.mark.parametrize(
+    ("plant", "extra"),
+    [
+        ("belt.toml", []),
+        ("stiff.toml", []),
+        # Delivered at G 0.007 the loop's gain crossing (1 Hz) lies below the
+        # measured band; raised, it is measured and passes.
+        ("paper-load.toml", ["--raise-gain"]),
+    ],
+)
+def test_every_shipped_plant_is_identified_and_verified(
+    cli: CliRunner, plant: str, extra: list[str]
+) -> None:
+    result = cli("tune", "--sim", "--sim-plant", str(PLANTS / plant), *extra, "--json")
     assert result.code == 0, result.err
     out = result.json()
     cfg = tomllib.loads((PLANTS / plant).read_text())["plant"]
     truth = TwoMassParams(cfg["jm"], cfg["jl"], cfg["ks"], cfg["kv"]).resonance_hz
     assert out["identify"]["resonance_hz"] == pytest.approx(truth, rel=0.005)
     assert out["verify"]["passed"] is True
+    assert out["verify"]["measured"]["phase_margin_deg"] >= 45.0
+
+
+def test_a_margin_that_was_not_measured_fails_unless_model_only(cli: CliRunner) -> None:
+    sim = ["--sim", "--sim-plant", str(PLANTS / "paper-load.toml")]
+    tuned = cli("tune", *sim, "--store", "--json")
+    assert tuned.code == 1, tuned.err
+    v = tuned.json()["verify"]
+    assert v["measured"]["phase_margin_deg"] is None and v["phase_margin_deg"] > 45.0
+    assert v["checks"]["phase_margin"] is False
+    assert v["reasons"] == [
+        "phase margin not measured (the open loop shows no crossing with enough coherence); "
+        f"--model-only accepts the model's {v['phase_margin_deg']:.1f} deg"
+    ]
+    # The tune run failed, so verify is pointed at its identification explicitly.
+    trusted = cli("verify", *sim, "--model-only", "--from", tuned.json()["identify"]["run"])
+    assert trusted.code == 0, trusted.out + trusted.err
+    assert "not measured" in trusted.out and "--model-only" in trusted.out
+    assert "rests on the model alone" in trusted.err
+
+
+def test_tune_lowers_gains_that_miss_the_drift_allowance(
+    cli: CliRunner, archive: Path, tmp_path: Path
+) -> None:
+    # The stiff plant delivered with hotter gains: with the notch the margins hold
+    # only down to a resonance ~4.7 % lower, short of the 5 % allowance.
+    plant = tmp_path / "stiff-hot.toml"
+    text = (PLANTS / "stiff.toml").read_text()
+    plant.write_text(
+        text.replace("speed_kp = 0.25 ", "speed_kp = 0.4  ").replace(
+            "speed_ki = 2.5 ", "speed_ki = 4.0 "
+        )
+    )
+    sim = ["--sim", "--sim-plant", str(plant)]
+    kept = cli("tune", *sim, "--keep-gains")
+    assert kept.code == 1, kept.err
+    assert "FAILED: drift" in kept.out and "narrower than --min-drift +-5 %" in kept.out
+    tuned = cli("tune", *sim, "--store", "--json")
+    assert tuned.code == 0, tuned.err
+    out = tuned.json()
+    step = out["raise_gain"]
+    assert step["action"] == "lowered" and step["raised"] is False
+    assert 0.7 < step["multiplier"] < 0.95
+    assert step["after"]["kp"] == pytest.approx(0.4 * step["multiplier"], rel=1e-5)
+    assert step["bandwidth_change"] < 0.0
+    assert [w["name"] for w in step["writes"]] == ["speed_ki", "speed_kp"]
+    assert out["verify"]["passed"] is True
+    assert out["verify"]["gains"]["kp"] == pytest.approx(step["after"]["kp"], rel=1e-6)
+    # Revert restores the delivered gains as well as the compensator.
+    reverted = cli("apply", *sim, "--revert", "--json")
+    assert reverted.code == 0, reverted.err
+    restored = reverted.json()["restored"]
+    assert restored["speed_kp"] == pytest.approx(0.4) and restored["speed_ki"] == 4.0
+    revert_run = read_run(
+        next(r for r in list_runs(archive) if r.run == reverted.json()["run"]).path
+    )
+    after = revert_run.parameters["after"]
+    assert after["speed_kp"] == pytest.approx(0.4) and after["compensator_type"] == 0
 
 
 def test_raise_gain_then_report_then_revert(cli: CliRunner, archive: Path, tmp_path: Path) -> None:
