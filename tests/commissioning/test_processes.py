@@ -46,8 +46,12 @@ def test_three_commands_then_status_after_a_restart(
         assert applied.code == 0, applied.err
         assert applied.json()["stored"] is True
         verified = cli("verify", *bus_args(url), "--json")
-        assert verified.code in (0, 1), verified.err
-        assert verified.json()["compensator"] == "fir"
+        # The paper plant with the drive's gains and the default FIR passes.
+        assert verified.code == 0, verified.out + verified.err
+        v = verified.json()
+        assert v["compensator"] == "fir" and v["passed"] is True
+        assert v["identification"] == ident.json()["run"] and v["reasons"] == []
+        assert v["measured"]["phase_margin_deg"] >= 45.0
     finally:
         stop(sim)
     sim = start_sim(url, NODE, flash)  # a power cycle: only stored values survive

@@ -39,9 +39,9 @@ class StepMetrics:
         Frequency the residual oscillation was measured at, Hz.
     recovery_s : float
         Time from the step until the response, averaged over one resonance period,
-        stays within the band of its final value (speed step: 5 % of the step; load
-        step: 10 % of the dip, at least 4x the noise), s. ``nan`` when it never
-        settles within the capture.
+        stays within a band (speed step: 5 % of the step around the final value; load
+        step: 10 % of the dip, at least 4x the noise, around the speed before the
+        step), s. ``nan`` when it does not within the capture.
     """
 
     step_size: float
@@ -89,18 +89,19 @@ def tone_amplitude(values: ArrayLike, sample_period_s: float, freq_hz: float) ->
 
 def _recovery_s(
     after: NDArray[np.float64],
-    final: float,
+    target: float,
     band: float,
     sample_period_s: float,
     resonance_hz: float,
 ) -> float:
-    """Time until the response, averaged over one resonance period, stays within ``band``."""
+    """Time until the response, averaged over one resonance period, stays within ``band``
+    of ``target``."""
     n_avg = max(1, round(1.0 / (resonance_hz * sample_period_s))) if resonance_hz > 0 else 1
     if after.size < n_avg + 1 or not band > 0.0:
         return math.nan
     # A centred moving average removes the resonance and most sensor noise.
     smooth = np.convolve(after, np.ones(n_avg) / n_avg, mode="valid")
-    outside = np.nonzero(~(np.abs(smooth - final) <= band))[0]
+    outside = np.nonzero(~(np.abs(smooth - target) <= band))[0]
     if outside.size == 0:
         return 0.0
     last = int(outside[-1]) + 1
@@ -158,10 +159,11 @@ def step_metrics(
         # A speed that did not follow the step has no meaningful overshoot ratio.
         followed = change * direction >= 0.5 * size
         overshoot = max(0.0, peak) / abs(change) if followed else math.nan
-        band = 0.05 * size
+        band, target = 0.05 * size, final
     else:
         overshoot = math.nan
-        band = max(0.1 * deviation, 4.0 * noise)
+        # The reference did not change: recovered means back at the speed before.
+        band, target = max(0.1 * deviation, 4.0 * noise), initial
     start = step_index + round(settle_s / sample_period_s)
     stop = start + round(tail_s / sample_period_s)
     residual = tone_amplitude(y[start:stop], sample_period_s, resonance_hz)
@@ -172,7 +174,7 @@ def step_metrics(
         residual_amplitude=residual,
         peak_deviation=deviation,
         resonance_hz=resonance_hz,
-        recovery_s=_recovery_s(after, final, band, sample_period_s, resonance_hz),
+        recovery_s=_recovery_s(after, target, band, sample_period_s, resonance_hz),
     )
 
 
