@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+import subprocess
+from pathlib import Path
 from typing import Any
 
 import can
@@ -47,6 +51,100 @@ def resolve_bus_config(
     return config
 
 
+#: ``flags`` bit of a network interface that is up (linux/if.h).
+IFF_UP = 0x1
+SYSFS_NET = Path("/sys/class/net")
+
+
+def socketcan_link(channel: str) -> tuple[int | None, str | None]:
+    """Bit rate (bit/s) and controller state of a SocketCAN interface, from iproute2.
+
+    ``(None, None)`` for a virtual interface (vcan has neither) or when ``ip``
+    cannot tell (not installed).
+    """
+    ip = shutil.which("ip") or next(
+        (p for p in ("/usr/sbin/ip", "/sbin/ip") if Path(p).exists()), None
+    )
+    if ip is None:
+        return None, None
+    try:
+        out = subprocess.run(
+            [ip, "-details", "-json", "link", "show", "dev", channel],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout
+        return parse_ip_link(out)
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return None, None
+
+
+def parse_ip_link(ip_json: str) -> tuple[int | None, str | None]:
+    """Bit rate (bit/s) and state (``ERROR-ACTIVE``, ``BUS-OFF``, ...) in ``ip -details
+    -json link show`` output; ``None`` for what a (virtual) interface does not have.
+
+    Raises
+    ------
+    ValueError
+        Not the JSON ``ip`` prints.
+    """
+    links = json.loads(ip_json)
+    if not isinstance(links, list) or not links or not isinstance(links[0], dict):
+        raise ValueError("no link in ip's output")
+    info = links[0].get("linkinfo", {})
+    if info.get("info_kind") != "can":
+        return None, None
+    data = info.get("info_data", {})
+    rate = data.get("bittiming", {}).get("bitrate")
+    state = data.get("state")
+    return (int(rate) if rate else None), (str(state) if state else None)
+
+
+def check_socketcan(channel: str, bitrate: int | None, sysfs: Path = SYSFS_NET) -> None:
+    """Refuse a SocketCAN interface that cannot work as asked.
+
+    python-can opens a socket on an interface that is down (every send then fails
+    with "Network is down") and ignores ``bitrate`` on SocketCAN, which is set
+    outside python-can with iproute2: say so before any frame is sent.
+
+    Raises
+    ------
+    BusError
+        No such interface, not a CAN interface, down, bus-off, or at another bit rate.
+    """
+    dev = sysfs / channel
+    if not dev.exists():
+        raise BusError(
+            f"no SocketCAN interface {channel!r} (ip link shows the interfaces; a virtual "
+            f"one: ip link add dev {channel} type vcan && ip link set {channel} up)"
+        )
+    try:
+        # ARPHRD_CAN (linux/if_arp.h)
+        if int((dev / "type").read_text()) != 280:
+            raise BusError(f"network interface {channel!r} is not a CAN interface")
+        up = int((dev / "flags").read_text(), 16) & IFF_UP
+    except (OSError, ValueError):
+        return  # sysfs unreadable: leave it to the socket
+    set_hint = f"ip link set {channel} up"
+    if bitrate:
+        set_hint = f"ip link set {channel} type can bitrate {bitrate} && {set_hint}"
+    if not up:
+        raise BusError(f"SocketCAN interface {channel} is down: {set_hint}")
+    actual, state = socketcan_link(channel)
+    if state == "BUS-OFF":
+        raise BusError(
+            f"SocketCAN interface {channel} is bus-off (check wiring, termination and bit "
+            f"rate; restart: ip link set {channel} type can restart)"
+        )
+    if bitrate and actual is not None and actual != bitrate:
+        raise BusError(
+            f"SocketCAN interface {channel} runs at {actual} bit/s, not {bitrate}: "
+            f"the bit rate is set outside python-can (ip link set {channel} down && "
+            f"{set_hint})"
+        )
+
+
 def describe(config: dict[str, Any]) -> str:
     """``interface=... channel=...`` for messages."""
     text = f"interface={config.get('interface')} channel={config.get('channel')}"
@@ -77,6 +175,8 @@ def open_bus(
     """
     config = resolve_bus_config(interface, channel, bitrate)
     config.update(extra)
+    if config["interface"] == "socketcan":
+        check_socketcan(str(config["channel"]), config.get("bitrate"))
     try:
         return can.Bus(**config)
     except Exception as exc:  # interfaces raise anything from CanError to OSError

@@ -14,7 +14,8 @@ sim=False, sim_plant=None, sim_state_file=None, listeners=(), timeout_s=2.0)``
     bus comes from :func:`drivers.bus.open_bus` (fixed-period timing). Profile
     default: ``virtual`` with ``sim``, else ``generic-cia402``.
 ``connect_drive(bus, *, node=1, profile=None, listeners=(), timeout_s=2.0,
-lockstep=False, channel_label=None, request_heartbeat=True, own_echo=False)``
+lockstep=False, channel_label=None, request_heartbeat=True, own_echo=False,
+sdo_timeout_s=None)``
     The same on a bus the caller opened and keeps (tests, tools).
 ``Drive``
     ``identity`` (:class:`Identity`), ``profile``, ``node_id``, ``channel_label``,

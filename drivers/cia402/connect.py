@@ -15,13 +15,37 @@ import canopen
 from drivers.bus import open_bus, resolve_bus_config
 from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
+from drivers.errors import BusError, DriveError, ProfileError
 from drivers.profile import Profile, load_profile
+
+#: Bus-off bit in an error frame's CAN id (linux/can/error.h CAN_ERR_BUSOFF).
+CAN_ERR_BUSOFF = 0x40
+#: SDO response timeout on SocketCAN, s (canopen's 0.3 s is short for a busy drive,
+#: e.g. the virtual one on vcan under software emulation, rebuilding its PDO maps).
+SOCKETCAN_SDO_TIMEOUT_S = 1.0
+
+
+class _BusOffWatch(can.Listener):
+    """Notes a bus-off error frame (SocketCAN reports controller errors as frames)."""
+
+    def __init__(self) -> None:
+        self.bus_off = False
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
+            self.bus_off = True
 
 
 def _build_network(
-    bus: can.BusABC, listeners: Sequence[can.Listener], node_id: int, own_echo: bool
+    bus: can.BusABC,
+    listeners: Sequence[can.Listener],
+    node_id: int,
+    own_echo: bool,
+    watch: _BusOffWatch,
 ) -> canopen.Network:
     network = canopen.Network(bus)
+    # canopen drops error frames: without this a bus-off shows only as a silent node.
+    network.listeners.append(watch)  # type: ignore[arg-type]
     # The notifier's receive timeout bounds how long disconnecting takes (default 1 s).
     network.NOTIFIER_CYCLE = 0.05
     if listeners and own_echo:
@@ -75,6 +99,22 @@ def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None
     bus.send = send  # type: ignore[method-assign]
 
 
+def node_filters(node: int) -> list[dict[str, int | bool]]:
+    """python-can receive filters for the link to ``node``: its frames, NMT, SYNC, host heartbeat.
+
+    Applied in the kernel on SocketCAN, so other nodes' traffic on a busy bus
+    never reaches Python (nor the run file). Error frames pass regardless.
+    """
+    return [
+        # EMCY, TPDOs, RPDOs, SDO both ways, heartbeat of this node: the node id is the low 7 bits
+        {"can_id": node, "can_mask": 0x07F, "extended": False},
+        {"can_id": 0x000, "can_mask": 0x7FF, "extended": False},  # NMT
+        {"can_id": 0x080, "can_mask": 0x7FF, "extended": False},  # SYNC
+        # the host's own heartbeat (host id 127, or 126 next to a node 127), echoed back
+        {"can_id": 0x77E, "can_mask": 0x7FE, "extended": False},
+    ]
+
+
 @contextlib.contextmanager
 def connect_drive(
     bus: can.BusABC,
@@ -87,21 +127,27 @@ def connect_drive(
     channel_label: str | None = None,
     request_heartbeat: bool = True,
     own_echo: bool = False,
+    sdo_timeout_s: float | None = None,
 ) -> Iterator[Drive]:
     """Connect to the drive ``node`` on an open bus and yield a :class:`Drive`.
 
     The bus is not shut down on exit (the caller opened it). See :func:`open_drive`;
     ``request_heartbeat=False`` leaves a drive that sends no heartbeat (0x1017 = 0) so.
     ``own_echo=True`` says the bus returns the host's own frames (opened with
-    ``receive_own_messages=True``): experiments then count SYNCs.
+    ``receive_own_messages=True``): experiments then count SYNCs. A drive error
+    after a bus-off error frame is raised as :class:`BusError` naming the bus-off.
+    ``sdo_timeout_s`` replaces canopen's SDO response timeout (0.3 s), s.
     """
     prof = profile if isinstance(profile, Profile) else load_profile(profile)
     label = channel_label or f"{bus.channel_info}"
-    network = _build_network(bus, listeners, node, own_echo)
+    watch = _BusOffWatch()
+    network = _build_network(bus, listeners, node, own_echo, watch)
     network.connect()
     drive: Drive | None = None
     try:
         remote = canopen.RemoteNode(node, build_object_dictionary(prof))
+        if sdo_timeout_s is not None:
+            remote.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
         network.add_node(remote)
         drive = Drive(
             network,
@@ -115,6 +161,10 @@ def connect_drive(
         )
         drive.start_heartbeat()
         yield drive
+    except DriveError as exc:
+        if watch.bus_off and not isinstance(exc, (BusError, ProfileError)):
+            raise BusError(f"the CAN controller went bus-off on {label}: {exc}") from exc
+        raise
     finally:
         if drive is not None:
             drive.close()
@@ -180,12 +230,16 @@ def open_drive(
             yield drive
         return
     config = resolve_bus_config(interface, channel, bitrate)
-    # python-can-remote runs periodic SYNC in its server: only an echo of our own
-    # frames tells the host when each SYNC went out.
-    own_echo = config["interface"] == "remote"
-    bus = open_bus(
-        interface, channel, bitrate, **({"receive_own_messages": True} if own_echo else {})
-    )
+    # python-can-remote runs periodic SYNC in its server, SocketCAN in the kernel
+    # (BCM): only an echo of our own frames tells the host when each SYNC went out.
+    # On SocketCAN the BCM's SYNCs come back to the host's socket anyway, and every
+    # frame sent on this machine is flagged local (is_rx False): with our own frames
+    # echoed too, every frame is recorded once, kernel-stamped, its direction by COB-ID.
+    own_echo = config["interface"] in ("remote", "socketcan")
+    extra: dict[str, object] = {"receive_own_messages": True} if own_echo else {}
+    if config["interface"] == "socketcan":
+        extra["can_filters"] = node_filters(node)
+    bus = open_bus(interface, channel, bitrate, **extra)
     label = f"{config['interface']} channel {config.get('channel')}"
     try:
         with connect_drive(
@@ -201,6 +255,7 @@ def open_drive(
             # a remote bus the drive is not asked for a heartbeat.
             request_heartbeat=config["interface"] != "remote",
             own_echo=own_echo,
+            sdo_timeout_s=SOCKETCAN_SDO_TIMEOUT_S if config["interface"] == "socketcan" else None,
         ) as drive:
             yield drive
     finally:

@@ -2,6 +2,7 @@
 
 Runs only when ``SERVOTUNE_TEST_CAN`` names a channel, as python-can's own
 socketcan tests do; this machine has no kernel CAN, so it skips here.
+``tests/vm/run-vcan.sh`` runs it in a VM with vcan0 (see tests/vm/vcan-e2e.sh).
 """
 
 from __future__ import annotations
@@ -20,6 +21,10 @@ from tests.processes import stop
 from tuner.cli import run
 
 CHANNEL = os.environ.get("SERVOTUNE_TEST_CAN")
+#: Communication cycle (SYNC period) to set first, s; the drive's default (1 ms) if unset.
+CYCLE_S = os.environ.get("SERVOTUNE_TEST_CAN_CYCLE_S")
+#: Plant file of the virtual drive; its default (the paper's bench) if unset.
+PLANT = os.environ.get("SERVOTUNE_TEST_CAN_PLANT")
 NODE = 4
 
 pytestmark = pytest.mark.skipif(
@@ -44,6 +49,7 @@ def sim_on_socketcan(tmp_path: Path) -> Iterator[str]:
             str(NODE),
             "--state-file",
             str(tmp_path / "flash.json"),
+            *(["--plant", PLANT] if PLANT else []),
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -52,6 +58,12 @@ def sim_on_socketcan(tmp_path: Path) -> Iterator[str]:
     assert proc.stdout is not None
     assert "servotune sim: node" in proc.stdout.readline()
     try:
+        if CYCLE_S:  # a slower SYNC where the machine cannot keep up (the VM, software-emulated)
+            with open_drive(
+                interface="socketcan", channel=CHANNEL, node=NODE, profile="virtual"
+            ) as drive:
+                drive.write("cycle_period_s", float(CYCLE_S))
+                drive.store_parameters()
         yield CHANNEL
     finally:
         stop(proc)

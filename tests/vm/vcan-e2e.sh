@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# The SocketCAN end-to-end run, inside the VM (tests/vm/run-vcan.sh tests/vm/vcan-e2e.sh):
+# the virtual drive as its own process on vcan0, identify / apply --store / verify /
+# status as separate processes, candump logging the bus all along; then
+# tests/drivers/test_socketcan.py and the comparison of candump's log with the run
+# files (tests/vm/test_candump_matches.py). Exit code: the first failure's.
+set -uo pipefail
+set -m # background jobs in their own process groups: Ctrl-C/SIGINT reaches them only when sent
+channel="${SERVOTUNE_TEST_CAN:?run this inside tests/vm/run-vcan.sh (SERVOTUNE_TEST_CAN unset)}"
+work="$(mktemp -d "${TMPDIR:-/tmp}/vcan-e2e.XXXXXX")"
+runs="$work/runs"
+bus=(-i socketcan -c "$channel" -n 1)
+rc=0
+step() { # step NAME CMD...: run, time it, remember the first failure
+  local name="$1" start=$SECONDS code
+  shift
+  echo "== $name: $*"
+  "$@"
+  code=$?
+  echo "== $name: exit $code after $((SECONDS - start)) s"
+  if [ "$code" -ne 0 ] && [ "$rc" -eq 0 ]; then rc=$code; fi
+  return "$code"
+}
+
+candump -L "$channel" >"$work/candump.log" &
+candump_pid=$!
+# Software emulation cannot keep a 1 kHz SYNC (it loses about 1 % of the cycles, the
+# commands' limit): the belt drive (40 Hz resonance) at a 4 ms communication cycle
+# (125 Hz Nyquist) keeps the identification meaningful; the drive's own control loop
+# still runs at 125 us.
+plant="${SERVOTUNE_E2E_PLANT:-drivers/virtual/plants/belt.toml}"
+cycle_s="${SERVOTUNE_E2E_CYCLE_S:-0.004}"
+servotune sim "${bus[@]}" --plant "$plant" --state-file "$work/drive.json" >"$work/sim.log" 2>&1 &
+sim_pid=$!
+# The sim prints its first line once its node is on the bus (imports take a while here).
+for _ in $(seq 1 300); do
+  grep -q "servotune sim: node" "$work/sim.log" && break
+  kill -0 "$sim_pid" 2>/dev/null || break
+  sleep 1
+done
+if ! grep -q "servotune sim: node" "$work/sim.log"; then
+  echo "vcan-e2e: the virtual drive did not start:"
+  cat "$work/sim.log"
+  exit 1
+fi
+
+# The SYNC period, written over the bus and stored, as one would set a real drive's 0x1006.
+step cycle python - "$channel" "$cycle_s" <<'PY'
+import sys
+
+from drivers.cia402 import open_drive
+
+with open_drive(interface="socketcan", channel=sys.argv[1], node=1, profile="virtual") as drive:
+    drive.write("cycle_period_s", float(sys.argv[2]))
+    drive.store_parameters()
+    print(f"SYNC period {drive.sample_period_s * 1e3:g} ms, stored")
+PY
+
+export SERVOTUNE_ARCHIVE="$runs"
+step identify servotune identify "${bus[@]}" --profile virtual --duration "${SERVOTUNE_E2E_DURATION_S:-2}"
+step apply servotune apply "${bus[@]}" --profile virtual --store
+step verify servotune verify "${bus[@]}" --profile virtual
+step status servotune status "${bus[@]}" --profile virtual
+
+kill -INT "$sim_pid"
+wait "$sim_pid"
+sim_rc=$?
+echo "== sim: exit $sim_rc; its output:"
+cat "$work/sim.log"
+if [ "$sim_rc" -ne 0 ] && [ "$rc" -eq 0 ]; then rc=$sim_rc; fi
+sleep 0.2 # candump's last frames
+kill -INT "$candump_pid"
+wait "$candump_pid"
+echo "== candump: $(wc -l <"$work/candump.log") frames"
+
+step pytest env SERVOTUNE_CANDUMP_LOG="$work/candump.log" SERVOTUNE_CANDUMP_RUNS="$runs" \
+  SERVOTUNE_TEST_CAN_CYCLE_S="$cycle_s" SERVOTUNE_TEST_CAN_PLANT="$plant" \
+  python -m pytest -q -p no:cacheprovider -o addopts=-ra --basetemp="$work/pytest" \
+  tests/vm/test_candump_matches.py tests/drivers/test_socketcan.py
+if [ -n "${SERVOTUNE_VM_KEEP_DIR:-}" ]; then # run-vcan.sh copies it out (SERVOTUNE_VM_KEEP)
+  cp -r "$work" "$SERVOTUNE_VM_KEEP_DIR/" || true
+fi
+echo "vcan-e2e: exit $rc"
+exit "$rc"
