@@ -7,10 +7,14 @@ Over SocketCAN every frame reaches the host's socket and candump's with one
 kernel time stamp, so within each run's span the two must agree frame for
 frame: a frame missing from the run means the host dropped it, an extra one
 means the run recorded something that never was on the bus.
+
+``SERVOTUNE_CANDUMP_LOG=log SERVOTUNE_CANDUMP_RUNS=dir pytest tests/vm`` also
+checks a kept log and archive afterwards (``SERVOTUNE_VM_KEEP``, run-vcan.sh).
 """
 
 from __future__ import annotations
 
+import collections
 import os
 from pathlib import Path
 
@@ -62,6 +66,13 @@ def test_every_command_left_a_complete_run(run_paths: list[Path]) -> None:
     assert all(read_run(p).status == "ok" for p in run_paths)
 
 
+def _by_key(frames: list[can.Message]) -> dict[tuple[int, bool, bool, bytes], list[float]]:
+    out: dict[tuple[int, bool, bool, bytes], list[float]] = collections.defaultdict(list)
+    for m in frames:
+        out[_key(m)].append(m.timestamp)
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def test_run_frames_are_the_frames_candump_saw(
     candump: list[can.Message], run_paths: list[Path]
 ) -> None:
@@ -69,13 +80,22 @@ def test_run_frames_are_the_frames_candump_saw(
         run = read_run(path, frames=True)
         frames = run.frames
         assert frames, f"{run.name} holds no frames"
-        t0, t1 = frames[0].timestamp, frames[-1].timestamp
+        # Arrival order is not time order: with two CPUs the kernel may hand the host its
+        # own echoed request after the drive's answer. Compare by time stamp instead.
+        t0 = min(m.timestamp for m in frames)
+        t1 = max(m.timestamp for m in frames)
         seen = [
             m for m in candump if t0 - STAMP_TOLERANCE_S <= m.timestamp <= t1 + STAMP_TOLERANCE_S
         ]
-        assert [_key(m) for m in frames] == [_key(m) for m in seen], run.name
-        worst_s = max(abs(a.timestamp - b.timestamp) for a, b in zip(frames, seen, strict=True))
+        ours, theirs = _by_key(frames), _by_key(seen)
+        missing = {k: len(v) - len(ours.get(k, [])) for k, v in theirs.items()}
+        extra = {k: len(v) - len(theirs.get(k, [])) for k, v in ours.items()}
+        assert not {k: n for k, n in missing.items() if n > 0}, f"{run.name}: not recorded"
+        assert not {k: n for k, n in extra.items() if n > 0}, f"{run.name}: never on the bus"
+        # The same kernel time stamp on both sockets, frame for frame.
+        worst_s = max(abs(a - b) for k in ours for a, b in zip(ours[k], theirs[k], strict=True))
         assert worst_s <= STAMP_TOLERANCE_S, f"{run.name}: time stamps {worst_s:.2e} s apart"
+        assert len(frames) == len(seen)
 
 
 def test_directions_follow_the_cob_ids(run_paths: list[Path]) -> None:
