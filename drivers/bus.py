@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import socket
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,13 @@ def resolve_bus_config(
         )
     return config
 
+
+#: Receive buffer asked for on a SocketCAN socket, bytes: the kernel's default
+#: (rmem_default, about 200 kB, some 300 frames) overflows within a fraction of a
+#: second when Python is busy, and the lost frames are lost cycles.
+SOCKETCAN_RCVBUF_BYTES = 8 * 1024 * 1024
+#: SO_RCVBUFFORCE (asm-generic/socket.h): past net.core.rmem_max, for root.
+SO_RCVBUFFORCE = 33
 
 #: ``flags`` bit of a network interface that is up (linux/if.h).
 IFF_UP = 0x1
@@ -178,7 +186,28 @@ def open_bus(
     if config["interface"] == "socketcan":
         check_socketcan(str(config["channel"]), config.get("bitrate"))
     try:
-        return can.Bus(**config)
+        bus = can.Bus(**config)
     except Exception as exc:  # interfaces raise anything from CanError to OSError
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise BusError(f"cannot open CAN bus ({describe(config)}): {reason}") from None
+    if config["interface"] == "socketcan":
+        grow_receive_buffer(bus)
+    return bus
+
+
+def grow_receive_buffer(bus: can.BusABC, size_bytes: int = SOCKETCAN_RCVBUF_BYTES) -> int:
+    """Enlarge a SocketCAN bus's socket receive buffer; return the size the kernel granted.
+
+    Root may go past ``net.core.rmem_max`` (SO_RCVBUFFORCE); others get at most that.
+    A bus without a socket is left as it is (returns 0).
+    """
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return 0
+    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size_bytes)
+            break
+        except OSError:
+            continue  # not permitted: the capped option next
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))

@@ -8,6 +8,7 @@ socketcan tests do; this machine has no kernel CAN, so it skips here.
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.bus import SOCKETCAN_RCVBUF_BYTES
 from drivers.cia402 import open_drive
 from tests.processes import stop
 from tuner.cli import run
@@ -74,6 +76,9 @@ def test_fixed_period_experiment_over_socketcan(sim_on_socketcan: str) -> None:
         interface="socketcan", channel=sim_on_socketcan, node=NODE, profile="virtual"
     ) as drive:
         assert drive.identity.device_type & 0xFFFF == 402
+        # room for seconds of frames while Python is busy (the default holds some 300)
+        sock = drive.network.bus.socket  # type: ignore[union-attr]
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= SOCKETCAN_RCVBUF_BYTES
         with drive.experiment("velocity") as ex:
             capture = ex.run(target_velocity_rad_s=np.full(1000, 2.0))
     assert capture.lost_fraction < 0.01

@@ -8,13 +8,14 @@ code runs for real on vcan0 in the VM (tests/vm/vcan-e2e.sh).
 from __future__ import annotations
 
 import json
+import socket
 import time
 from pathlib import Path
 
 import can
 import pytest
 
-from drivers.bus import check_socketcan, open_bus, parse_ip_link
+from drivers.bus import check_socketcan, grow_receive_buffer, open_bus, parse_ip_link
 from drivers.cia402.connect import CAN_ERR_BUSOFF, node_filters
 from drivers.errors import BusError, DriveError
 from tests.drivers.conftest import owned_sim
@@ -111,3 +112,19 @@ def test_without_bus_off_a_silent_drive_stays_a_drive_error(tmp_path: Path) -> N
         with pytest.raises(DriveError) as info:
             drive.read("cycle_period_s")
     assert not isinstance(info.value, BusError)
+
+
+def test_receive_buffer_is_grown_on_a_socket_bus() -> None:
+    class SocketBus:  # the attribute python-can's SocketcanBus has
+        def __init__(self) -> None:
+            self.socket, self.peer = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+    bus = SocketBus()
+    try:
+        before = bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        granted = grow_receive_buffer(bus, 4 * 1024 * 1024)  # type: ignore[arg-type]
+        assert granted > before
+        assert granted == bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    finally:
+        bus.socket.close()
+        bus.peer.close()
