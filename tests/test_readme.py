@@ -9,6 +9,8 @@ clone (the repository's top-level entries linked in, outputs kept out of the rep
   checks the command and that it finds them).
 * A block that starts background jobs (``&``) runs as one job-controlled script; its
   background jobs are ended when the block is done.
+* The VM lines (``bash tests/vm/...``: apt, then a qemu guest) run only with
+  ``SERVOTUNE_TEST_VM=1``; otherwise their scripts are checked to exist and parse.
 """
 
 from __future__ import annotations
@@ -155,6 +157,11 @@ def run_line(line: str, workdir: Path, env: dict[str, str]) -> str | None:
             assert re.search(r"^\s*pytest\s*$", (ROOT / ".ci" / "run").read_text(), re.M), (
                 ".ci/run must run the README's test command `pytest`"
             )
+        elif part.startswith("bash tests/vm/") and not os.environ.get("SERVOTUNE_TEST_VM"):
+            script = ROOT / shlex.split(part)[1]
+            assert script.is_file(), f"README runs {script}, which does not exist"
+            syntax = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+            assert syntax.returncode == 0, f"{script}: {syntax.stderr}"
         elif part.startswith("pytest tests/benchmarks"):
             rest.append(part + " --collect-only -q -p no:cacheprovider")
         else:
