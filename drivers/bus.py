@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import socket
@@ -211,3 +212,16 @@ def grow_receive_buffer(bus: can.BusABC, size_bytes: int = SOCKETCAN_RCVBUF_BYTE
         except OSError:
             continue  # not permitted: the capped option next
     return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+
+def shutdown_quietly(bus: can.BusABC) -> None:
+    """Shut a bus down; a bus whose connection is already gone is let go without noise.
+
+    A failed ``shutdown()`` (a python-can-remote server that died) would be retried,
+    and warned about, when the object is collected; mark it shut so it is not.
+    """
+    try:
+        bus.shutdown()
+    except Exception:  # whatever the interface raises: it is gone either way
+        with contextlib.suppress(AttributeError):
+            bus._is_shutdown = True  # python-can's own flag, checked in __del__

@@ -12,10 +12,10 @@ from pathlib import Path
 import can
 import canopen
 
-from drivers.bus import open_bus, resolve_bus_config
+from drivers.bus import open_bus, resolve_bus_config, shutdown_quietly
 from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
-from drivers.errors import BusError, DriveError, ProfileError
+from drivers.errors import BusError, DriveError, DriveStateUnknownError, ProfileError
 from drivers.profile import Profile, load_profile
 
 #: Bus-off bit in an error frame's CAN id (linux/can/error.h CAN_ERR_BUSOFF).
@@ -26,14 +26,23 @@ SOCKETCAN_SDO_TIMEOUT_S = 1.0
 
 
 class _BusOffWatch(can.Listener):
-    """Notes a bus-off error frame (SocketCAN reports controller errors as frames)."""
+    """Notes a bus-off error frame (SocketCAN reports controller errors as frames) and a
+    receive thread that failed (the bus itself gone: a dead bus server, an interface down)."""
 
     def __init__(self) -> None:
         self.bus_off = False
+        self.lost: Exception | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
         if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
             self.bus_off = True
+
+    def on_error(self, exc: Exception) -> None:
+        # Handled here, python-can's receive thread logs instead of dying with a traceback;
+        # it retries at once, so do not let it spin.
+        if self.lost is None:
+            self.lost = exc
+        time.sleep(0.05)
 
 
 def _build_network(
@@ -164,6 +173,10 @@ def connect_drive(
     except DriveError as exc:
         if watch.bus_off and not isinstance(exc, (BusError, ProfileError)):
             raise BusError(f"the CAN controller went bus-off on {label}: {exc}") from exc
+        if watch.lost is not None and not isinstance(exc, ProfileError):
+            lost = " ".join(str(watch.lost).split()) or type(watch.lost).__name__
+            kind = DriveStateUnknownError if isinstance(exc, DriveStateUnknownError) else BusError
+            raise kind(f"lost the CAN bus on {label} ({lost}): {exc}") from exc
         raise
     finally:
         if drive is not None:
@@ -259,8 +272,7 @@ def open_drive(
         ) as drive:
             yield drive
     finally:
-        with contextlib.suppress(Exception):
-            bus.shutdown()
+        shutdown_quietly(bus)
 
 
 @contextlib.contextmanager

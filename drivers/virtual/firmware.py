@@ -39,6 +39,7 @@ TORQUE_LIMIT_TRIP_S = 0.1
 ERR_OVERSPEED = 0x8400  # CiA 402: velocity speed controller (overspeed)
 ERR_TORQUE_LIMIT = 0x8311  # CiA 402: excess torque
 ERR_HEARTBEAT = 0x8130  # CiA 301: life guard / heartbeat error
+ERR_COMMUNICATION = 0x8100  # CiA 301: communication (the bus failed)
 ERR_PARAMETER = 0x6320  # CiA 301: parameter error (an unstable compensator diverged)
 #: A compensator output beyond this many torque limits has diverged (unstable K1..K5):
 #: trip long before the filter state overflows to inf/NaN.

@@ -48,7 +48,13 @@ from canopen.sdo import SdoAbortedError
 
 from drivers.errors import BusError, DriveError, DriveStateFileError
 from drivers.virtual import od as odmod
-from drivers.virtual.firmware import ERR_HEARTBEAT, MODE_CST, MODE_CSV, Firmware
+from drivers.virtual.firmware import (
+    ERR_COMMUNICATION,
+    ERR_HEARTBEAT,
+    MODE_CST,
+    MODE_CSV,
+    Firmware,
+)
 from drivers.virtual.plant import PlantConfig, default_plant, load_plant
 from drivers.virtual.state import Cia402StateMachine, State
 
@@ -136,6 +142,8 @@ class VirtualDrive:
         self._lock = threading.RLock()
         self._network: canopen.Network | None = None
         self._watchdog: threading.Thread | None = None
+        #: Why the bus failed under the node (``None`` while it works).
+        self.bus_error: Exception | None = None
         self._stop_event = threading.Event()
         self.sync_count = 0
         self._build()
@@ -285,6 +293,13 @@ class VirtualDrive:
     ) -> None:
         self.stop()
 
+    def on_bus_lost(self, exc: Exception) -> None:
+        """The bus failed under the node: remember why, and fault (torque off)."""
+        if self.bus_error is None:
+            self.bus_error = exc
+            logger.error("virtual drive: the bus failed: %s", exc)
+            self._fault(ERR_COMMUNICATION)
+
     # -- status for the CLI and tests ------------------------------------------------------------
     @property
     def nmt_state(self) -> str:
@@ -313,9 +328,9 @@ class VirtualDrive:
         if can_id == self._sync_cob_id:
             try:
                 self._on_sync()
-            except Exception:
+            except Exception as exc:
                 # Half a cycle done: the drive cannot know what it applied. Torque off.
-                logger.exception("virtual drive: SYNC handling failed; faulting the drive")
+                _log_failure("SYNC handling failed; faulting the drive", exc)
                 with self._lock:
                     self._fault(ERR_INTERNAL_SOFTWARE)
         elif can_id == self._hb_cob_id:
@@ -427,9 +442,9 @@ class VirtualDrive:
             try:
                 self._watch_once()
                 failures = 0
-            except Exception:
+            except Exception as exc:
                 failures += 1
-                logger.exception("virtual drive: heartbeat watchdog round failed")
+                _log_failure("heartbeat watchdog round failed", exc)
                 if failures >= WATCHDOG_MAX_FAILURES:
                     # Watching no longer works: a drive that cannot watch its host stops.
                     with contextlib.suppress(Exception), self._lock:
@@ -455,8 +470,8 @@ class VirtualDrive:
         self._error_code = code
         try:
             self._emcy(code)
-        except Exception:  # the state is what counts; the host reads 0x603F
-            logger.exception("virtual drive: EMCY 0x%04X could not be sent", code)
+        except Exception as exc:  # the state is what counts; the host reads 0x603F
+            logger.error("virtual drive: EMCY 0x%04X could not be sent: %s", code, exc)
 
     def _emcy(self, code: int) -> None:
         if self._network is not None:
@@ -716,6 +731,13 @@ def _wrap_i32(value: float) -> int:
     return (n + 2**31) % 2**32 - 2**31
 
 
+def _log_failure(what: str, exc: Exception) -> None:
+    """One line for a failure the drive survives; the traceback only when debugging."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    logger.error("virtual drive: %s: %s", what, text)
+    logger.debug("virtual drive: %s", what, exc_info=exc)
+
+
 class _Listener(can.Listener):
     """Feeds every received frame to the drive before canopen sees it."""
 
@@ -725,8 +747,14 @@ class _Listener(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         try:
             self._drive.on_message(msg)
-        except Exception:  # an exception here would end the notifier thread: the node dies
-            logger.exception("virtual drive: frame 0x%X not handled", msg.arbitration_id)
+        except Exception as exc:  # an exception here would end the notifier thread
+            _log_failure(f"frame 0x{msg.arbitration_id:X} not handled", exc)
+
+    def on_error(self, exc: Exception) -> None:
+        # The bus itself failed (a bus server gone, an interface down): the receive
+        # thread keeps trying; note it once and stop sending torque.
+        self._drive.on_bus_lost(exc)
+        time.sleep(NOTIFIER_CYCLE_S)  # the receive thread retries at once: do not spin
 
     def stop(self) -> None:
         """Nothing to release."""

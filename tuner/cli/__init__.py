@@ -10,6 +10,7 @@ import os
 # BLAS makes each of them many times slower. Set before numpy is first imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import logging
 import signal
 import sys
 import traceback
@@ -64,6 +65,11 @@ def run(argv: Sequence[str] | None = None, group: click.Group = cli) -> int:
     """Run the command line and return its exit code instead of exiting."""
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args or bool(os.environ.get("SERVOTUNE_DEBUG"))
+    if not debug:
+        # The CAN libraries log what our one-line error says again ("Transfer aborted by
+        # client", "An error has caused receiving of messages to stop"): keep stderr to it.
+        for name in ("can", "canopen", "can_remote"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
     try:
         result = group.main(args=args, prog_name="servotune", standalone_mode=False)
     except click.exceptions.Exit as exc:

@@ -16,7 +16,7 @@ from types import FrameType
 
 import click
 
-from drivers.bus import NO_BUS_MESSAGE, open_bus
+from drivers.bus import NO_BUS_MESSAGE, open_bus, shutdown_quietly
 from drivers.errors import BusError
 from drivers.virtual.node import VirtualDrive
 from drivers.virtual.plant import default_plant, load_plant
@@ -86,6 +86,11 @@ def sim(
                 )
                 shown = ""
                 while True:
+                    if drive.bus_error is not None:
+                        raise BusError(
+                            f"node {node}: lost the CAN bus ({drive.bus_error}); the drive "
+                            "faulted (torque off)"
+                        )
                     status = f"NMT {drive.nmt_state}, CiA 402 {drive.state.name}"
                     if status != shown:
                         click.echo(f"node {node}: {status}")
@@ -94,6 +99,6 @@ def sim(
             except KeyboardInterrupt:
                 click.echo(f"node {node}: stopped after {drive.time_s:.3f} s simulated")
     finally:
-        bus.shutdown()
+        shutdown_quietly(bus)
     # Only a signal ends it: the exit code says "interrupted", as for every command.
     return EXIT_INTERRUPTED
