@@ -21,7 +21,7 @@ import canopen
 import pytest
 
 from drivers.virtual.node import EDS_PATH, VirtualDrive
-from tests.virtual.test_cmd_sim import free_port, stop, wait_for_port
+from tests.processes import free_port, stop, wait_port
 
 NODE_ID = 1
 TPDOS = (0x180 + NODE_ID, 0x280 + NODE_ID)
@@ -133,7 +133,7 @@ def test_realtime_across_processes() -> None:
     sim = None
     raw = network = None
     try:
-        wait_for_port(port)
+        wait_port(port)
         sim = subprocess.Popen(
             [sys.executable, "-m", "tuner", "sim", "-i", "remote", "-c", url, "-n", str(NODE_ID)],
             stdout=subprocess.PIPE,
