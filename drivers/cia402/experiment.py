@@ -77,6 +77,14 @@ TORQUE_OFF_STATES = ("SWITCH ON DISABLED", "FAULT")
 #: An axis slower than this is "at rest" for starting an experiment, rad/s (above
 #: a speed sensor's quantisation and noise, far below any excitation).
 REST_SPEED_RAD_S = 2.0
+#: Default bound of the torque demand, fraction of rated torque. The loop's own
+#: reaction adds to an injected torque (the sensitivity peak, 2..3 near the
+#: crossover), so the demand of an excitation at 5..10 % of rated reaches
+#: about three times that; the bound leaves it room without saturating.
+DEFAULT_TORQUE_FRACTION = 0.3
+#: The measured torque demand may exceed the clamp by this fraction (plus two
+#: per mille of rated torque, the resolution of 0x6074) before the host stops.
+TORQUE_CHECK_TOLERANCE = 0.02
 #: A run must move the axis at least this far for the speed/position scale check, rad.
 MIN_SCALE_CHECK_TRAVEL_RAD = 0.5
 
@@ -88,8 +96,11 @@ class SafetyLimits:
     Attributes
     ----------
     torque_nm : float or None
-        Torque offset and target torque are clamped to +-this, N m
-        (``None``: 10% of the drive's rated torque).
+        Bound of the torque demand, N m (``None``: :data:`DEFAULT_TORQUE_FRACTION`
+        of the drive's rated torque). The drive's max torque (0x6072) is set to
+        it for the experiment and restored afterwards, the host stops the
+        experiment when the measured demand is above it, and the torque offset
+        and target torque sent are clamped to it.
     speed_rad_s : float
         Largest measured speed magnitude allowed, rad/s (default 60 rad/s,
         about 570 r/min).
@@ -101,6 +112,12 @@ class SafetyLimits:
     torque_nm: float | None = None
     speed_rad_s: float = 60.0
     travel_rad: float | None = 20.0 * math.pi
+
+    def torque_clamp_nm(self, rated_torque_nm: float) -> float:
+        """The torque demand's bound for a drive of this rated torque, N m."""
+        if self.torque_nm is not None:
+            return float(self.torque_nm)
+        return DEFAULT_TORQUE_FRACTION * rated_torque_nm
 
     def __post_init__(self) -> None:
         # A NaN limit compares False with everything: every window check would pass.
@@ -187,6 +204,9 @@ class Experiment:
         self.max_lost_fraction = max_lost_fraction
         self.lockstep = lockstep
         self.torque_limit_nm = 0.0
+        #: Bound the host checks the measured torque demand against, N m (inf: none yet).
+        self.torque_check_nm = math.inf
+        self._max_torque_before: float | None = None
         self.sample_period_s = 0.0
         self._rx: list[_Pdo] = []
         self._tx: list[_Pdo] = []
@@ -220,10 +240,11 @@ class Experiment:
         """Configure the PDO mapping over SDO and zero the setpoints (drive still disabled)."""
         drive = self.drive
         rated = drive.rated_torque_nm
-        limit = self.limits.torque_nm if self.limits.torque_nm is not None else 0.1 * rated
+        limit = self.limits.torque_clamp_nm(rated)
         if limit < 0:
             raise ExperimentError(f"torque limit {limit} N m is negative")
         self.torque_limit_nm = limit
+        self._clamp_max_torque(limit, rated)
         self.sample_period_s = drive.sample_period_s
         if self.sample_period_s <= 0:
             raise ExperimentError(f"node {drive.node_id} reports a cycle period of 0 (0x1006)")
@@ -239,6 +260,36 @@ class Experiment:
         self._map(drive.node.tpdo, self._tx)
         drive.set_nmt("OPERATIONAL")
         self._send_setpoints((0.0,) * len(rx))
+
+    def _clamp_max_torque(self, limit_nm: float, rated_nm: float) -> None:
+        """Set the drive's max torque (0x6072) to the experiment's clamp (drive disabled).
+
+        The old value is kept for :meth:`shutdown`; the value the drive reads
+        back (rounded to its resolution) is what the host checks against.
+        """
+        drive = self.drive
+        applied_nm = limit_nm
+        if drive.has("max_torque_nm"):
+            before = drive.read("max_torque_nm")
+            self._max_torque_before = before
+            drive.write("max_torque_nm", limit_nm)
+            applied_nm = drive.read("max_torque_nm")
+        self.torque_check_nm = applied_nm * (1.0 + TORQUE_CHECK_TOLERANCE) + 2e-3 * rated_nm
+
+    def _restore_max_torque(self, errors: list[DriveError]) -> None:
+        """Put 0x6072 back as it was before the experiment (after the stop)."""
+        before, self._max_torque_before = self._max_torque_before, None
+        if before is None or any(isinstance(e, NodeNotFoundError) for e in errors):
+            return
+        try:
+            self.drive.write("max_torque_nm", before)
+        except DriveError as exc:
+            errors.append(
+                DriveError(
+                    f"the drive's max torque (0x6072) could not be restored to {before:.4g} N m "
+                    f"after the experiment: {exc}"
+                )
+            )
 
     def _setpoint_names(self) -> list[str]:
         """Every setpoint and offset the profile has (load torque only if mapped)."""
@@ -411,6 +462,14 @@ class Experiment:
         self._check_speed_scale(capture)
         return capture
 
+    def present_speed_rad_s(self) -> float:
+        """The axis's measured speed now (read over SDO), rad/s.
+
+        Where the next run's setpoints must start: after a run the drive holds
+        its last setpoints, so the axis may still turn.
+        """
+        return self.drive.read(self.drive.profile.signals["speed"])
+
     def _check_speed_scale(self, capture: Capture) -> None:
         """Refuse a run whose speed and position disagree: a profile scale is wrong.
 
@@ -495,6 +554,13 @@ class Experiment:
             raise DriveError(
                 f"drive node {self.drive.node_id} left OPERATION ENABLED at cycle {k} "
                 f"(now {state_from_statusword(sw)})"
+            )
+        demand = sample["torque_demand_nm"]
+        if abs(demand) > self.torque_check_nm:
+            raise SafetyAbortError(
+                f"torque demand {demand:.3g} N m above the experiment's clamp of "
+                f"{self.torque_limit_nm:.3g} N m at cycle {k} (the drive does not hold its max "
+                "torque 0x6072); quick stop"
             )
         speed = sample["speed_rad_s"]
         if abs(speed) > self.limits.speed_rad_s:
@@ -743,6 +809,7 @@ class Experiment:
         sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, SHUTDOWN_SDO_TIMEOUT_S)
         try:
             state = self._shutdown(errors)
+            self._restore_max_torque(errors)
         finally:
             sdo.RESPONSE_TIMEOUT = normal_timeout_s
         if state not in TORQUE_OFF_STATES:

@@ -7,15 +7,14 @@ from pathlib import Path
 
 import click
 
-from tuner.archive.reader import newest_run, read_run, resolve_run
+from tuner.archive.reader import resolve_run
 from tuner.cli.formatting import emit_json, emit_table, fmt
 from tuner.cli.options import archive_option, bus_options, design_options, json_option, store_option
-from tuner.commissioning.apply import run_apply, run_revert
+from tuner.commissioning.apply import newest_apply_run, read_apply_run, run_apply, run_revert
 from tuner.commissioning.identify import newest_identification
 from tuner.commissioning.options import BusOptions, DesignOptions
 from tuner.commissioning.results import ApplyResult, RevertResult
 from tuner.commissioning.run import drive_run
-from tuner.errors import InputError
 
 
 def show_apply(r: ApplyResult) -> None:
@@ -70,13 +69,9 @@ def apply(
     """Design the FIR or notch compensator and write it into the drive."""
     if revert:
         if from_run is not None:
-            source_path = resolve_run(archive, from_run)
+            apply_run = read_apply_run(resolve_run(archive, from_run))
         else:
-            source = newest_run(archive, node=bus.node, has_result="apply")
-            if source is None:
-                raise InputError(f"no apply run of node {bus.node} in {archive} to revert")
-            source_path = source.path
-        apply_run = read_run(source_path)
+            apply_run = newest_apply_run(archive, bus.node)
         with drive_run("apply", bus, archive, sys.argv) as (drive, run):
             reverted = run_revert(drive, run, apply_run)
             if store:

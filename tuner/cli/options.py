@@ -201,7 +201,7 @@ def identify_options(*, loop_options: bool = False) -> Callable[[F], F]:
             "--max-torque",
             type=_POSITIVE,
             metavar="NM",
-            help="Torque clamp of the experiment [10 % of rated].",
+            help="Bound of the torque demand (the drive's 0x6072 is set to it) [30 % of rated].",
         ),
         click.option(
             "--max-speed",

@@ -5,21 +5,27 @@ Every write is backed up into the run, read back, and restored on any failure.
 
 from __future__ import annotations
 
+import tempfile
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from drivers.cia402 import Drive
 from drivers.errors import ProfileError
-from tuner.archive import RunWriter
+from drivers.profile import COMPENSATOR_PARAMETERS
+from tuner.archive import Run, RunWriter, list_runs, read_run, recover_run
+from tuner.archive.reader import is_complete
 from tuner.commissioning import analysis
 from tuner.commissioning.drive_state import (
     active_compensator,
     compensator_writes,
     loop_structure,
+    ordered_writes,
     present_gains,
     restore_parameters,
     snapshot,
     write_parameters,
+    write_with_restore,
 )
 from tuner.commissioning.identify import design_interval
 from tuner.commissioning.options import DesignOptions, VerifyOptions
@@ -40,7 +46,7 @@ from tuner.design.compensators import (
 from tuner.design.gains import largest_gain_multiplier
 from tuner.design.loop import SpeedGains
 from tuner.design.margins import Bandwidth, bandwidth
-from tuner.errors import InputError
+from tuner.errors import ArchiveError, InputError
 
 #: Headroom the gain design keeps above the pass limits, so that a measurement's
 #: scatter does not turn a loop designed exactly onto the limit into a failure.
@@ -90,24 +96,22 @@ def run_apply(
         )
     backup = snapshot(drive)
     run.write_parameters("backup", backup, durable=True)  # on disk before the drive changes
-    # Switch the stage off while its coefficients change, so no half-written filter runs.
-    order = {
-        "compensator_type": 0.0,
-        **{k: v for k, v in wanted.items() if k != "compensator_type"},
-    }
-    order["compensator_type"] = float(wanted["compensator_type"])
+    # The bus order: stage off, coefficients, stage on last (see ordered_writes).
+    order = ordered_writes(wanted, backup)
     writes = []
-    for name, new in wanted.items():
+    value_now = dict(backup)
+    for name, new in order:
         param = drive.profile.parameter(name)
         writes.append(
             ParameterWrite(
                 name=name,
                 index=param.index,
                 subindex=param.subindex,
-                old=backup.get(name),
+                old=value_now.get(name),
                 new=float(new),
             )
         )
+        value_now[name] = float(new)
     result = ApplyResult(
         node=drive.node_id,
         run=run.name,
@@ -141,18 +145,69 @@ def run_apply(
     if dry_run:
         run.write_result("apply", result.as_dict())
         return result
-    try:
-        write_parameters(drive, order)
-        if store:
+    # Any failure (a refused write, a read-back mismatch, Ctrl-C) restores the backup.
+    write_with_restore(drive, order, backup)
+    if store:
+        try:
             drive.store_parameters()
-            result = replace(result, stored=True)
-    except BaseException:
-        # Any failure (a refused write, a read-back mismatch, Ctrl-C) restores the backup.
-        restore_parameters(drive, backup, list(wanted))
-        raise
+        except BaseException:
+            write_with_restore(drive, {n: backup[n] for n in wanted if n in backup}, backup)
+            raise
+        result = replace(result, stored=True)
     run.write_parameters("after", snapshot(drive))
     run.write_result("apply", result.as_dict())
     return result
+
+
+def read_apply_run(path: Path) -> Run:
+    """Read an apply run, also one that was killed (truncated) or did not finish.
+
+    A truncated file is read through a recovered copy in a temporary directory:
+    the parameter backup is written durably before apply changes the drive, so
+    it survives a kill.
+    """
+    path = Path(path)
+    if is_complete(path):
+        return read_run(path)
+    with tempfile.TemporaryDirectory(prefix="servotune-revert-") as tmp:
+        copy = recover_run(path, Path(tmp) / path.name)
+        run = read_run(copy)
+    run.path = path
+    return run
+
+
+def _changed_drive(run: Run) -> bool:
+    """True when ``run`` is an apply that may have written the drive (not a dry run)."""
+    if "revert" in run.results or not run.parameters.get("backup"):
+        return False  # reverts back up nothing; without a backup nothing was written
+    return not bool(run.results.get("apply", {}).get("dry_run", False))
+
+
+def newest_apply_run(archive: Path, node: int) -> Run:
+    """The newest apply (or tune) run of ``node`` that wrote the drive, whatever its end.
+
+    Runs that hold no parameter backup (dry runs, reverts, applies that failed
+    before writing) are passed over: they changed nothing. A newer apply run that
+    cannot be read at all is refused, never skipped for an older one.
+
+    Raises
+    ------
+    InputError
+        No such run, or the newest one's backup cannot be read.
+    """
+    for summary in reversed(list_runs(archive)):
+        if summary.node != node or summary.command not in ("apply", "tune"):
+            continue
+        try:
+            found = read_apply_run(summary.path)
+        except ArchiveError as exc:
+            raise InputError(
+                f"the newest apply run of node {node}, {summary.run} ({summary.result}), "
+                f"cannot be read ({exc}); not reverting an older one: give --from RUN"
+            ) from None
+        if _changed_drive(found):
+            return found
+    raise InputError(f"no apply run of node {node} in {archive} to revert")
 
 
 def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> RevertResult:
@@ -165,16 +220,21 @@ def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> RevertResult:
     if not backup:
         raise InputError(f"run {apply_run.name} holds no parameter backup")
     apply_result = apply_run.results.get("apply", {})
-    names = ApplyResult.written_names_of(apply_result) or list(backup)
-    run.write_parameters("before", snapshot(drive))
-    restore_parameters(drive, backup, names)
+    # A killed apply left no result: restore everything it may have touched.
+    names = ApplyResult.written_names_of(apply_result) or [
+        n for n in backup if n in COMPENSATOR_PARAMETERS or n in ("speed_kp", "speed_ki")
+    ]
+    before = snapshot(drive)
+    run.write_parameters("before", before, durable=True)
+    # The same safe order as apply; a failure restores what was there before the revert.
+    write_with_restore(drive, {n: backup[n] for n in dict.fromkeys(names) if n in backup}, before)
     after = snapshot(drive)
     run.write_parameters("after", after)
     result = RevertResult(
         node=drive.node_id,
         run=run.name,
         reverted=apply_run.name,
-        restored={n: backup[n] for n in names if n in backup},
+        restored={n: backup[n] for n in dict.fromkeys(names) if n in backup},
     )
     run.write_result("revert", result.as_dict())
     return result

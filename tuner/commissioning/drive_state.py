@@ -8,11 +8,11 @@ reads the virtual drive's plant.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Literal
 
 from drivers.cia402 import Drive
-from drivers.errors import ProfileError
+from drivers.errors import DriveError, ProfileError
 from drivers.profile import COMPENSATOR_PARAMETERS
 from tuner.design.compensators import (
     FirCompensator,
@@ -112,7 +112,11 @@ def active_compensator(drive: Drive, loop: LoopStructure) -> Compensator:
 
 
 def compensator_writes(comp: Compensator) -> dict[str, float]:
-    """Logical parameter values that put ``comp`` into the drive (type written last)."""
+    """Logical parameter values that put ``comp`` into the drive.
+
+    The mapping holds the values, not the bus order: :func:`ordered_writes` gives
+    the order (stage off, coefficients, stage on).
+    """
     if isinstance(comp, FirCompensator):
         return {
             "fir_delay_s": comp.delay_s,
@@ -133,15 +137,86 @@ def compensator_writes(comp: Compensator) -> dict[str, float]:
     return {"compensator_type": COMPENSATOR_CODES["none"]}
 
 
+#: Parameters that are a compensator's coefficients (changed with the stage off).
+_COEFFICIENTS = frozenset(COMPENSATOR_PARAMETERS) - {"compensator_type"}
+
+
+def ordered_writes(
+    values: Mapping[str, float], present: Mapping[str, float] | None = None
+) -> list[tuple[str, float]]:
+    """The bus order of the writes that take the drive to ``values``.
+
+    A compensator's coefficients are written with its stage off: type none
+    first, then the coefficients one by one, then the type last (K1 of a new
+    notch written into the old one can put a pole outside the unit circle, and
+    the stage runs every control period). A drive with two coefficient sets and
+    an atomic switch would need no "off" window; the virtual drive and the
+    generic profile offer none, so the axis runs uncompensated for the few
+    SDO round trips of the write.
+
+    Speed-loop gains: the state between the two writes has one endpoint's Kp
+    and the smaller of the two Ki (raising: Kp first; lowering: Ki first). The
+    resonance's gain margin is set by Kp, which is then one endpoint's; and with
+    less integral action than that endpoint the loop has no more phase lag, so
+    no intermediate state is less stable than an endpoint.
+
+    Parameters
+    ----------
+    values : mapping of str to float
+        Target values by logical name.
+    present : mapping of str to float, optional
+        The drive's values now (the gain order needs ``speed_kp``/``speed_ki``;
+        without them the gains keep the order given).
+    """
+    present = present or {}
+    out: list[tuple[str, float]] = []
+    coeffs = [(n, float(v)) for n, v in values.items() if n in _COEFFICIENTS]
+    ctype = values.get("compensator_type")
+    gains = [(n, float(values[n])) for n in ("speed_kp", "speed_ki") if n in values]
+    if len(gains) == 2 and "speed_kp" in present and "speed_ki" in present:
+        lowering = values["speed_ki"] < present["speed_ki"]
+        if lowering:
+            gains.reverse()  # Ki first
+    out += gains
+    rest = [
+        (n, float(v))
+        for n, v in values.items()
+        if n not in _COEFFICIENTS and n not in ("compensator_type", "speed_kp", "speed_ki")
+    ]
+    out += rest
+    if coeffs:
+        out.append(("compensator_type", float(COMPENSATOR_CODES["none"])))
+        out += coeffs
+    if ctype is not None:
+        out.append(("compensator_type", float(ctype)))
+    return out
+
+
 def _same(old: float, new: float) -> bool:
     # REAL32 objects keep about 7 digits.
     return math.isclose(old, new, rel_tol=2e-6, abs_tol=1e-9)
 
 
-def write_parameters(drive: Drive, values: Mapping[str, float]) -> list[str]:
-    """Write and read back parameters in order; raise on a mismatch."""
-    done = []
-    for name, value in values.items():
+def write_parameters(
+    drive: Drive, values: Mapping[str, float] | Sequence[tuple[str, float]]
+) -> list[str]:
+    """Write and read back parameters; raise on a mismatch; return the names in bus order.
+
+    A mapping is put into the safe order of :func:`ordered_writes` (the present
+    gains are read for it); a sequence of (name, value) pairs is written as
+    given. A name may appear twice (the compensator type: off, then on).
+    """
+    if isinstance(values, Mapping):
+        present = (
+            drive.read_many(["speed_kp", "speed_ki"])
+            if "speed_kp" in values and "speed_ki" in values
+            else {}
+        )
+        pairs = ordered_writes(values, present)
+    else:
+        pairs = list(values)
+    done: list[str] = []
+    for name, value in pairs:
         drive.write(name, value)
         back = drive.read(name)
         if not _same(back, float(value)):
@@ -150,12 +225,46 @@ def write_parameters(drive: Drive, values: Mapping[str, float]) -> list[str]:
     return done
 
 
-def restore_parameters(drive: Drive, backup: Mapping[str, float], names: list[str]) -> None:
-    """Write the backed-up values of ``names`` back, the compensator type last."""
-    values = {n: backup[n] for n in names if n in backup and n != "compensator_type"}
-    if drive.has("compensator_type"):
-        drive.write("compensator_type", 0)
-        if "compensator_type" in backup:
-            values["compensator_type"] = backup["compensator_type"]
-    for name, value in values.items():
-        drive.write(name, value)
+def restore_parameters(drive: Drive, backup: Mapping[str, float], names: Iterable[str]) -> None:
+    """Write the backed-up values of ``names`` back (in :func:`ordered_writes` order), checked.
+
+    The compensator stage is off while its coefficients change, also when the
+    type itself is not among ``names``.
+    """
+    wanted = {n: backup[n] for n in names if n in backup}
+    if any(n in _COEFFICIENTS for n in wanted) and "compensator_type" in backup:
+        wanted["compensator_type"] = backup["compensator_type"]
+    write_parameters(drive, wanted)
+
+
+def write_with_restore(
+    drive: Drive,
+    values: Mapping[str, float] | Sequence[tuple[str, float]],
+    backup: Mapping[str, float],
+) -> list[str]:
+    """:func:`write_parameters`; on any failure restore the backup of what it touched.
+
+    Raises
+    ------
+    DriveError
+        The write failed and so did the restore: the message names the
+        parameters whose values in the drive are now unknown.
+    BaseException
+        Whatever the write raised (a refused write, a read-back mismatch,
+        Ctrl-C), once the backup is restored.
+    """
+    pairs = ordered_writes(values, backup) if isinstance(values, Mapping) else list(values)
+    names = list(dict.fromkeys(n for n, _ in pairs))
+    try:
+        return write_parameters(drive, pairs)
+    except BaseException as exc:
+        try:
+            restore_parameters(drive, backup, names)
+        except Exception as again:
+            raise DriveError(
+                f"{' '.join(str(exc).split()) or type(exc).__name__}; restoring the backup "
+                f"failed too ({' '.join(str(again).split())}): the drive's values of "
+                f"{', '.join(names)} are now unknown on node {drive.node_id}; check them "
+                "before enabling the axis"
+            ) from exc
+        raise

@@ -47,11 +47,18 @@ from tuner.errors import InputError
 Progress = Callable[[str, int, int], None]
 
 
-def ramp_hold(n_settle: int, n_total: int, speed_rad_s: float) -> np.ndarray:
-    """Target speed: a ramp over the first half of the settle time, then constant."""
+def ramp_hold(
+    n_settle: int, n_total: int, speed_rad_s: float, start_rad_s: float = 0.0
+) -> np.ndarray:
+    """Target speed: a ramp from ``start_rad_s`` over the first half of the settle time,
+    then constant ``speed_rad_s``; rad/s, one sample per cycle.
+
+    ``start_rad_s`` is the axis's measured present speed: a reference that jumps
+    away from it makes the speed loop demand the torque of that jump.
+    """
     n_ramp = max(1, n_settle // 2)
     target = np.full(n_total, speed_rad_s)
-    target[:n_ramp] = np.linspace(0.0, speed_rad_s, n_ramp, endpoint=False)
+    target[:n_ramp] = np.linspace(start_rad_s, speed_rad_s, n_ramp, endpoint=False)
     return target
 
 
@@ -96,7 +103,7 @@ def run_identify(
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
     amplitude = opts.amplitude_nm if opts.amplitude_nm is not None else 0.05 * rated
-    limit = opts.limits.torque_nm if opts.limits.torque_nm is not None else 0.1 * rated
+    limit = opts.limits.torque_clamp_nm(rated)
     if amplitude <= 0.0:
         raise InputError(f"--amplitude must be positive, got {amplitude:g} N m")
     if amplitude > limit:
@@ -128,7 +135,9 @@ def run_identify(
                     target_torque_nm=injected, progress=progress_callback(progress, "identify")
                 )
             else:
-                target = ramp_hold(n_settle, injected.size, opts.speed_rad_s)
+                target = ramp_hold(
+                    n_settle, injected.size, opts.speed_rad_s, ex.present_speed_rad_s()
+                )
                 capture = ex.run(
                     target_velocity_rad_s=target,
                     torque_offset_nm=injected,
@@ -166,7 +175,8 @@ def run_identify(
     warnings = list(found.warnings)
     ringdown, has_ringdown = found.ringdown, found.has_ringdown
     if not opts.open_loop and opts.excitation != "step":
-        ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, limit, warnings)
+        pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+        ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
         has_ringdown = True
     result = replace(
         found,
@@ -263,6 +273,8 @@ def newest_identification(archive: Path, node: int, source: str | None) -> Ident
     return IdentifyResult.from_dict(read_run(found.path).results["identify"])
 
 
+#: Height of the ring-down's torque pulse, fraction of rated torque (at most the clamp).
+RINGDOWN_PULSE_FRACTION = 0.1
 #: Ring-down and FRF resonances further apart than this raise a warning.
 RINGDOWN_TOLERANCE = 0.03
 

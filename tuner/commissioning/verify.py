@@ -76,10 +76,13 @@ def run_verify(
     run.write_parameters("before", snapshot(drive))
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
-    # The loop is known stable here: excite at the experiment's torque limit, for the
-    # best resolution of the loop near its phase crossing.
-    limit = iopts.limits.torque_nm if iopts.limits.torque_nm is not None else 0.1 * rated
-    amplitude = iopts.amplitude_nm if iopts.amplitude_nm is not None else limit
+    # The loop is known stable here: excite strongly (10 % of rated), for the best
+    # resolution of the loop near its phase crossing, but at a third of the clamp at
+    # most: the loop's own reaction adds up to about twice the injected torque.
+    limit = iopts.limits.torque_clamp_nm(rated)
+    amplitude = (
+        iopts.amplitude_nm if iopts.amplitude_nm is not None else min(0.1 * rated, limit / 3.0)
+    )
     signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
     n_settle = round(0.3 / period)
     injected = np.concatenate([np.zeros(n_settle), signal])
@@ -91,9 +94,10 @@ def run_verify(
     n_step = i_step + round(0.5 / period)
     load_step = opts.load_step_nm if opts.load_step_nm is not None else 0.1 * rated
     has_load = drive.profile.signals.get("load_torque") is not None
-    reference = np.full(n_step, speed)
-    reference[i_step:] = speed + opts.step_rad_s
+    # Every run starts from the axis's measured present speed (the previous run's end).
     with drive.experiment("velocity", iopts.limits) as ex:
+        reference = ramp_hold(i_step, n_step, speed, ex.present_speed_rad_s())
+        reference[i_step:] = speed + opts.step_rad_s
         step_capture = ex.run(
             target_velocity_rad_s=reference, progress=progress_callback(progress, "speed step")
         )
@@ -102,12 +106,16 @@ def run_verify(
             load = np.zeros(n_step)
             load[i_step:] = load_step
             load_capture = ex.run(
-                target_velocity_rad_s=speed + opts.step_rad_s,
+                target_velocity_rad_s=ramp_hold(
+                    i_step, n_step, speed + opts.step_rad_s, ex.present_speed_rad_s()
+                ),
                 load_torque_nm=load,
                 progress=progress_callback(progress, "load step"),
             )
         loop_capture = ex.run(
-            target_velocity_rad_s=ramp_hold(n_settle, injected.size, speed),
+            target_velocity_rad_s=ramp_hold(
+                n_settle, injected.size, speed, ex.present_speed_rad_s()
+            ),
             torque_offset_nm=injected,
             progress=progress_callback(progress, "open loop"),
         )
