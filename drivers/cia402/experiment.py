@@ -83,7 +83,7 @@ REST_SPEED_RAD_S = 2.0
 #: about three times that; the bound leaves it room without saturating.
 DEFAULT_TORQUE_FRACTION = 0.3
 #: The measured torque demand may exceed the clamp by this fraction (plus two
-#: per mille of rated torque, the resolution of 0x6074) before the host stops.
+#: per mille of rated torque, the resolution of 0x6072/0x6074) before the host stops.
 TORQUE_CHECK_TOLERANCE = 0.02
 #: A run must move the axis at least this far for the speed/position scale check, rad.
 MIN_SCALE_CHECK_TRAVEL_RAD = 0.5
@@ -268,13 +268,19 @@ class Experiment:
         back (rounded to its resolution) is what the host checks against.
         """
         drive = self.drive
-        applied_nm = limit_nm
+        resolution_nm = 2e-3 * rated_nm  # 0x6072 and 0x6074 count per mille of rated
         if drive.has("max_torque_nm"):
             before = drive.read("max_torque_nm")
             self._max_torque_before = before
             drive.write("max_torque_nm", limit_nm)
             applied_nm = drive.read("max_torque_nm")
-        self.torque_check_nm = applied_nm * (1.0 + TORQUE_CHECK_TOLERANCE) + 2e-3 * rated_nm
+            if abs(applied_nm - limit_nm) > resolution_nm:
+                raise ExperimentError(
+                    f"node {drive.node_id} did not take the torque clamp: max torque (0x6072) "
+                    f"written {limit_nm:.4g} N m, reads back {applied_nm:.4g} N m"
+                )
+        # Against the clamp asked for: a drive that ignores 0x6072 is caught here.
+        self.torque_check_nm = limit_nm * (1.0 + TORQUE_CHECK_TOLERANCE) + resolution_nm
 
     def _restore_max_torque(self, errors: list[DriveError]) -> None:
         """Put 0x6072 back as it was before the experiment (after the stop)."""

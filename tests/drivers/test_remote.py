@@ -18,7 +18,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.cia402 import connect_drive, open_drive
+from drivers.cia402 import SafetyLimits, connect_drive, open_drive
 from drivers.errors import ExperimentError
 from tests.processes import free_port, start_remote_server, start_sim, stop
 
@@ -82,7 +82,9 @@ def test_fixed_period_experiment_reports_lost_cycles(remote_url: str, own_echo: 
         ) as drive:
             if drive.cia402_state == "FAULT":
                 drive.fault_reset()
-            with drive.experiment("velocity", max_lost_fraction=0.2) as ex:
+            with drive.experiment(
+                "velocity", SafetyLimits(torque_nm=0.57), max_lost_fraction=0.2
+            ) as ex:
                 cap = ex.run(target_velocity_rad_s=3.0, torque_offset_nm=offset)
             with (
                 pytest.raises(
@@ -103,8 +105,8 @@ def test_fixed_period_experiment_reports_lost_cycles(remote_url: str, own_echo: 
     assert np.all(np.isnan(cap.speed_rad_s[cap.lost]))
     ok = ~cap.lost
     assert not np.any(np.isnan(cap.speed_rad_s[ok]))
-    # The applied offsets are the drive's echo: what the host sent, clamped to the default
-    # 10% of rated torque and quantised to 1 per mille.
+    # The applied offsets are the drive's echo: what the host sent, clamped to the
+    # experiment's 0.57 N m (10 % of rated torque) and quantised to 1 per mille.
     quantum = 5.7e-3
     sent = np.round(np.clip(offset, -0.57, 0.57) / quantum) * quantum
     applied = cap.torque_offset_nm[ok]
