@@ -469,3 +469,94 @@ def identify_records(
         ringdown=ringdown,
         has_ringdown=ringdown is not None,
     )
+
+
+#: A capture with the torque demand at the clamp for more samples than this is refused.
+SATURATION_SAMPLES_MAX = 5
+#: The loop's reaction or speed error growing by more than this factor from the first
+#: to the last quarter of a stationary excitation means the loop was not stable.
+GROWTH_RATIO_MAX = 1.5
+#: Segments of the record whose RMS the growth check compares.
+GROWTH_SEGMENTS = 8
+
+
+def capture_problem(
+    capture: Capture, *, skip: int, clamp_nm: float, open_loop: bool, stationary: bool
+) -> str | None:
+    """What makes a capture unfit to identify from, or ``None`` when it is fit.
+
+    Seen in the capture itself, so that a loop at gains above its stability limit
+    is not fitted as if it were linear and time-invariant:
+
+    * saturation: the torque demand at the clamp (``clamp_nm``, N m) beyond what
+      was injected, for more than :data:`SATURATION_SAMPLES_MAX` samples;
+    * growth (closed loop, stationary excitation only: a chirp's response moves
+      with its frequency): the RMS of the loop's own reaction (torque demand less
+      the injected torque) or of the speed error growing over the record, by more
+      than :data:`GROWTH_RATIO_MAX` both in the trend over
+      :data:`GROWTH_SEGMENTS` segments and from the first to the last quarter.
+
+    Parameters
+    ----------
+    capture : Capture
+        The excitation's capture.
+    skip : int
+        Settling samples at the start, not judged.
+    clamp_nm : float
+        The experiment's bound of the torque demand, N m.
+    open_loop : bool
+        Torque mode (no speed loop ran).
+    stationary : bool
+        The excitation's statistics do not change over the record (PRBS, multisine).
+
+    Returns
+    -------
+    str or None
+        One phrase saying what was seen.
+    """
+    ok = ~np.asarray(capture.lost, dtype=bool)[skip:]
+    demand = np.asarray(capture.torque_demand_nm, dtype=float)[skip:]
+    injected = (
+        np.asarray(capture.torque_offset_nm, dtype=float)
+        + np.asarray(capture.target_torque_nm, dtype=float)
+    )[skip:]
+    ok &= np.isfinite(demand)
+    at_clamp = ok & (np.abs(demand) >= 0.98 * clamp_nm)
+    at_clamp &= np.abs(demand) > np.abs(injected) + 0.02 * clamp_nm
+    n_sat = int(np.count_nonzero(at_clamp))
+    if n_sat > SATURATION_SAMPLES_MAX:
+        return (
+            f"the torque demand was at the clamp of {clamp_nm:.3g} N m for {n_sat} samples "
+            f"({n_sat * capture.sample_period_s * 1e3:.0f} ms)"
+        )
+    if open_loop or not stationary or np.count_nonzero(ok) < 40:
+        return None
+    error = (
+        np.asarray(capture.target_velocity_rad_s, dtype=float)[skip:]
+        - np.asarray(capture.speed_rad_s, dtype=float)[skip:]
+    )
+    for label, signal, unit in (
+        ("the loop's torque", demand - injected, "N m"),
+        ("the speed error", error, "rad/s"),
+    ):
+        rms = np.array(
+            [
+                float(np.std(signal[idx]))
+                for idx in np.array_split(np.flatnonzero(ok), GROWTH_SEGMENTS)
+            ]
+        )
+        if not np.all(rms > 0.0):
+            continue
+        # Both the trend over all segments and the last against the first quarter: a
+        # random excitation's segments scatter, a growing loop's grow steadily.
+        slope = float(np.polyfit(np.arange(rms.size), np.log(rms), 1)[0])
+        trend = math.exp(slope * (rms.size - 1))
+        quarter = GROWTH_SEGMENTS // 4
+        first = float(np.sqrt(np.mean(rms[:quarter] ** 2)))
+        last = float(np.sqrt(np.mean(rms[-quarter:] ** 2)))
+        if trend > GROWTH_RATIO_MAX and last > GROWTH_RATIO_MAX * first:
+            return (
+                f"{label} grew over the record (RMS {first:.3g} {unit} in the first "
+                f"quarter, {last:.3g} {unit} in the last)"
+            )
+    return None

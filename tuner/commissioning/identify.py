@@ -26,6 +26,7 @@ import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
+from drivers.errors import DriveFaultError, SafetyAbortError
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
@@ -41,6 +42,7 @@ from tuner.commissioning.drive_state import (
 )
 from tuner.commissioning.options import CsvOptions, IdentifyOptions
 from tuner.commissioning.results import Excitation, Gains, IdentifyResult, Ringdown
+from tuner.design.loop import SpeedGains
 from tuner.errors import InputError
 
 #: Progress callback: (label, samples done, samples total).
@@ -126,13 +128,29 @@ def run_identify(
         restore = {"speed_kp": gains.kp, "speed_ki": gains.ki}
         gains = gains.scaled(opts.loop_gain)
         drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+    n_settle = round(0.3 / period)
+    meta = analysis.loop_meta(
+        excitation=opts.excitation,
+        amplitude_nm=amplitude,
+        open_loop=opts.open_loop,
+        settle_samples=n_settle,
+        feedback=feedback,
+        gains=gains,
+        loop=loop,
+        compensator=active,
+    )
     try:
-        n_settle = round(0.3 / period)
         injected = np.concatenate([np.zeros(n_settle), signal])
-        with drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex:
+        # Streamed into the run file as it arrives: a killed run keeps what was measured.
+        with (
+            drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
+            run.capture_sink("identify", period, meta=meta) as sink,
+        ):
             if opts.open_loop:
                 capture = ex.run(
-                    target_torque_nm=injected, progress=progress_callback(progress, "identify")
+                    target_torque_nm=injected,
+                    progress=progress_callback(progress, "identify"),
+                    on_block=sink,
                 )
             else:
                 target = ramp_hold(
@@ -142,25 +160,30 @@ def run_identify(
                     target_velocity_rad_s=target,
                     torque_offset_nm=injected,
                     progress=progress_callback(progress, "identify"),
+                    on_block=sink,
                 )
+    except (SafetyAbortError, DriveFaultError) as exc:
+        if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+            raise
+        raise InputError(
+            f"identify refused the capture: the experiment was stopped "
+            f"({' '.join(str(exc).split())}); {_what_to_do(opts, gains)}"
+        ) from exc
     finally:
         if restore:
             drive.write_many(restore)
-    run.write_capture(
-        "identify",
-        capture_arrays(capture),
-        period,
-        meta=analysis.loop_meta(
-            excitation=opts.excitation,
-            amplitude_nm=amplitude,
-            open_loop=opts.open_loop,
-            settle_samples=n_settle,
-            feedback=feedback,
-            gains=gains,
-            loop=loop,
-            compensator=active,
-        ),
+    problem = analysis.capture_problem(
+        capture,
+        skip=n_settle,
+        clamp_nm=limit,
+        open_loop=opts.open_loop,
+        stationary=opts.excitation in ("prbs", "multisine"),
     )
+    if problem is not None:
+        saturated = problem.startswith("the torque demand was at the clamp")
+        raise InputError(
+            f"identify refused the capture: {problem}; {_what_to_do(opts, gains, saturated)}"
+        )
     found = analysis.identify_records(
         [capture],
         skip=n_settle,
@@ -194,6 +217,30 @@ def run_identify(
     run.write_result("identify", result.as_dict())
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+#: CiA 402 error codes of a drive that stopped an unstable or saturated loop:
+#: excess torque, overspeed.
+LOOP_TRIP_CODES = (0x8311, 0x8400)
+
+
+def _loop_trip(drive: Drive) -> bool:
+    """True when the drive's last fault is one an unstable loop causes."""
+    faults = [f for f in drive.faults if f.code != 0]
+    return bool(faults) and faults[-1].code in LOOP_TRIP_CODES
+
+
+def _what_to_do(opts: IdentifyOptions, gains: SpeedGains | None, saturated: bool = False) -> str:
+    """The advice of a refused capture: what to change on the command line."""
+    if gains is None:
+        return "give a lower --amplitude (or a higher --max-torque)"
+    now = f" (now {opts.loop_gain:g})" if opts.loop_gain is not None else ""
+    if saturated:
+        return f"give a lower --amplitude, a higher --max-torque or a lower --loop-gain{now}"
+    return (
+        f"the speed loop at Kp {gains.kp:.3g} N m s/rad, Ki {gains.ki:.3g} N m/rad was not "
+        f"stable enough to identify from: give a lower --loop-gain{now} or --open-loop"
+    )
 
 
 def identify_offline(
