@@ -92,7 +92,13 @@ def run_verify(
     decay_s = 1.0 / max(model.zeta_p * model.omega_p_rad_s, 1e-3)
     i_step = round(max(0.1, 4.0 * decay_s) / period)
     n_step = i_step + round(0.5 / period)
-    load_step = opts.load_step_nm if opts.load_step_nm is not None else 0.1 * rated
+    # The loop must hold the load step inside the clamp, with room for its transient.
+    load_step = opts.load_step_nm if opts.load_step_nm is not None else min(0.1 * rated, limit / 2)
+    if load_step >= limit:
+        raise InputError(
+            f"--load-step {load_step:g} N m is not below the torque clamp of the experiment "
+            f"({limit:g} N m): the drive could not hold the speed against it"
+        )
     has_load = drive.profile.signals.get("load_torque") is not None
     # Every run starts from the axis's measured present speed (the previous run's end).
     with drive.experiment("velocity", iopts.limits) as ex:
@@ -105,33 +111,29 @@ def run_verify(
         if has_load:
             load = np.zeros(n_step)
             load[i_step:] = load_step
-            load_capture = ex.run(
+            load_meta = {"step_index": i_step, "load_step_nm": load_step}
+            with run.capture_sink("load_step", period, meta=load_meta) as sink:
+                load_capture = ex.run(
+                    target_velocity_rad_s=ramp_hold(
+                        i_step, n_step, speed + opts.step_rad_s, ex.present_speed_rad_s()
+                    ),
+                    load_torque_nm=load,
+                    progress=progress_callback(progress, "load step"),
+                    on_block=sink,
+                )
+        with run.capture_sink("open_loop", period, meta={"settle_samples": n_settle}) as sink:
+            loop_capture = ex.run(
                 target_velocity_rad_s=ramp_hold(
-                    i_step, n_step, speed + opts.step_rad_s, ex.present_speed_rad_s()
+                    n_settle, injected.size, speed, ex.present_speed_rad_s()
                 ),
-                load_torque_nm=load,
-                progress=progress_callback(progress, "load step"),
+                torque_offset_nm=injected,
+                progress=progress_callback(progress, "open loop"),
+                on_block=sink,
             )
-        loop_capture = ex.run(
-            target_velocity_rad_s=ramp_hold(
-                n_settle, injected.size, speed, ex.present_speed_rad_s()
-            ),
-            torque_offset_nm=injected,
-            progress=progress_callback(progress, "open loop"),
-        )
-    run.write_capture(
-        "open_loop", capture_arrays(loop_capture), period, meta={"settle_samples": n_settle}
-    )
+    # The step's capture also keeps its reference, which the blocks do not carry.
     step_arrays = capture_arrays(step_capture)
     step_arrays["speed_reference_rad_s"] = reference
     run.write_capture("step", step_arrays, period, meta={"step_index": i_step})
-    if load_capture is not None:
-        run.write_capture(
-            "load_step",
-            capture_arrays(load_capture),
-            period,
-            meta={"step_index": i_step, "load_step_nm": load_step},
-        )
 
     loop_measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
     measured = loop_measured.margins
