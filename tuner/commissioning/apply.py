@@ -207,6 +207,12 @@ def newest_apply_run(archive: Path, node: int) -> Run:
             ) from None
         if _changed_drive(found):
             return found
+        if summary.result == "damaged" and "revert" not in found.results:
+            # Its backup may be in a chunk that was lost: it may have written the drive.
+            raise InputError(
+                f"the newest apply run of node {node}, {summary.run}, is damaged and its "
+                "parameter backup cannot be read; not reverting an older one: give --from RUN"
+            )
     raise InputError(f"no apply run of node {node} in {archive} to revert")
 
 
