@@ -40,6 +40,10 @@ class SafetyAbortError(DriveError):
     """An experiment was stopped because a safety window was left."""
 
 
+class RunawayError(SafetyAbortError):
+    """The measured speed or torque demand left its window: what a loop that runs away does."""
+
+
 class DriveStateUnknownError(DriveError):
     """Stopping the drive could not be confirmed: it may still produce torque (exit 3)."""
 

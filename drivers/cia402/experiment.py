@@ -45,7 +45,9 @@ from drivers.errors import (
     ExperimentError,
     LimitsError,
     NodeNotFoundError,
+    RunawayError,
     SafetyAbortError,
+    SdoError,
 )
 from drivers.profile import Parameter
 
@@ -85,6 +87,8 @@ DEFAULT_TORQUE_FRACTION = 0.3
 #: The measured torque demand may exceed the clamp by this fraction (plus two
 #: per mille of rated torque, the resolution of 0x6072/0x6074) before the host stops.
 TORQUE_CHECK_TOLERANCE = 0.02
+#: SDO aborts that mean "the drive has no such object" (CiA 301).
+NO_OBJECT_ABORTS = (0x06020000, 0x06090011)
 #: A run must move the axis at least this far for the speed/position scale check, rad.
 MIN_SCALE_CHECK_TRAVEL_RAD = 0.5
 
@@ -269,8 +273,15 @@ class Experiment:
         """
         drive = self.drive
         resolution_nm = 2e-3 * rated_nm  # 0x6072 and 0x6074 count per mille of rated
+        before: float | None = None
         if drive.has("max_torque_nm"):
-            before = drive.read("max_torque_nm")
+            try:
+                before = drive.read("max_torque_nm")
+            except SdoError as exc:
+                if exc.abort_code not in NO_OBJECT_ABORTS:
+                    raise
+                # A drive without 0x6072: the host's own check is all there is.
+        if before is not None:
             self._max_torque_before = before
             drive.write("max_torque_nm", limit_nm)
             applied_nm = drive.read("max_torque_nm")
@@ -563,14 +574,14 @@ class Experiment:
             )
         demand = sample["torque_demand_nm"]
         if abs(demand) > self.torque_check_nm:
-            raise SafetyAbortError(
+            raise RunawayError(
                 f"torque demand {demand:.3g} N m above the experiment's clamp of "
                 f"{self.torque_limit_nm:.3g} N m at cycle {k} (the drive does not hold its max "
                 "torque 0x6072); quick stop"
             )
         speed = sample["speed_rad_s"]
         if abs(speed) > self.limits.speed_rad_s:
-            raise SafetyAbortError(
+            raise RunawayError(
                 f"speed {speed:.1f} rad/s left the window of +-{self.limits.speed_rad_s:g} rad/s "
                 f"at cycle {k}; quick stop"
             )

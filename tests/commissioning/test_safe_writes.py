@@ -116,14 +116,14 @@ def test_apply_on_a_running_axis_keeps_the_torque_demand_small(
 
     replay, error = with_axis_running(drive, apply)
     assert error is None, error
-    # The bus order: stage off, K1..K5, stage on last; the reported writes are that order.
+    # The bus order from no compensator: K1..K5 (the stage is off already), stage on last.
     notch = [f"notch_k{i}" for i in range(1, 6)]
-    assert replay.names == ["compensator_type", *notch, "compensator_type"]
+    assert replay.names == [*notch, "compensator_type"]
     result = results[0]
     assert [w.name for w in result.writes] == replay.names
-    assert result.writes[0].new == 0.0
     assert result.writes[-1].new == 2.0
     assert max(replay.peak_nm) < 0.05 * rated, replay.peak_nm
+    peaks = list(replay.peak_nm)
     # Reverting on the running axis: the same order, the same small demand.
     apply_run = read_run(result_path(tmp_path))
 
@@ -133,9 +133,38 @@ def test_apply_on_a_running_axis_keeps_the_torque_demand_small(
 
     replay, error = with_axis_running(drive, revert)
     assert error is None, error
-    assert replay.names[0] == "compensator_type" and replay.names[-1] == "compensator_type"
+    # From a running notch: stage off first, then the old coefficients back.
+    assert replay.names == ["compensator_type", *notch]
+    peaks = [*peaks, *replay.peak_nm]
+    print(f"apply and revert on the running axis: peaks up to {max(peaks):.3f} N m")
     assert max(replay.peak_nm) < 0.05 * rated, replay.peak_nm
     assert round(drive.read("compensator_type")) == 0
+
+
+def test_a_new_notch_over_a_running_one_switches_the_stage_off_first(
+    sim: tuple[Drive, Any, IdentifyResult], tmp_path: Path
+) -> None:
+    drive, _virtual, ident = sim
+    reset_compensator(drive)
+    with RunWriter.create(tmp_path, "apply", drive.node_id) as run:
+        run_apply(drive, run, ident, DesignOptions(compensator="notch"))
+    results = []
+
+    def apply_again() -> None:
+        wider = DesignOptions(compensator="notch", allowance=0.15, notch_damping=0.3)
+        with RunWriter.create(tmp_path, "apply", drive.node_id) as run:
+            results.append(run_apply(drive, run, ident, wider))
+
+    replay, error = with_axis_running(drive, apply_again)
+    assert error is None, error
+    notch = [f"notch_k{i}" for i in range(1, 6)]
+    assert replay.names == ["compensator_type", *notch, "compensator_type"]
+    writes = results[0].writes
+    assert [w.name for w in writes] == replay.names
+    assert (writes[0].old, writes[0].new) == (2.0, 0.0)
+    assert (writes[-1].old, writes[-1].new) == (0.0, 2.0)
+    assert max(replay.peak_nm) < 0.05 * drive.rated_torque_nm, replay.peak_nm
+    reset_compensator(drive)
 
 
 def result_path(archive: Path) -> Path:

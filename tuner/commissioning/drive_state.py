@@ -166,7 +166,8 @@ def ordered_writes(
         Target values by logical name.
     present : mapping of str to float, optional
         The drive's values now (the gain order needs ``speed_kp``/``speed_ki``;
-        without them the gains keep the order given).
+        without them the gains keep the order given; a ``compensator_type`` of
+        none there saves the "off" write).
     """
     present = present or {}
     out: list[tuple[str, float]] = []
@@ -184,10 +185,14 @@ def ordered_writes(
         if n not in _COEFFICIENTS and n not in ("compensator_type", "speed_kp", "speed_ki")
     ]
     out += rest
+    off = float(COMPENSATOR_CODES["none"])
+    switched_off = False
     if coeffs:
-        out.append(("compensator_type", float(COMPENSATOR_CODES["none"])))
+        if present.get("compensator_type") != off:  # unknown or on: switch it off
+            out.append(("compensator_type", off))
+            switched_off = True
         out += coeffs
-    if ctype is not None:
+    if ctype is not None and not (switched_off and float(ctype) == off):
         out.append(("compensator_type", float(ctype)))
     return out
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
-from drivers.errors import DriveFaultError, SafetyAbortError
+from drivers.errors import DriveFaultError, RunawayError
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
@@ -162,7 +162,7 @@ def run_identify(
                     progress=progress_callback(progress, "identify"),
                     on_block=sink,
                 )
-    except (SafetyAbortError, DriveFaultError) as exc:
+    except (RunawayError, DriveFaultError) as exc:
         if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
             raise
         raise InputError(
