@@ -243,6 +243,18 @@ def test_tuning_error_on_read_back_mismatch_is_raised(
         write_parameters(drive, [("notch_k1", 1.5)])
 
 
+def test_coefficients_are_only_ever_written_with_the_stage_off() -> None:
+    notch = {"notch_k1": 1.87, "notch_k2": 0.9, "compensator_type": 2.0}
+    for present in ({}, {"compensator_type": 2.0}, {"compensator_type": 1.0}):
+        writes = ordered_writes(notch, present)
+        assert writes[0] == ("compensator_type", 0.0)
+        assert writes[-1] == ("compensator_type", 2.0)
+    # The stage is off already: no "off" write; switching to none: no second write.
+    assert ordered_writes(notch, {"compensator_type": 0.0})[0] == ("notch_k1", 1.87)
+    to_none = ordered_writes({"notch_k1": 0.0, "compensator_type": 0.0}, {"compensator_type": 2.0})
+    assert to_none == [("compensator_type", 0.0), ("notch_k1", 0.0)]
+
+
 # Last: it leaves the axis of the shared drive coasting.
 def test_the_old_order_would_have_driven_the_torque_to_the_limit(
     sim: tuple[Drive, Any, IdentifyResult], tmp_path: Path

@@ -186,8 +186,8 @@ def _changed_drive(run: Run) -> bool:
 def newest_apply_run(archive: Path, node: int) -> Run:
     """The newest apply (or tune) run of ``node`` that wrote the drive, whatever its end.
 
-    Runs that hold no parameter backup (dry runs, reverts, applies that failed
-    before writing) are passed over: they changed nothing. A newer apply run that
+    Dry runs, reverts and runs that hold no parameter backup (an apply that
+    failed before its backup) are passed over: they changed nothing. A newer apply run that
     cannot be read at all is refused, never skipped for an older one.
 
     Raises

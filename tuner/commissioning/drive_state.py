@@ -202,6 +202,16 @@ def _same(old: float, new: float) -> bool:
     return math.isclose(old, new, rel_tol=2e-6, abs_tol=1e-9)
 
 
+def _present(drive: Drive, values: Mapping[str, float]) -> dict[str, float]:
+    """The drive's values now that :func:`ordered_writes` needs for ``values``."""
+    names = []
+    if "speed_kp" in values and "speed_ki" in values:
+        names += ["speed_kp", "speed_ki"]
+    if any(n in _COEFFICIENTS for n in values) and drive.has("compensator_type"):
+        names.append("compensator_type")
+    return drive.read_many(names) if names else {}
+
+
 def write_parameters(
     drive: Drive, values: Mapping[str, float] | Sequence[tuple[str, float]]
 ) -> list[str]:
@@ -211,15 +221,11 @@ def write_parameters(
     gains are read for it); a sequence of (name, value) pairs is written as
     given. A name may appear twice (the compensator type: off, then on).
     """
-    if isinstance(values, Mapping):
-        present = (
-            drive.read_many(["speed_kp", "speed_ki"])
-            if "speed_kp" in values and "speed_ki" in values
-            else {}
-        )
-        pairs = ordered_writes(values, present)
-    else:
-        pairs = list(values)
+    pairs = (
+        ordered_writes(values, _present(drive, values))
+        if isinstance(values, Mapping)
+        else list(values)
+    )
     done: list[str] = []
     for name, value in pairs:
         drive.write(name, value)
@@ -258,7 +264,11 @@ def write_with_restore(
         Whatever the write raised (a refused write, a read-back mismatch,
         Ctrl-C), once the backup is restored.
     """
-    pairs = ordered_writes(values, backup) if isinstance(values, Mapping) else list(values)
+    pairs = (
+        ordered_writes(values, _present(drive, values))
+        if isinstance(values, Mapping)
+        else list(values)
+    )
     names = list(dict.fromkeys(n for n, _ in pairs))
     try:
         return write_parameters(drive, pairs)
