@@ -26,6 +26,7 @@ import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
+from drivers.errors import DriveFaultError, RunawayError
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
@@ -41,17 +42,25 @@ from tuner.commissioning.drive_state import (
 )
 from tuner.commissioning.options import CsvOptions, IdentifyOptions
 from tuner.commissioning.results import Excitation, Gains, IdentifyResult, Ringdown
+from tuner.design.loop import SpeedGains
 from tuner.errors import InputError
 
 #: Progress callback: (label, samples done, samples total).
 Progress = Callable[[str, int, int], None]
 
 
-def ramp_hold(n_settle: int, n_total: int, speed_rad_s: float) -> np.ndarray:
-    """Target speed: a ramp over the first half of the settle time, then constant."""
+def ramp_hold(
+    n_settle: int, n_total: int, speed_rad_s: float, start_rad_s: float = 0.0
+) -> np.ndarray:
+    """Target speed: a ramp from ``start_rad_s`` over the first half of the settle time,
+    then constant ``speed_rad_s``; rad/s, one sample per cycle.
+
+    ``start_rad_s`` is the axis's measured present speed: a reference that jumps
+    away from it makes the speed loop demand the torque of that jump.
+    """
     n_ramp = max(1, n_settle // 2)
     target = np.full(n_total, speed_rad_s)
-    target[:n_ramp] = np.linspace(0.0, speed_rad_s, n_ramp, endpoint=False)
+    target[:n_ramp] = np.linspace(start_rad_s, speed_rad_s, n_ramp, endpoint=False)
     return target
 
 
@@ -96,7 +105,7 @@ def run_identify(
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
     amplitude = opts.amplitude_nm if opts.amplitude_nm is not None else 0.05 * rated
-    limit = opts.limits.torque_nm if opts.limits.torque_nm is not None else 0.1 * rated
+    limit = opts.limits.torque_clamp_nm(rated)
     if amplitude <= 0.0:
         raise InputError(f"--amplitude must be positive, got {amplitude:g} N m")
     if amplitude > limit:
@@ -119,39 +128,62 @@ def run_identify(
         restore = {"speed_kp": gains.kp, "speed_ki": gains.ki}
         gains = gains.scaled(opts.loop_gain)
         drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+    n_settle = round(0.3 / period)
+    meta = analysis.loop_meta(
+        excitation=opts.excitation,
+        amplitude_nm=amplitude,
+        open_loop=opts.open_loop,
+        settle_samples=n_settle,
+        feedback=feedback,
+        gains=gains,
+        loop=loop,
+        compensator=active,
+    )
     try:
-        n_settle = round(0.3 / period)
         injected = np.concatenate([np.zeros(n_settle), signal])
-        with drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex:
+        # Streamed into the run file as it arrives: a killed run keeps what was measured.
+        with (
+            drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
+            run.capture_sink("identify", period, meta=meta) as sink,
+        ):
             if opts.open_loop:
                 capture = ex.run(
-                    target_torque_nm=injected, progress=progress_callback(progress, "identify")
+                    target_torque_nm=injected,
+                    progress=progress_callback(progress, "identify"),
+                    on_block=sink,
                 )
             else:
-                target = ramp_hold(n_settle, injected.size, opts.speed_rad_s)
+                target = ramp_hold(
+                    n_settle, injected.size, opts.speed_rad_s, ex.present_speed_rad_s()
+                )
                 capture = ex.run(
                     target_velocity_rad_s=target,
                     torque_offset_nm=injected,
                     progress=progress_callback(progress, "identify"),
+                    on_block=sink,
                 )
+    except (RunawayError, DriveFaultError) as exc:
+        if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+            raise
+        raise InputError(
+            f"identify refused the capture: the experiment was stopped "
+            f"({' '.join(str(exc).split())}); {_what_to_do(opts, gains)}"
+        ) from exc
     finally:
         if restore:
             drive.write_many(restore)
-    run.write_capture(
-        "identify",
-        capture_arrays(capture),
-        period,
-        meta=analysis.loop_meta(
-            excitation=opts.excitation,
-            amplitude_nm=amplitude,
-            open_loop=opts.open_loop,
-            settle_samples=n_settle,
-            feedback=feedback,
-            gains=gains,
-            loop=loop,
-            compensator=active,
-        ),
+    problem = analysis.capture_problem(
+        capture,
+        skip=n_settle,
+        clamp_nm=limit,
+        open_loop=opts.open_loop,
+        stationary=opts.excitation in ("prbs", "multisine"),
     )
+    if problem is not None:
+        saturated = problem.startswith("the torque demand was at the clamp")
+        raise InputError(
+            f"identify refused the capture: {problem}; {_what_to_do(opts, gains, saturated)}"
+        )
     found = analysis.identify_records(
         [capture],
         skip=n_settle,
@@ -166,7 +198,8 @@ def run_identify(
     warnings = list(found.warnings)
     ringdown, has_ringdown = found.ringdown, found.has_ringdown
     if not opts.open_loop and opts.excitation != "step":
-        ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, limit, warnings)
+        pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+        ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
         has_ringdown = True
     result = replace(
         found,
@@ -184,6 +217,30 @@ def run_identify(
     run.write_result("identify", result.as_dict())
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+#: CiA 402 error codes of a drive that stopped an unstable or saturated loop:
+#: excess torque, overspeed.
+LOOP_TRIP_CODES = (0x8311, 0x8400)
+
+
+def _loop_trip(drive: Drive) -> bool:
+    """True when the drive's last fault is one an unstable loop causes."""
+    faults = [f for f in drive.faults if f.code != 0]
+    return bool(faults) and faults[-1].code in LOOP_TRIP_CODES
+
+
+def _what_to_do(opts: IdentifyOptions, gains: SpeedGains | None, saturated: bool = False) -> str:
+    """The advice of a refused capture: what to change on the command line."""
+    if gains is None:
+        return "give a lower --amplitude (or a higher --max-torque)"
+    now = f" (now {opts.loop_gain:g})" if opts.loop_gain is not None else ""
+    if saturated:
+        return f"give a lower --amplitude, a higher --max-torque or a lower --loop-gain{now}"
+    return (
+        f"the speed loop at Kp {gains.kp:.3g} N m s/rad, Ki {gains.ki:.3g} N m/rad was not "
+        f"stable enough to identify from: give a lower --loop-gain{now} or --open-loop"
+    )
 
 
 def identify_offline(
@@ -263,6 +320,8 @@ def newest_identification(archive: Path, node: int, source: str | None) -> Ident
     return IdentifyResult.from_dict(read_run(found.path).results["identify"])
 
 
+#: Height of the ring-down's torque pulse, fraction of rated torque (at most the clamp).
+RINGDOWN_PULSE_FRACTION = 0.1
 #: Ring-down and FRF resonances further apart than this raise a warning.
 RINGDOWN_TOLERANCE = 0.03
 
