@@ -178,7 +178,8 @@ def run_line(line: str, workdir: Path, env: dict[str, str]) -> str | None:
 def run_background_block(block: Block, workdir: Path, env: dict[str, str]) -> str | None:
     """Run a block with background jobs as one script (job control on, so that
     the background jobs take SIGINT) and end its jobs afterwards."""
-    script = ["set -m", "set -e", "trap 'kill -INT $(jobs -p) 2>/dev/null; wait' EXIT"]
+    # The trap must not fail itself (set -e): with no job left, kill has nothing to do.
+    script = ["set -m", "set -e", "trap 'set +e; kill -INT $(jobs -p) 2>/dev/null; wait' EXIT"]
     for line in block.lines:
         if line.endswith("&") and not line.endswith("&&"):
             script.append(line)
