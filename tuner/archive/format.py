@@ -12,12 +12,14 @@ import dataclasses
 import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
+
+from tuner.errors import ArchiveError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SUFFIX = ".mcap"
@@ -228,3 +230,21 @@ def array_to_json(values: np.ndarray) -> list[Any]:
 def encode(obj: Any) -> bytes:
     """Compact strict JSON bytes of an already JSON-able object."""
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def create_exclusive(candidates: Iterable[Path], what: str) -> tuple[Path, BinaryIO]:
+    """Open the first of ``candidates`` that does not exist yet (exclusive create).
+
+    Run files and recovered copies are never overwritten. ``what`` names the file
+    in the errors (:class:`~tuner.errors.ArchiveError`).
+    """
+    last: Path | None = None
+    for path in candidates:
+        last = path
+        try:
+            return path, open(path, "xb")
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise ArchiveError(f"cannot create {what} {path}: {exc}") from exc
+    raise ArchiveError(f"too many files like {last}: clean up the archive")

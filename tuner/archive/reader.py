@@ -43,6 +43,7 @@ from tuner.archive.format import (
     TOPIC_IDENTITY,
     TOPIC_META,
     TOPIC_PARAMETERS,
+    create_exclusive,
     encode,
     iso_utc,
     schema_bytes,
@@ -665,16 +666,11 @@ def _reads_cleanly(path: Path) -> bool:
 
 
 def _default_recovery_target(path: Path) -> tuple[Path, BinaryIO]:
-    for k in range(1, 1000):
-        suffix = "-recovered" if k == 1 else f"-recovered-{k}"
-        target = path.with_name(f"{path.stem}{suffix}{SUFFIX}")
-        try:
-            return target, open(target, "xb")
-        except FileExistsError:
-            continue
-        except OSError as exc:
-            raise ArchiveError(f"cannot create {target}: {exc}") from exc
-    raise ArchiveError(f"too many recovered copies of {path}")
+    names = (
+        path.with_name(f"{path.stem}{'-recovered' if k == 1 else f'-recovered-{k}'}{SUFFIX}")
+        for k in range(1, 1000)
+    )
+    return create_exclusive(names, "recovered copy")
 
 
 def recover_run(path: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> Path:

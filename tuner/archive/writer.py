@@ -47,6 +47,7 @@ from tuner.archive.format import (
     array_to_json,
     capture_schema,
     clean_name,
+    create_exclusive,
     encode,
     iso_utc,
     preview_capture_schema,
@@ -841,12 +842,8 @@ def _fsync_directory(directory: Path) -> bool:
 
 def _create_exclusive(directory: Path, stem: str) -> tuple[Path, BinaryIO]:
     """Open ``stem.mcap`` (else ``stem-2.mcap``, ...) with exclusive create."""
-    for k in range(1, 10_000):
-        path = directory / (f"{stem}{SUFFIX}" if k == 1 else f"{stem}-{k}{SUFFIX}")
-        try:
-            return path, open(path, "xb")
-        except FileExistsError:
-            continue
-        except OSError as exc:
-            raise ArchiveError(f"cannot create run file {path}: {exc}") from exc
-    raise ArchiveError(f"too many run files named {stem} in {directory}")
+    names = (
+        directory / (f"{stem}{SUFFIX}" if k == 1 else f"{stem}-{k}{SUFFIX}")
+        for k in range(1, 10_000)
+    )
+    return create_exclusive(names, "run file")
