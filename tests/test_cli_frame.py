@@ -115,3 +115,34 @@ def test_bad_bus_options_are_usage_errors(
     err = capsys.readouterr().err
     assert err.startswith("error: ")
     assert len(err.strip().splitlines()) == 1
+
+
+def test_the_lazy_command_table_matches_the_commands() -> None:
+    # servotune --help lists the commands without importing them: the listing must
+    # be each command's own one-line help, and every command module must be listed.
+    import importlib
+
+    from tuner.cli import COMMANDS
+
+    modules = {
+        p.stem
+        for p in (Path(__file__).resolve().parents[1] / "tuner" / "cli").glob("*.py")
+        if p.stem not in ("__init__", "options", "formatting", "progress")
+    }
+    assert modules == set(COMMANDS)
+    for name, short_help in COMMANDS.items():
+        command = getattr(importlib.import_module(f"tuner.cli.{name}"), name)
+        assert command.get_short_help_str(limit=300) == short_help, name
+
+
+def test_version_does_not_import_the_commands() -> None:
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys; from tuner.cli import run; code = run(['--version']); "
+        "print(sorted(m for m in sys.modules if m.startswith(('scipy', 'tuner.cli.'))))"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "[]"

@@ -10,6 +10,7 @@ import os
 # BLAS makes each of them many times slower. Set before numpy is first imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import importlib
 import logging
 import signal
 import sys
@@ -20,19 +21,47 @@ from types import FrameType
 import click
 
 from tuner import __version__
-from tuner.cli.apply import apply
-from tuner.cli.identify import identify
-from tuner.cli.report import report
-from tuner.cli.reset import reset
-from tuner.cli.runs import runs
-from tuner.cli.sim import sim
-from tuner.cli.status import status
-from tuner.cli.tune import tune
-from tuner.cli.verify import verify
 from tuner.errors import EXIT_INTERRUPTED, exit_code_for, one_line_message
 
+#: One module per command (tuner/cli/<command>.py), imported only when that command
+#: runs, so that --version, --help and shell completion answer at once (the commands
+#: pull in scipy). The one-line help shown by ``servotune --help`` is the command's
+#: own (tests/test_cli_frame.py checks that they agree).
+COMMANDS: dict[str, str] = {
+    "identify": "Excite the axis, log speed and torque, find the resonance.",
+    "apply": "Design the FIR or notch compensator and write it into the drive.",
+    "verify": "Measure the loop with the compensator in; check gain and phase margin.",
+    "tune": "Identify, apply, set the gains that keep the margins, verify, in one run.",
+    "status": "Show the drive: identity, NMT and CiA 402 state, mode, gains, compensator, faults.",
+    "reset": "Show the drive's fault (error code 0x603F, EMCYs seen), then clear it.",
+    "sim": "Run the virtual two-mass CiA 402 drive on a CAN bus until Ctrl-C.",
+    "runs": "The archive of run files: list, show, export, recover.",
+    "report": "Bode plots (FRF, model, compensator, loop with margins) and step responses of RUN.",
+}
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+
+class _LazyGroup(click.Group):
+    """A click group whose commands are imported when they are looked up to run."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(set(super().list_commands(ctx)) | set(COMMANDS))
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in self.commands and cmd_name in COMMANDS:
+            module = importlib.import_module(f"tuner.cli.{cmd_name}")
+            self.add_command(getattr(module, cmd_name), cmd_name)
+        return super().get_command(ctx, cmd_name)
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        # The listing from the table above: importing every command to ask it would
+        # cost the second the lazy import saves.
+        rows = [(name, COMMANDS[name]) for name in self.list_commands(ctx) if name in COMMANDS]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+@click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, "--version", "-V", prog_name="servotune")
 @click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
 def cli(debug: bool) -> None:
@@ -42,18 +71,6 @@ def cli(debug: bool) -> None:
     verify the gain margin, on a CAN bus (--interface/--channel) or against
     the virtual drive (--sim).
     """
-
-
-# One module per command (tuner/cli/<command>.py), registered here.
-cli.add_command(sim)
-cli.add_command(runs)
-cli.add_command(report)
-cli.add_command(status)
-cli.add_command(identify)
-cli.add_command(apply)
-cli.add_command(verify)
-cli.add_command(tune)
-cli.add_command(reset)
 
 
 def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
