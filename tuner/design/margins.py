@@ -597,16 +597,6 @@ class DriftRange:
         lo, hi = self.margins
         return bool(lo <= -allowance + 1e-9 and hi >= allowance - 1e-9)
 
-    def as_dict(self) -> dict[str, object]:
-        """JSON-ready: shifts as fractions."""
-        return {
-            "stable": list(self.stable),
-            "margins": list(self.margins),
-            "min_gm_db": self.min_gm_db,
-            "min_pm_deg": self.min_pm_deg,
-            "limit": self.limit,
-        }
-
 
 def _edge(ok: Callable[[float], bool], inside: float, outside: float, steps: int) -> float:
     """Bisect between a shift where ``ok`` holds and one where it does not."""
