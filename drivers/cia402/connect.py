@@ -17,6 +17,7 @@ from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
 from drivers.errors import BusError, DriveError, DriveStateUnknownError, ProfileError
 from drivers.profile import Profile, load_profile
+from drivers.timing import scaled, time_scale
 
 #: Bus-off bit in an error frame's CAN id (linux/can/error.h CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x40
@@ -157,6 +158,8 @@ def connect_drive(
         remote = canopen.RemoteNode(node, build_object_dictionary(prof))
         if sdo_timeout_s is not None:
             remote.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        else:  # canopen's default, with the machine's slack
+            remote.sdo.RESPONSE_TIMEOUT *= time_scale()
         network.add_node(remote)
         drive = Drive(
             network,
@@ -268,7 +271,9 @@ def open_drive(
             # a remote bus the drive is not asked for a heartbeat.
             request_heartbeat=config["interface"] != "remote",
             own_echo=own_echo,
-            sdo_timeout_s=SOCKETCAN_SDO_TIMEOUT_S if config["interface"] == "socketcan" else None,
+            sdo_timeout_s=(
+                scaled(SOCKETCAN_SDO_TIMEOUT_S) if config["interface"] == "socketcan" else None
+            ),
         ) as drive:
             yield drive
     finally:

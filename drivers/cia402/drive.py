@@ -40,6 +40,7 @@ from drivers.errors import (
     SecondMasterError,
 )
 from drivers.profile import DATA_TYPES, DriveLoop, Parameter, Profile
+from drivers.timing import scaled
 
 CIA402_PROFILE = 402
 HOST_HEARTBEAT_PERIOD_S = 0.1
@@ -300,7 +301,9 @@ class Drive:
             self._heartbeat_task = _HeartbeatProducer(
                 self.network, self.host_id, HOST_HEARTBEAT_PERIOD_S
             )
-        watch_s = LOCKSTEP_CONSUMER_HEARTBEAT_TIME_S if self.lockstep else CONSUMER_HEARTBEAT_TIME_S
+        watch_s = scaled(
+            LOCKSTEP_CONSUMER_HEARTBEAT_TIME_S if self.lockstep else CONSUMER_HEARTBEAT_TIME_S
+        )
         consumer = (self.host_id << 16) | round(watch_s * 1000)
         with contextlib.suppress(DriveError):
             before = int(self._upload(self.profile.parameter("consumer_heartbeat")))

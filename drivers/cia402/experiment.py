@@ -50,6 +50,7 @@ from drivers.errors import (
     SdoError,
 )
 from drivers.profile import Parameter
+from drivers.timing import scaled
 
 if TYPE_CHECKING:
     from drivers.cia402.drive import Drive
@@ -58,6 +59,8 @@ if TYPE_CHECKING:
 SW_OPERATION_ENABLED_MASK, SW_OPERATION_ENABLED = 0x6F, 0x27
 PDO_BITS = 64
 N_PDOS = 4
+#: Every time-out below is applied times drivers.timing.time_scale() (1 unless the machine is
+#: slow, e.g. emulated).
 #: Lockstep: the drive answers each SYNC before the next is sent. A cycle whose answer is
 #: incomplete after LOCKSTEP_TIMEOUT_S, and still after LOCKSTEP_LATE_S more, is lost; one
 #: with no answer at all is waited for up to LOCKSTEP_STALL_S (a loaded machine makes the
@@ -632,15 +635,15 @@ class Experiment:
             frames = {}
             done.clear()
             sync.transmit()
-            answered = done.wait(LOCKSTEP_TIMEOUT_S)
+            answered = done.wait(scaled(LOCKSTEP_TIMEOUT_S))
             if not answered:
                 answered = done.wait(
-                    LOCKSTEP_LATE_S if frames else LOCKSTEP_STALL_S - LOCKSTEP_TIMEOUT_S
+                    scaled(LOCKSTEP_LATE_S if frames else LOCKSTEP_STALL_S - LOCKSTEP_TIMEOUT_S)
                 )
                 if not answered and not frames:
                     if self._faults:
                         self._check(k, [0.0], ["statusword"], start)
-                    raise self._stalled(k, LOCKSTEP_STALL_S)
+                    raise self._stalled(k, scaled(LOCKSTEP_STALL_S))
             values = self._decode(frames) if answered else None
             if values is None:
                 lost[k] = True
@@ -692,7 +695,7 @@ class Experiment:
         # restarting it would only queue more work for a drive that is behind.
         while k < n - 1:
             try:
-                slot, frames = completed.get(timeout=STALL_TIMEOUT_S + 10 * period)
+                slot, frames = completed.get(timeout=scaled(STALL_TIMEOUT_S) + 10 * period)
             except queue.Empty:
                 if self._faults:
                     self._check(max(k, 0), [0.0], ["statusword"], start)
@@ -734,7 +737,9 @@ class Experiment:
                 f"limit {100.0 * self.max_lost_fraction:g}%) on {self.drive.channel_label}"
             )
 
-    def _stalled(self, k: int, after_s: float = STALL_TIMEOUT_S) -> ExperimentError:
+    def _stalled(self, k: int, after_s: float | None = None) -> ExperimentError:
+        if after_s is None:
+            after_s = scaled(STALL_TIMEOUT_S)
         return ExperimentError(
             f"no TPDO from node {self.drive.node_id} on {self.drive.channel_label} for "
             f"{after_s:g} s at cycle {k}: drive or bus lost"
@@ -833,7 +838,7 @@ class Experiment:
         sdo = drive.node.sdo
         normal_timeout_s = sdo.RESPONSE_TIMEOUT
         # A drive that is behind on SYNCs answers late; still better than giving up.
-        sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, SHUTDOWN_SDO_TIMEOUT_S)
+        sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, scaled(SHUTDOWN_SDO_TIMEOUT_S))
         try:
             state = self._shutdown(errors)
             self._restore_max_torque(errors)
@@ -890,7 +895,7 @@ class Experiment:
 
     def _wait_quick_stop(self) -> None:
         """Poll until the drive has left QUICK STOP ACTIVE (it brakes, then disables)."""
-        deadline = time.monotonic() + QUICK_STOP_WAIT_S
+        deadline = time.monotonic() + scaled(QUICK_STOP_WAIT_S)
         sync = self.drive.network.sync
         while time.monotonic() < deadline:
             if self.lockstep:
@@ -984,7 +989,7 @@ class _SyncSlots:
         self.first_cob = first_cob
         self.period_s = period_s
         self.by_sync = by_sync
-        self.late_s = max(LATE_AFTER_PERIODS * period_s, LATE_AFTER_MIN_S)
+        self.late_s = scaled(max(LATE_AFTER_PERIODS * period_s, LATE_AFTER_MIN_S))
         self.put = put
         self.send_next = send_next
         self.open: collections.deque[tuple[int, float]] = collections.deque()

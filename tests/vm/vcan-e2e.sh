@@ -30,6 +30,9 @@ candump_pid=$!
 # still runs at 125 us.
 plant="${SERVOTUNE_E2E_PLANT:-drivers/virtual/plants/belt.toml}"
 cycle_s="${SERVOTUNE_E2E_CYCLE_S:-0.004}"
+# Emulated processes stall for tenths of a second: every host time-out 4 times longer
+# (drivers/timing.py), so a stall is not taken for a dead drive.
+export SERVOTUNE_TIME_SCALE="${SERVOTUNE_TIME_SCALE:-4}"
 servotune sim "${bus[@]}" --plant "$plant" --state-file "$work/drive.json" >"$work/sim.log" 2>&1 &
 sim_pid=$!
 # The sim prints its first line once its node is on the bus (imports take a while here).
