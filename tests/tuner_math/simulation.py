@@ -55,17 +55,27 @@ def simulate(
     fir_delay_samples: float | None = None,
     notch: tuple[float, float, float, float, float] | None = None,
     computation_delay_samples: int = 0,
+    biquads: list[tuple[tuple[float, ...], tuple[float, ...]]] | None = None,
+    filter_steps_per_period: int = 1,
     samples: int = 3000,
     substeps: int = 8,
     initial_twist_rad: float = 1e-4,
 ) -> np.ndarray:
     """Regulate the speed to zero from an initial shaft twist; return the measured speed.
 
+    ``biquads`` are ``(b, a)`` stages (``a[0] = 1``) on the torque command, run
+    ``filter_steps_per_period`` times a control period on the held command (a
+    current-loop-rate filter): the plant gets each filter output for its share of
+    the RK4 sub-steps.
+
     Returns
     -------
     numpy.ndarray, shape (samples,)
         The fed-back speed at each sampling instant, rad/s.
     """
+    if substeps % filter_steps_per_period:
+        raise ValueError("substeps must be a multiple of filter_steps_per_period")
+    bq_state = [[0.0, 0.0, 0.0, 0.0] for _ in biquads or []]  # x1, x2, y1, y2
     T = sample_period_s
     h = T / substeps
     x = [0.0, 0.0, 0.0, 0.0, initial_twist_rad]
@@ -99,8 +109,19 @@ def simulate(
         if computation_delay_samples:
             delay_line.append(v)
             v = delay_line.popleft()
-        for _ in range(substeps):
-            x = _rk4(plant, x, v, h)
+        commands = [v]
+        if biquads:
+            commands = []
+            for _ in range(filter_steps_per_period):
+                w = v
+                for (b, a), st in zip(biquads, bq_state, strict=True):
+                    yb = b[0] * w + b[1] * st[0] + b[2] * st[1] - a[1] * st[2] - a[2] * st[3]
+                    st[:] = [w, st[0], yb, st[2]]
+                    w = yb
+                commands.append(w)
+        for u in commands:
+            for _ in range(substeps // len(commands)):
+                x = _rk4(plant, x, u, h)
     return out
 
 

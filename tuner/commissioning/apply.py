@@ -32,19 +32,31 @@ from tuner.commissioning.options import DesignOptions, VerifyOptions
 from tuner.commissioning.results import (
     ApplyResult,
     DesignCandidate,
+    FilterStage,
     GainPoint,
+    Gains,
+    GainsOnly,
     IdentifyResult,
     ParameterWrite,
     RaiseGainResult,
     RevertResult,
 )
 from tuner.design.compensators import (
+    BIQUAD_FIELDS,
+    OFF_STAGE,
+    BiquadCompensator,
+    BiquadFilterSpec,
     FirCompensator,
+    NoCompensator,
     NotchCompensator,
+    NoTorqueFilter,
+    TorqueFilter,
+    biquad_parameter_name,
+    check_runnable,
     choose_compensator,
 )
-from tuner.design.gains import largest_gain_multiplier
-from tuner.design.loop import SpeedGains
+from tuner.design.gains import design_gains_only, largest_gain_multiplier
+from tuner.design.loop import Compensator, LoopStructure, SpeedGains
 from tuner.design.margins import Bandwidth, bandwidth, drift_range, margins
 from tuner.errors import ArchiveError, InputError
 
@@ -52,6 +64,64 @@ from tuner.errors import ArchiveError, InputError
 #: scatter does not turn a loop designed exactly onto the limit into a failure.
 GAIN_HEADROOM_DB = 1.0
 GAIN_HEADROOM_DEG = 3.0
+
+
+def biquad_names(spec: BiquadFilterSpec) -> list[str]:
+    """Logical names of every field of every stage of a biquad drive's filters."""
+    return [biquad_parameter_name(i, f) for i in range(1, spec.n_stages + 1) for f in BIQUAD_FIELDS]
+
+
+def _is_biquad_name(name: str) -> bool:
+    return name.startswith("torque_filter")
+
+
+def filter_snapshot(drive: Drive, names: list[str]) -> dict[str, float]:
+    """The values of those biquad parameters the drive's profile has."""
+    return drive.read_many([n for n in names if drive.has(n)])
+
+
+def biquad_ordered_writes(
+    values: dict[str, float], present: dict[str, float]
+) -> list[tuple[str, float]]:
+    """Bus order for biquad stages: per stage, type off, frequency, Q, gain, type last.
+
+    Any parametric setting is a stable filter, but a half-written stage is a filter
+    nobody designed: the stage is off while its fields change. A stage that is off
+    now and stays off is not written.
+    """
+    out: list[tuple[str, float]] = []
+    stages = sorted({n.split("_", 2)[1] for n in values if _is_biquad_name(n)})
+    for stage in stages:
+        prefix = f"torque_{stage}_"
+        tname = prefix + "type"
+        fields_ = [(n, float(v)) for n, v in values.items() if n.startswith(prefix) and n != tname]
+        final = values.get(tname)
+        now = present.get(tname)
+        if fields_ and now != 0.0:
+            out.append((tname, 0.0))
+        out += fields_
+        if final is not None and not (final == 0.0 and (now == 0.0 or fields_)):
+            out.append((tname, float(final)))
+    return out
+
+
+def drive_compensator(
+    drive: Drive, loop: LoopStructure, filters: TorqueFilter | None = None
+) -> Compensator:
+    """The compensator the drive runs now, read over the bus, for the filter it has.
+
+    ``filters=None``: the FIR/K1..K5 stage of :func:`active_compensator`. A biquad
+    drive's stages are read by their logical names (:func:`biquad_names`); with every
+    stage off, or on a drive without a torque filter, it is :class:`NoCompensator`.
+    """
+    if isinstance(filters, NoTorqueFilter):
+        return NoCompensator()
+    if isinstance(filters, BiquadFilterSpec):
+        comp = BiquadCompensator.from_parameter_values(
+            filter_snapshot(drive, biquad_names(filters)), filters
+        )
+        return comp if comp.active_stages else NoCompensator()
+    return active_compensator(drive, loop)
 
 
 def run_apply(
@@ -62,32 +132,96 @@ def run_apply(
     *,
     store: bool = False,
     dry_run: bool = False,
+    filters: TorqueFilter | None = None,
 ) -> ApplyResult:
     """Design the compensator for the identified model and write it into the drive.
 
-    ``auto`` compares none, FIR and notch by the largest speed-loop gain that keeps
-    8 dB / 45 deg over the whole design interval (:func:`design_interval`): a bare
-    stability limit says nothing of how well the resonance is damped below it.
-    Unless ``design.exact_fir``, the FIR delay is biased to the safe side of its
-    stability cliff.
+    ``auto`` compares the compensators the drive can run by the largest speed-loop
+    gain that keeps 8 dB / 45 deg over the whole design interval
+    (:func:`design_interval`): a bare stability limit says nothing of how well the
+    resonance is damped below it. Unless ``design.exact_fir``, the FIR delay is
+    biased to the safe side of its stability cliff.
+
+    ``filters`` says what the drive can run (``None``: the virtual drive's FIR and
+    K1..K5 notch). A :class:`BiquadFilterSpec` drive gets the notch designed in its
+    biquad family, quantised to its objects; a :class:`NoTorqueFilter` drive gets
+    gains alone (:func:`tuner.design.gains.design_gains_only`). A compensator the
+    drive cannot run is refused (DesignError, exit 2) before anything is read or
+    written.
     """
     design = design or DesignOptions()
+    check_runnable(design.compensator, filters)
     model = ident.model.params()
     loop = loop_structure(drive)
     gains = present_gains(drive)
     interval = design_interval(ident, design.allowance)
-    choice = choose_compensator(
-        design.compensator,
-        model,
-        loop,
-        gains,
-        interval,
-        notch_zeta_p=design.notch_damping,
-        robust_fir=design.robust_fir,
-        criterion="tuned_gain",
-    )
-    comp = choice.compensator
-    wanted = compensator_writes(comp)
+    extra: dict[str, Any] = {}
+    if isinstance(filters, NoTorqueFilter):
+        limits = VerifyOptions()
+        g = design_gains_only(
+            model,
+            loop,
+            gains,
+            min_gm_db=limits.min_gm_db + GAIN_HEADROOM_DB,
+            min_pm_deg=limits.min_pm_deg + GAIN_HEADROOM_DEG,
+            resonance_ci_hz=interval,
+        )
+        comp: Compensator = NoCompensator()
+        reason = g.reason
+        table: tuple[DesignCandidate, ...] = ()
+        wanted = {"speed_kp": g.gains.kp, "speed_ki": g.gains.ki}
+        extra["gains_only"] = GainsOnly(
+            before=Gains.of(gains),
+            after=Gains.of(g.gains),
+            multiplier=g.multiplier,
+            relative_gain=g.relative_gain,
+            limit_relative_gain=g.limit_relative_gain,
+        )
+    else:
+        choice = choose_compensator(
+            design.compensator,
+            model,
+            loop,
+            gains,
+            interval,
+            notch_zeta_p=design.notch_damping,
+            robust_fir=design.robust_fir,
+            criterion="tuned_gain",
+            filters=filters,
+        )
+        comp = choice.compensator
+        reason = choice.reason
+        table = tuple(
+            DesignCandidate(
+                compensator=r.kind,
+                nominal_gain=r.nominal_gain,
+                worst_case_gain=r.worst_case_gain,
+                worst_shift=r.worst_case_shift,
+                note=r.note,
+            )
+            for r in choice.table
+        )
+        if isinstance(filters, BiquadFilterSpec):
+            if not isinstance(comp, BiquadCompensator):  # none: every stage off
+                comp = BiquadCompensator(
+                    stages=(OFF_STAGE,) * filters.n_stages, rate_hz=filters.rate_hz
+                )
+            wanted = comp.parameter_values()
+            extra["filter_stages"] = tuple(
+                FilterStage(
+                    type=s.type_name,
+                    type_code=s.type_code,
+                    frequency_hz=s.frequency_hz,
+                    q=s.q,
+                    gain_db=s.gain_db,
+                )
+                for s in comp.stages
+            )
+            extra["filter_rate_hz"] = filters.rate_hz
+            if not comp.active_stages:
+                comp = NoCompensator()
+        else:
+            wanted = compensator_writes(comp)
     missing = [name for name in wanted if not drive.has(name)]
     if missing:
         raise ProfileError(
@@ -95,9 +229,12 @@ def run_apply(
             f"compensator: {', '.join(missing)}"
         )
     backup = snapshot(drive)
+    if isinstance(filters, BiquadFilterSpec):
+        backup.update(filter_snapshot(drive, biquad_names(filters)))
     run.write_parameters("backup", backup, durable=True)  # on disk before the drive changes
     # The bus order: stage off, coefficients, stage on last (see ordered_writes).
-    order = ordered_writes(wanted, backup)
+    order = ordered_writes({n: v for n, v in wanted.items() if not _is_biquad_name(n)}, backup)
+    order += biquad_ordered_writes(wanted, backup)
     writes = []
     value_now = dict(backup)
     for name, new in order:
@@ -127,20 +264,12 @@ def run_apply(
         writes=tuple(writes),
         stored=False,
         dry_run=dry_run,
-        reason=choice.reason,
+        reason=reason,
         design_interval_hz=interval,
         robust_fir=design.robust_fir,
-        comparison=tuple(
-            DesignCandidate(
-                compensator=r.kind,
-                nominal_gain=r.nominal_gain,
-                worst_case_gain=r.worst_case_gain,
-                worst_shift=r.worst_case_shift,
-                note=r.note,
-            )
-            for r in choice.table
-        ),
+        comparison=table,
         compensator_frf=analysis.compensator_frf(comp, model, loop),
+        **extra,
     )
     if dry_run:
         run.write_result("apply", result.as_dict())
@@ -154,7 +283,10 @@ def run_apply(
             write_with_restore(drive, {n: backup[n] for n in wanted if n in backup}, backup)
             raise
         result = replace(result, stored=True)
-    run.write_parameters("after", snapshot(drive))
+    after = snapshot(drive)
+    if isinstance(filters, BiquadFilterSpec):
+        after.update(filter_snapshot(drive, biquad_names(filters)))
+    run.write_parameters("after", after)
     run.write_result("apply", result.as_dict())
     return result
 
@@ -228,16 +360,24 @@ def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> RevertResult:
     apply_result = apply_run.results.get("apply", {})
     # A killed apply left no result: restore everything it may have touched.
     names = ApplyResult.written_names_of(apply_result) or [
-        n for n in backup if n in COMPENSATOR_PARAMETERS or n in ("speed_kp", "speed_ki")
+        n
+        for n in backup
+        if n in COMPENSATOR_PARAMETERS or n in ("speed_kp", "speed_ki") or _is_biquad_name(n)
     ]
     # A tune run's gain step changed the gains after the backup: restore them too.
     gain_names = RaiseGainResult.written_names_of(apply_run.results.get("raise_gain", {}))
     names += [n for n in gain_names if n not in names]
+    filter_names = [n for n in dict.fromkeys(names) if _is_biquad_name(n)]
     before = snapshot(drive)
+    before.update(filter_snapshot(drive, filter_names))
     run.write_parameters("before", before, durable=True)
     # The same safe order as apply; a failure restores what was there before the revert.
-    write_with_restore(drive, {n: backup[n] for n in dict.fromkeys(names) if n in backup}, before)
+    wanted = {n: backup[n] for n in dict.fromkeys(names) if n in backup}
+    pairs = ordered_writes({n: v for n, v in wanted.items() if not _is_biquad_name(n)}, before)
+    pairs += biquad_ordered_writes(wanted, before)
+    write_with_restore(drive, pairs, before)
     after = snapshot(drive)
+    after.update(filter_snapshot(drive, filter_names))
     run.write_parameters("after", after)
     result = RevertResult(
         node=drive.node_id,
@@ -261,6 +401,7 @@ def run_raise_gain(
     store: bool = False,
     *,
     mode: GainMode = "raise",
+    filters: TorqueFilter | None = None,
 ) -> RaiseGainResult:
     """Set the largest speed-loop gains that keep the margins, with the active compensator.
 
@@ -275,13 +416,14 @@ def run_raise_gain(
     The gains are backed up into the run (``gain_backup``, on disk first), written
     in the order that keeps every intermediate setting inside the old and new ones
     (Ki first when lowering, Kp first when raising), read back, and restored on any
-    failure; ``apply --revert`` restores them with the compensator.
+    failure; ``apply --revert`` restores them with the compensator. ``filters``: what
+    the drive can run (:func:`drive_compensator`).
     """
     design = design or DesignOptions()
     model = ident.model.params()
     loop = loop_structure(drive)
     before = present_gains(drive)
-    comp = active_compensator(drive, loop)
+    comp = drive_compensator(drive, loop, filters)
     need = opts.required_drift
     lo, hi = design_interval(ident, design.allowance)
     f0 = model.resonance_hz

@@ -290,6 +290,33 @@ class DesignCandidate(Record):
     note: str
 
 
+@dataclass(frozen=True)
+class FilterStage(Record):
+    """One parametric biquad stage written to a drive (frequency Hz, gain dB)."""
+
+    type: str
+    type_code: int
+    frequency_hz: float
+    q: float
+    gain_db: float
+
+
+@dataclass(frozen=True)
+class GainsOnly(Record):
+    """Gains ``apply`` set on a drive without a torque-reference filter.
+
+    ``multiplier`` is the factor on the present Kp and Ki; ``relative_gain`` the
+    G of the new gains and ``limit_relative_gain`` the G where the loop with the
+    resonance uncompensated turns unstable.
+    """
+
+    before: Gains
+    after: Gains
+    multiplier: float
+    relative_gain: float
+    limit_relative_gain: float
+
+
 @dataclass(frozen=True, kw_only=True)
 class ApplyResult(Record):
     """The compensator ``apply`` designed and what it wrote (or would write).
@@ -297,6 +324,9 @@ class ApplyResult(Record):
     ``fir_delay_s`` (s) and ``fir_delay_samples`` are those of an FIR, ``notch`` the
     K1..K5 of a notch; ``design_interval_hz`` the resonance interval the design holds
     over; ``compensator_frf`` the compensator's response for the report.
+    ``filter_stages`` and ``filter_rate_hz`` (Hz) are the biquad stages written to a
+    drive with parametric filters; ``gains_only`` the gains set on a drive without a
+    torque-reference filter (keys present only for such drives).
     """
 
     node: int
@@ -314,6 +344,9 @@ class ApplyResult(Record):
     robust_fir: bool
     comparison: tuple[DesignCandidate, ...]
     compensator_frf: FrfDict
+    filter_stages: tuple[FilterStage, ...] | None = field(default=None, metadata=_OMIT)
+    filter_rate_hz: float | None = field(default=None, metadata=_OMIT)
+    gains_only: GainsOnly | None = field(default=None, metadata=_OMIT)
 
     @property
     def written_names(self) -> list[str]:

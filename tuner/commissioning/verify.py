@@ -11,8 +11,8 @@ from drivers.capture import Capture
 from drivers.cia402 import Drive
 from tuner.archive import RunWriter
 from tuner.commissioning import analysis
+from tuner.commissioning.apply import drive_compensator
 from tuner.commissioning.drive_state import (
-    active_compensator,
     loop_structure,
     present_gains,
     snapshot,
@@ -38,6 +38,8 @@ from tuner.commissioning.results import (
 from tuner.commissioning.results import Margins as MeasuredMargins
 from tuner.design.compensators import (
     NoCompensator,
+    NoTorqueFilter,
+    TorqueFilter,
 )
 from tuner.design.margins import (
     DriftRange,
@@ -62,18 +64,25 @@ def run_verify(
     opts: VerifyOptions,
     iopts: IdentifyOptions,
     progress: Progress | None = None,
+    *,
+    filters: TorqueFilter | None = None,
 ) -> VerifyResult:
     """Measure the loop with the compensator in and check the margins.
 
     ``iopts`` gives the speed held, the excitation amplitude and the safety windows
-    of the experiments (the excitation itself is always a PRBS).
+    of the experiments (the excitation itself is always a PRBS). ``filters`` is what
+    the drive can run (``None``: the virtual drive's FIR/notch stage): the model
+    margins, G_max and the detuning table use the filter the drive really runs,
+    read back over the bus (a biquad drive's quantised stages at their rate). A
+    drive without a torque filter is verified without one (no ``--allow-none``).
     """
     opts.check_window(iopts)
     model = ident.model.params()
     loop = loop_structure(drive)
     gains = present_gains(drive)
-    comp = active_compensator(drive, loop)
-    if isinstance(comp, NoCompensator) and not opts.allow_none:
+    comp = drive_compensator(drive, loop, filters)
+    no_filter = isinstance(filters, NoTorqueFilter)
+    if isinstance(comp, NoCompensator) and not (opts.allow_none or no_filter):
         raise InputError(
             f"node {drive.node_id} runs no compensator: run `servotune apply` first "
             "(or verify --allow-none)"

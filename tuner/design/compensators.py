@@ -48,6 +48,7 @@ from tuner.design.loop import (
     StateSpace,
     fir_state_space,
     gain_state_space,
+    series,
 )
 from tuner.design.margins import (
     Margins,
@@ -584,6 +585,7 @@ def choose_compensator(
     fixed_point: FixedPointFormat | None = None,
     robust_fir: bool = False,
     criterion: Criterion = "stable_gain",
+    filters: TorqueFilter | None = None,
 ) -> Choice:
     """Pick a compensator; ``"auto"`` takes the largest worst-case stable gain.
 
@@ -599,28 +601,43 @@ def choose_compensator(
     ignores how well damped the resonance is below it: on the paper plant
     with motor feedback no compensator has the best worst-case limit but,
     at 45 deg phase margin, the lowest usable gain. Slower (seconds).
+
+    ``filters`` is what the drive can run (``None``: the FIR and K1..K5 notch
+    of the virtual drive). On a :class:`BiquadFilterSpec` drive ``notch`` is
+    :func:`design_biquad_notch` and no FIR is designed; on a
+    :class:`NoTorqueFilter` drive only ``none`` is. A mode the drive cannot
+    run raises DesignError (:func:`check_runnable`): ``auto`` never picks one.
     """
-    if mode not in ("auto", "fir", "notch", "none"):
-        raise DesignError(f"compensator must be auto, fir, notch or none, got {mode!r}")
+    check_runnable(mode, filters)
+    runnable = runnable_modes(filters)
     shifts = ci_shifts(model, resonance_ci_hz)
     designed: dict[str, tuple[Compensator, str]] = {}
     errors: dict[str, str] = {}
     if mode in ("auto", "none"):
         designed["none"] = (NoCompensator(), "")
-    if mode in ("auto", "fir"):
+    if mode in ("auto", "fir") and "fir" in runnable:
         try:
             d = design_fir(model, loop, resonance_ci_hz, gains, robust=robust_fir)
             designed["fir"] = (d.compensator, f"{d.reason}; {d.attenuation_db:.0f} dB at f_osc")
         except DesignError as exc:
             errors["fir"] = str(exc)
-    if mode in ("auto", "notch"):
+    if mode in ("auto", "notch") and isinstance(filters, BiquadFilterSpec):
+        try:
+            bq = design_biquad_notch(
+                model, loop, filters, gains, resonance_ci_hz, zeta_p=notch_zeta_p
+            )
+            designed["biquad"] = (bq.compensator, bq.reason)
+        except DesignError as exc:
+            errors["biquad"] = str(exc)
+    elif mode in ("auto", "notch") and "notch" in runnable:
         try:
             n = design_notch(model, loop, notch_zeta_p, fixed_point)
             designed["notch"] = (n, f"depth {n.depth_db():.1f} dB, pole damping {notch_zeta_p}")
         except DesignError as exc:
             errors["notch"] = str(exc)
-    if mode != "auto" and mode in errors:
-        raise DesignError(f"cannot design the {mode} compensator: {errors[mode]}")
+    key = "biquad" if mode == "notch" and isinstance(filters, BiquadFilterSpec) else mode
+    if mode != "auto" and key in errors:
+        raise DesignError(f"cannot design the {key} compensator: {errors[key]}")
     rows = []
     for kind, (comp, note) in designed.items():
         table = detuning_table(model, loop, gains, comp, shifts)
@@ -676,3 +693,602 @@ def choose_compensator(
             f"{best.kind} as requested: worst-case stable gain {best.worst_case_gain:.3g} ({unit})"
         )
     return Choice(compensator=designed[best.kind][0], reason=reason, table=tuple(rows))
+
+
+# --------------------------------------------------------------------------------------
+# Parametric biquads (drives such as Ingenia Everest) and what a drive can run.
+# --------------------------------------------------------------------------------------
+
+#: The biquad types by their code (Ingenia's enum, the order of A's profile schema).
+BIQUAD_TYPES: tuple[str, ...] = (
+    "off",
+    "low_pass",
+    "high_pass",
+    "band_pass",
+    "peak",
+    "notch",
+    "low_shelf",
+    "high_shelf",
+)
+
+
+def rbj_biquad(
+    type_name: str, frequency_hz: float, q: float, gain_db: float, rate_hz: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Coefficients of one RBJ "Audio EQ Cookbook" biquad, normalised to ``a[0] = 1``.
+
+    Parameters
+    ----------
+    type_name : str
+        One of :data:`BIQUAD_TYPES` (``"off"`` is the identity).
+    frequency_hz : float
+        Centre (peak, notch, band pass) or corner frequency, Hz; the bilinear
+        map is pre-warped so that this frequency is exact at ``rate_hz``.
+    q : float
+        Quality factor (> 0).
+    gain_db : float
+        Gain of the peak and shelf types, dB (ignored by the others).
+    rate_hz : float
+        Rate at which the drive runs the filter, Hz.
+
+    Returns
+    -------
+    b, a : tuple of 3 floats
+        ``H(z) = (b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2)``.
+    """
+    if type_name not in BIQUAD_TYPES:
+        raise DesignError(
+            f"biquad type must be one of {', '.join(BIQUAD_TYPES)}, got {type_name!r}"
+        )
+    if type_name == "off":
+        return (1.0, 0.0, 0.0), (1.0, 0.0, 0.0)
+    if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+        raise DesignError(f"biquad rate must be positive, got {rate_hz!r} Hz")
+    if not 0.0 < frequency_hz < 0.5 * rate_hz:
+        raise DesignError(
+            f"biquad frequency {frequency_hz:g} Hz is not inside (0, {0.5 * rate_hz:g}) Hz, "
+            f"the Nyquist band of its {rate_hz:g} Hz rate"
+        )
+    if not (math.isfinite(q) and q > 0.0):
+        raise DesignError(f"biquad Q must be positive, got {q!r}")
+    w0 = 2.0 * math.pi * frequency_hz / rate_hz
+    cw, sw = math.cos(w0), math.sin(w0)
+    alpha = sw / (2.0 * q)
+    big_a = 10.0 ** (gain_db / 40.0)
+    sa = 2.0 * math.sqrt(big_a) * alpha
+    if type_name == "low_pass":
+        b = ((1.0 - cw) / 2.0, 1.0 - cw, (1.0 - cw) / 2.0)
+        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
+    elif type_name == "high_pass":
+        b = ((1.0 + cw) / 2.0, -(1.0 + cw), (1.0 + cw) / 2.0)
+        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
+    elif type_name == "band_pass":  # constant 0 dB peak gain
+        b = (alpha, 0.0, -alpha)
+        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
+    elif type_name == "notch":
+        b = (1.0, -2.0 * cw, 1.0)
+        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
+    elif type_name == "peak":
+        b = (1.0 + alpha * big_a, -2.0 * cw, 1.0 - alpha * big_a)
+        a = (1.0 + alpha / big_a, -2.0 * cw, 1.0 - alpha / big_a)
+    elif type_name == "low_shelf":
+        ap, am = big_a + 1.0, big_a - 1.0
+        b = (
+            big_a * (ap - am * cw + sa),
+            2.0 * big_a * (am - ap * cw),
+            big_a * (ap - am * cw - sa),
+        )
+        a = (ap + am * cw + sa, -2.0 * (am + ap * cw), ap + am * cw - sa)
+    else:  # high_shelf
+        ap, am = big_a + 1.0, big_a - 1.0
+        b = (
+            big_a * (ap + am * cw + sa),
+            -2.0 * big_a * (am + ap * cw),
+            big_a * (ap + am * cw - sa),
+        )
+        a = (ap - am * cw + sa, 2.0 * (am - ap * cw), ap - am * cw - sa)
+    a0 = a[0]
+    return (b[0] / a0, b[1] / a0, b[2] / a0), (1.0, a[1] / a0, a[2] / a0)
+
+
+@dataclass(frozen=True)
+class BiquadFilterSpec:
+    """A drive's parametric biquad filters on the torque (current) reference.
+
+    The lead wires this from the profile's ``[torque_filter]`` table
+    (``kind = "biquad"``).
+
+    Attributes
+    ----------
+    rate_hz : float
+        Rate at which the drive runs the filters, Hz: the speed-loop rate or a
+        whole multiple of it (the current loop).
+    frequency_resolution_hz : float or None
+        Step of the frequency object, Hz (Ingenia: 1, a UINT32 in Hz); ``None``: continuous.
+    q_resolution : float or None
+        Step of the Q object (``None``: a float, continuous).
+    n_stages : int
+        Number of biquad stages in series.
+    gain_resolution_db : float or None
+        Step of the gain object, dB (``None``: a float, continuous).
+    """
+
+    rate_hz: float
+    frequency_resolution_hz: float | None = 1.0
+    q_resolution: float | None = None
+    n_stages: int = 2
+    gain_resolution_db: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0.0):
+            raise DesignError(f"torque filter rate must be positive, got {self.rate_hz!r} Hz")
+        for name in ("frequency_resolution_hz", "q_resolution", "gain_resolution_db"):
+            step = getattr(self, name)
+            if step is not None and not (math.isfinite(step) and step > 0.0):
+                raise DesignError(f"torque filter {name} must be positive, got {step!r}")
+        if self.n_stages < 1:
+            raise DesignError(f"a biquad torque filter needs >= 1 stage, got {self.n_stages!r}")
+
+    @property
+    def description(self) -> str:
+        """``"2 parametric biquad filters at 20000 Hz"``."""
+        plural = "s" if self.n_stages != 1 else ""
+        return f"{self.n_stages} parametric biquad filter{plural} at {self.rate_hz:g} Hz"
+
+
+@dataclass(frozen=True)
+class FirNotchFilter:
+    """The virtual drive's torque-reference stage: FIR ``0.5 + 0.5 z^-n`` or K1..K5 notch."""
+
+    description: str = "an FIR and a K1..K5 notch stage"
+
+
+@dataclass(frozen=True)
+class NoTorqueFilter:
+    """A drive without any torque-reference filter (Maxon EPOS4, Nanotec C5-E)."""
+
+    description: str = "no torque-reference filter"
+
+
+TorqueFilter = FirNotchFilter | BiquadFilterSpec | NoTorqueFilter
+"""What a drive can run on its torque reference (``None`` where accepted: FIR + notch)."""
+
+
+def runnable_modes(filters: TorqueFilter | None) -> tuple[str, ...]:
+    """The ``--compensator`` values a drive with ``filters`` can run.
+
+    ``notch`` on a biquad drive is the notch designed in its biquad family.
+    """
+    if filters is None or isinstance(filters, FirNotchFilter):
+        return ("auto", "fir", "notch", "none")
+    if isinstance(filters, BiquadFilterSpec):
+        return ("auto", "notch", "none")
+    return ("auto", "none")
+
+
+def check_runnable(mode: str, filters: TorqueFilter | None) -> None:
+    """Raise DesignError (exit 2) with a one-line reason if the drive cannot run ``mode``."""
+    if mode not in ("auto", "fir", "notch", "none"):
+        raise DesignError(f"compensator must be auto, fir, notch or none, got {mode!r}")
+    allowed = runnable_modes(filters)
+    if mode in allowed:
+        return
+    what = (filters or FirNotchFilter()).description
+    stage = "FIR stage" if mode == "fir" else "notch stage"
+    raise DesignError(
+        f"--compensator {mode}: this drive has no {stage} (it offers {what}); "
+        f"use --compensator {', '.join(allowed)}"
+    )
+
+
+@dataclass(frozen=True)
+class BiquadStage:
+    """One parametric biquad stage as the drive holds it.
+
+    Attributes
+    ----------
+    type_name : str
+        One of :data:`BIQUAD_TYPES`.
+    frequency_hz : float
+        Centre or corner frequency, Hz.
+    q : float
+        Quality factor.
+    gain_db : float
+        Gain (peak, shelf), dB; a peak with a negative gain is a notch of that depth.
+    """
+
+    type_name: str
+    frequency_hz: float
+    q: float
+    gain_db: float = 0.0
+
+    @property
+    def type_code(self) -> int:
+        """The drive's code of :attr:`type_name` (index in :data:`BIQUAD_TYPES`)."""
+        return BIQUAD_TYPES.index(self.type_name)
+
+    def coefficients(self, rate_hz: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``(b, a)`` at ``rate_hz`` (:func:`rbj_biquad`)."""
+        return rbj_biquad(self.type_name, self.frequency_hz, self.q, self.gain_db, rate_hz)
+
+    def as_dict(self) -> dict[str, float | str]:
+        """``{"type", "type_code", "frequency_hz", "q", "gain_db"}``."""
+        return {
+            "type": self.type_name,
+            "type_code": self.type_code,
+            "frequency_hz": self.frequency_hz,
+            "q": self.q,
+            "gain_db": self.gain_db,
+        }
+
+
+OFF_STAGE = BiquadStage("off", 0.0, 0.0, 0.0)
+
+#: The fields of one stage as logical parameter names ``torque_filter{i}_{field}``.
+BIQUAD_FIELDS: tuple[str, ...] = ("type", "frequency_hz", "q", "gain_db")
+
+
+def biquad_parameter_name(stage: int, field_name: str) -> str:
+    """Logical parameter name of a stage field (stage counted from 1): ``torque_filter1_q``."""
+    return f"torque_filter{stage}_{field_name}"
+
+
+def _stage_state_space(b: tuple[float, ...], a: tuple[float, ...]) -> StateSpace:
+    b0, b1, b2 = b
+    _, a1, a2 = a
+    return (
+        np.array([[-a1, -a2], [1.0, 0.0]]),
+        np.array([[1.0], [0.0]]),
+        np.array([[b1 - b0 * a1, b2 - b0 * a2]]),
+        np.array([[b0]]),
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class BiquadCompensator:
+    """Biquad stages in series on the torque reference, run by the drive at ``rate_hz``.
+
+    Attributes
+    ----------
+    stages : tuple of BiquadStage
+        The stages as written to the drive (quantised), ``off`` ones included.
+    rate_hz : float
+        Rate the drive runs them at, Hz.
+
+    Notes
+    -----
+    At the speed-loop period T with ``N = rate_hz T`` (a whole number) the
+    speed loop's output is held for N filter steps; the plant (discretised at
+    T) is fed the filter output averaged over those N steps. That is exact for
+    N = 1 (the filter itself) and, for N > 1, exact to first order in the
+    filter's ripple within one speed period (the current loop smooths it).
+    :meth:`frequency_response` and :meth:`state_space` are the same LTI system.
+    """
+
+    stages: tuple[BiquadStage, ...]
+    rate_hz: float
+
+    @property
+    def kind(self) -> str:
+        """``"biquad"``."""
+        return "biquad"
+
+    @property
+    def active_stages(self) -> tuple[BiquadStage, ...]:
+        """The stages that are not ``off``."""
+        return tuple(s for s in self.stages if s.type_name != "off")
+
+    def coefficients(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """``(b, a)`` of every active stage at :attr:`rate_hz`."""
+        return [s.coefficients(self.rate_hz) for s in self.active_stages]
+
+    def filter_response(self, freq_hz: ArrayLike) -> ComplexArray:
+        """Response of the stages at their own rate (what the drive runs), shape (n,)."""
+        z1 = 1.0 / _z(freq_hz, 1.0 / self.rate_hz)
+        out = np.ones(z1.shape, dtype=np.complex128)
+        for b, a in self.coefficients():
+            out *= np.polyval(b[::-1], z1) / np.polyval(a[::-1], z1)
+        return out
+
+    def _ratio(self, sample_period_s: float) -> int:
+        n = self.rate_hz * sample_period_s
+        if not (round(n) >= 1 and abs(n - round(n)) < 1e-6 * max(1.0, n)):
+            raise DesignError(
+                f"the torque filter rate {self.rate_hz:g} Hz is not a whole multiple of the "
+                f"speed-loop rate {1.0 / sample_period_s:g} Hz"
+            )
+        return round(n)
+
+    def state_space(self, sample_period_s: float) -> StateSpace:
+        """At the speed-loop period: the stages' cascade, lifted over N = rate T steps."""
+        ss = gain_state_space(1.0)
+        for b, a in self.coefficients():
+            ss = series(ss, _stage_state_space(b, a))
+        n = self._ratio(sample_period_s)
+        if n == 1 or ss[0].shape[0] == 0:
+            return ss
+        A, B, C, D = ss
+        # N steps with the input held; the output averaged over the N steps.
+        Ak = np.eye(A.shape[0])
+        sum_b = np.zeros_like(B)  # sum_{j<i} A^j B
+        C_avg = np.zeros_like(C)
+        D_avg = np.zeros_like(D)
+        for _ in range(n):
+            C_avg = C_avg + C @ Ak
+            D_avg = D_avg + C @ sum_b + D
+            sum_b = A @ sum_b + B
+            Ak = A @ Ak
+        return Ak, sum_b, C_avg / n, D_avg / n
+
+    def frequency_response(self, freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
+        """The response the speed loop sees at its period (the filter itself when N = 1)."""
+        if self._ratio(sample_period_s) == 1:
+            return self.filter_response(freq_hz)
+        A, B, C, D = self.state_space(sample_period_s)
+        z = _z(freq_hz, sample_period_s)
+        k = A.shape[0]
+        M = z[:, None, None] * np.eye(k)[None] - A[None]
+        x = np.linalg.solve(M, np.broadcast_to(B.astype(complex), (z.size, k, 1)))
+        return np.asarray((C @ x)[:, 0, 0] + D[0, 0], dtype=np.complex128)
+
+    def depth_db(self) -> float:
+        """|W| at the first active stage's frequency, dB (0 without active stages)."""
+        active = self.active_stages
+        if not active:
+            return 0.0
+        w = abs(self.filter_response([active[0].frequency_hz])[0])
+        return -math.inf if w == 0.0 else 20.0 * math.log10(w)
+
+    def parameter_values(self) -> dict[str, float]:
+        """The stages as logical parameter values ``torque_filter{i}_{field}`` (type as code)."""
+        out: dict[str, float] = {}
+        for i, s in enumerate(self.stages, start=1):
+            out[biquad_parameter_name(i, "type")] = float(s.type_code)
+            if s.type_name != "off":
+                out[biquad_parameter_name(i, "frequency_hz")] = s.frequency_hz
+                out[biquad_parameter_name(i, "q")] = s.q
+                out[biquad_parameter_name(i, "gain_db")] = s.gain_db
+        return out
+
+    @classmethod
+    def from_parameter_values(
+        cls, values: dict[str, float], spec: BiquadFilterSpec
+    ) -> BiquadCompensator:
+        """The filter a drive runs from its logical parameter values (:meth:`parameter_values`).
+
+        Raises
+        ------
+        DesignError
+            A type code servotune does not know.
+        """
+        stages = []
+        for i in range(1, spec.n_stages + 1):
+            code = round(values.get(biquad_parameter_name(i, "type"), 0.0))
+            if not 0 <= code < len(BIQUAD_TYPES):
+                raise DesignError(f"torque filter {i} has type code {code}, which is unknown")
+            name = BIQUAD_TYPES[code]
+            if name == "off":
+                stages.append(OFF_STAGE)
+                continue
+            try:
+                frequency_hz = float(values[biquad_parameter_name(i, "frequency_hz")])
+                q = float(values[biquad_parameter_name(i, "q")])
+            except KeyError as exc:
+                raise DesignError(
+                    f"torque filter {i} is a {name} filter but its {exc.args[0]} is unknown"
+                ) from None
+            gain_db = float(values.get(biquad_parameter_name(i, "gain_db"), 0.0))
+            stages.append(BiquadStage(name, frequency_hz, q, gain_db))
+        return cls(stages=tuple(stages), rate_hz=spec.rate_hz)
+
+
+def matched_biquad_stage(
+    frequency_hz: float,
+    zeta_z: float,
+    zeta_p: float,
+    rate_hz: float,
+    type_name: str = "peak",
+) -> BiquadStage:
+    """The RBJ stage whose zeros and poles decay like ``zeta_z`` and ``zeta_p`` at ``frequency_hz``.
+
+    ``"peak"``: the analogue prototype ``(s^2 + s A/Q + 1) / (s^2 + s/(A Q) + 1)``
+    has zero damping ``A/(2Q)`` and pole damping ``1/(2 A Q)``, so a peak with
+    ``A^2 = zeta_z/zeta_p`` (gain ``20 log10(zeta_z/zeta_p)`` dB, negative) is
+    the notch of the paper. The bilinear map warps the damping; instead of the
+    analogue values, ``A`` and ``Q`` are solved so that the digital zero and
+    pole radii are exactly ``exp(-zeta w / rate)`` (those of the matched
+    K1..K5 notch), which is the pre-warping that matters at high frequency.
+    ``"notch"``: infinitely deep zeros, poles matched to ``zeta_p``.
+    """
+    if not 0.0 < frequency_hz < 0.5 * rate_hz:
+        raise DesignError(
+            f"a notch at {frequency_hz:.1f} Hz is above the Nyquist frequency "
+            f"{0.5 * rate_hz:g} Hz of the {rate_hz:g} Hz torque filter"
+        )
+    if not (0.0 <= zeta_z < zeta_p and zeta_p > 0.0):
+        raise DesignError(
+            f"notch pole damping {zeta_p!r} must exceed the resonance damping {zeta_z!r}"
+        )
+    w = 2.0 * math.pi * frequency_hz / rate_hz
+    rp2 = math.exp(-2.0 * zeta_p * w)
+    alpha_over_a = (1.0 - rp2) / (1.0 + rp2)
+    if type_name == "notch":
+        return BiquadStage("notch", frequency_hz, math.sin(w) / (2.0 * alpha_over_a), 0.0)
+    if type_name != "peak":
+        raise DesignError(f"a matched notch stage is a peak or a notch, got {type_name!r}")
+    rz2 = math.exp(-2.0 * zeta_z * w)
+    alpha_a = (1.0 - rz2) / (1.0 + rz2)
+    big_a = math.sqrt(alpha_a / alpha_over_a)
+    alpha = math.sqrt(alpha_a * alpha_over_a)
+    return BiquadStage("peak", frequency_hz, math.sin(w) / (2.0 * alpha), 40.0 * math.log10(big_a))
+
+
+def _steps(value: float, step: float | None, around: int = 0) -> list[float]:
+    """The multiples of ``step`` next to ``value`` (floor and ceil, ``around`` more each way)."""
+    if step is None:
+        return [value]
+    lo = math.floor(value / step + 1e-9)
+    hi = math.ceil(value / step - 1e-9)
+    ks = range(lo - around, max(lo, hi) + around + 1)
+    return [k * step for k in ks if k > 0]
+
+
+def _quantised_stages(stage: BiquadStage, spec: BiquadFilterSpec) -> list[BiquadStage]:
+    """``stage`` with Q and gain on the object's grid (Q: floor and ceil; gain: nearest)."""
+    gain = stage.gain_db
+    if spec.gain_resolution_db is not None and stage.type_name == "peak":
+        gain = round(gain / spec.gain_resolution_db) * spec.gain_resolution_db
+    return [replace(stage, q=q, gain_db=gain) for q in _steps(stage.q, spec.q_resolution)]
+
+
+@dataclass(frozen=True)
+class BiquadCandidate:
+    """One quantised biquad setting compared by :func:`design_biquad_notch`.
+
+    Attributes
+    ----------
+    stages : tuple of BiquadStage
+        The active stages.
+    nominal_gain : float
+        Largest stable multiplier on the gains (relative gain G for a P
+        controller) at the identified resonance.
+    worst_case_gain : float
+        Its minimum over the resonance interval.
+    """
+
+    stages: tuple[BiquadStage, ...]
+    nominal_gain: float
+    worst_case_gain: float
+
+
+@dataclass(frozen=True)
+class BiquadDesign:
+    """Result of :func:`design_biquad_notch`.
+
+    Attributes
+    ----------
+    compensator : BiquadCompensator
+        The quantised stages to write (unused stages ``off``).
+    ideal_frequency_hz : float
+        The identified resonance the notch is for, Hz (before quantisation).
+    candidates : tuple of BiquadCandidate
+        Every quantised setting compared, best first.
+    reason : str
+        What was chosen and why.
+    """
+
+    compensator: BiquadCompensator
+    ideal_frequency_hz: float
+    candidates: tuple[BiquadCandidate, ...]
+    reason: str
+
+
+def _stage_text(s: BiquadStage) -> str:
+    depth = f", {s.gain_db:.1f} dB" if s.type_name == "peak" else ""
+    return f"{s.type_name} {s.frequency_hz:g} Hz Q {s.q:.3g}{depth}"
+
+
+def design_biquad_notch(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    spec: BiquadFilterSpec,
+    gains: SpeedGains | None = None,
+    resonance_ci_hz: tuple[float, float] | None = None,
+    zeta_p: float = 0.5,
+    second_mode: tuple[float, float] | None = None,
+) -> BiquadDesign:
+    """The notch in the drive's biquad family, quantised to its objects, best margins first.
+
+    The ideal stage is :func:`matched_biquad_stage` at the identified resonance
+    (as a peak with negative gain, and as a pure notch). Each is quantised to
+    the drive's grid: the frequency to the whole steps around it (floor - 1 ..
+    ceil + 1: a 1 Hz step is 2.5 % at 40 Hz, so the best step need not be the
+    nearest), Q to floor and ceil of its step. Every candidate is evaluated
+    with the discrete filter the drive runs (:class:`BiquadCompensator` at
+    ``spec.rate_hz``) by the largest stable gain over the resonance interval
+    (its worst case, i.e. the worst gain margin; ties: the identified
+    resonance), and the best is taken.
+
+    With two or more stages, ``second_mode`` (frequency Hz, damping) gets its
+    own matched stage; without one, a widened pair (two stages at the
+    interval's quarter points) is compared too and kept only if it is better.
+
+    Raises
+    ------
+    DesignError
+        The resonance is above the filter's Nyquist frequency, or the filter
+        rate is not a whole multiple of the speed-loop rate.
+    """
+    if loop.is_continuous:
+        raise DesignError("a biquad notch needs a control period > 0")
+    f0 = model.resonance_hz
+    shifts = ci_shifts(model, resonance_ci_hz)
+    lo, hi = resonance_ci_hz if resonance_ci_hz is not None else (0.9 * f0, 1.1 * f0)
+    rate = spec.rate_hz
+    res = spec.frequency_resolution_hz
+
+    def stage_options(f: float, zeta_z: float, types: tuple[str, ...]) -> list[BiquadStage]:
+        out: list[BiquadStage] = []
+        for fq in _steps(f, res, around=1):
+            if not 0.0 < fq < 0.5 * rate:
+                continue
+            for t in types:
+                out += _quantised_stages(matched_biquad_stage(fq, zeta_z, zeta_p, rate, t), spec)
+        return out
+
+    def compensator(active: tuple[BiquadStage, ...]) -> BiquadCompensator:
+        pad = (OFF_STAGE,) * (spec.n_stages - len(active))
+        return BiquadCompensator(stages=active + pad, rate_hz=rate)
+
+    def evaluate(active: tuple[BiquadStage, ...]) -> BiquadCandidate:
+        table = detuning_table(model, loop, gains, compensator(active), shifts)
+        nominal = next(r for r in table.rows if abs(r.shift) < 1e-12)
+        return BiquadCandidate(
+            active, nominal.max_gain_multiplier, table.worst().max_gain_multiplier
+        )
+
+    def rank(c: BiquadCandidate) -> tuple[float, float]:
+        return (c.worst_case_gain, c.nominal_gain)
+
+    zeta_z = min(model.zeta_p, 0.5 * zeta_p)
+    firsts = stage_options(f0, zeta_z, ("peak", "notch"))
+    if not firsts:
+        raise DesignError(
+            f"no biquad frequency on the drive's {res:g} Hz grid is below the Nyquist frequency "
+            f"{0.5 * rate:g} Hz of its torque filter"
+        )
+    candidates = [evaluate((s,)) for s in firsts]
+    best = max(candidates, key=rank)
+    extra = ""
+    if spec.n_stages >= 2 and second_mode is not None:
+        f2, z2 = second_mode
+        seconds = stage_options(f2, min(z2, 0.5 * zeta_p), ("peak",))
+        pairs = [evaluate((best.stages[0], s)) for s in seconds]
+        candidates += pairs
+        if pairs:
+            best = max(pairs, key=rank)
+            extra = f"; second stage for the mode at {f2:.1f} Hz"
+    elif spec.n_stages >= 2:
+        # Two stages at the interval's quarter points: wider, each as deep.
+        f_a, f_b = f0 - 0.25 * (hi - lo), f0 + 0.25 * (hi - lo)
+        pa = min(stage_options(f_a, zeta_z, ("peak",)), key=lambda s: abs(s.frequency_hz - f_a))
+        pb = min(stage_options(f_b, zeta_z, ("peak",)), key=lambda s: abs(s.frequency_hz - f_b))
+        if pa.frequency_hz != pb.frequency_hz:
+            wide = evaluate((pa, pb))
+            candidates.append(wide)
+            if rank(wide) > rank(best):
+                best = wide
+                extra = "; two stages to widen the notch over the interval"
+    candidates.sort(key=rank, reverse=True)
+    unit = "x the present gains" if gains is not None else "relative gain G (P controller)"
+    reason = (
+        f"{' + '.join(_stage_text(s) for s in best.stages)} at {rate:g} Hz (identified "
+        f"{f0:.2f} Hz): largest worst-case stable gain {best.worst_case_gain:.3g} ({unit}) "
+        f"of {len(candidates)} quantised settings{extra}"
+    )
+    return BiquadDesign(
+        compensator=compensator(best.stages),
+        ideal_frequency_hz=f0,
+        candidates=tuple(candidates),
+        reason=reason,
+    )

@@ -239,3 +239,80 @@ def largest_gain_multiplier(
             return refine(k / step, k)
         k /= step
     return 0.0
+
+
+@dataclass(frozen=True)
+class GainsOnlyDesign:
+    """Speed-loop gains for a drive without a torque-reference filter.
+
+    Attributes
+    ----------
+    gains : SpeedGains
+        The gains to write: the present ones times :attr:`multiplier`.
+    multiplier : float
+        Factor on the present Kp and Ki (together: the drive's PI zero stays).
+    relative_gain : float
+        G = Kp / ((Jm + Jl) omega_p) of :attr:`gains`.
+    limit_relative_gain : float
+        The G at which the loop with these gains (scaled) turns unstable,
+        the resonance uncompensated, at the identified resonance.
+    reason : str
+        One sentence for the summary.
+    """
+
+    gains: SpeedGains
+    multiplier: float
+    relative_gain: float
+    limit_relative_gain: float
+    reason: str
+
+
+def design_gains_only(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    present: SpeedGains,
+    min_gm_db: float = 8.0,
+    min_pm_deg: float = 45.0,
+    resonance_ci_hz: tuple[float, float] | None = None,
+) -> GainsOnlyDesign:
+    """The largest gains that keep the margins with the resonance uncompensated.
+
+    :func:`largest_gain_multiplier` with no compensator: Kp and Ki of the
+    present setting scale together, and the margins must hold for a real
+    resonance anywhere in ``resonance_ci_hz``.
+
+    Raises
+    ------
+    DesignError
+        No multiplier in 1e-3 .. 50 keeps the margins.
+    """
+    k = largest_gain_multiplier(
+        model,
+        loop,
+        present,
+        None,
+        min_gm_db=min_gm_db,
+        min_pm_deg=min_pm_deg,
+        resonance_ci_hz=resonance_ci_hz,
+    )
+    where = (
+        f" over {resonance_ci_hz[0]:.1f}..{resonance_ci_hz[1]:.1f} Hz"
+        if resonance_ci_hz is not None
+        else ""
+    )
+    if k <= 0.0:
+        raise DesignError(
+            f"this drive has no torque-reference filter and no speed-loop gain keeps "
+            f"{min_gm_db:g} dB / {min_pm_deg:g} deg with the resonance uncompensated{where}"
+        )
+    gains = present.scaled(k)
+    g = gains.relative_gain(model)
+    g_limit = g * max_stable_gain_multiplier(model, loop, gains, None)
+    reason = (
+        f"this drive has no torque-reference filter: gains tuned with the resonance "
+        f"uncompensated, G {g:.2f} of the {g_limit:.2f} where the loop turns unstable "
+        f"(x{k:.2f} on the present gains, {min_gm_db:g} dB / {min_pm_deg:g} deg{where})"
+    )
+    return GainsOnlyDesign(
+        gains=gains, multiplier=k, relative_gain=g, limit_relative_gain=g_limit, reason=reason
+    )
