@@ -12,8 +12,23 @@ Public API (stable, used by :mod:`tuner.commissioning`):
   -> FirDesign``
 * ``design_notch(model, loop, zeta_p=0.5, fixed_point=None) -> NotchCompensator``
 * ``choose_compensator(mode, model, loop, gains=None, resonance_ci_hz=None,
-  notch_zeta_p=0.5, fixed_point=None, robust_fir=False, criterion="stable_gain") -> Choice``
+  notch_zeta_p=0.5, fixed_point=None, robust_fir=False, criterion="stable_gain",
+  filters=None) -> Choice``
 * :class:`FixedPointFormat` ``(word_bits=16, frac_bits=14)`` for the notch check.
+* ``rbj_biquad(type_name, frequency_hz, q, gain_db, rate_hz) -> (b, a)`` - RBJ
+  cookbook biquad (bilinear, pre-warped at ``frequency_hz``), ``a[0] = 1``.
+* :class:`BiquadFilterSpec` ``(rate_hz, frequency_resolution_hz=1, q_resolution=None,
+  n_stages=2, gain_resolution_db=None)``, :class:`FirNotchFilter`,
+  :class:`NoTorqueFilter`: what a drive can run (``TorqueFilter``);
+  ``runnable_modes(filters)``, ``check_runnable(mode, filters)``.
+* :class:`BiquadStage` ``(type_name, frequency_hz, q, gain_db)``,
+  :class:`BiquadCompensator` ``(stages, rate_hz)`` - the stages the drive runs, at
+  its rate, seen from the speed loop; ``parameter_values()`` /
+  ``from_parameter_values(values, spec)`` with logical names ``torque_filter{i}_{type,
+  frequency_hz, q, gain_db}``.
+* ``design_biquad_notch(model, loop, spec, gains=None, resonance_ci_hz=None,
+  zeta_p=0.5, second_mode=None) -> BiquadDesign`` - the notch in the biquad family,
+  quantised to the drive's objects, the quantised setting with the best margins.
 
 Every compensator has ``frequency_response(freq_hz, sample_period_s)`` and
 ``state_space(sample_period_s)`` (:class:`tuner.design.loop.Compensator`).

@@ -7,6 +7,9 @@ Public API (stable, used by :mod:`tuner.commissioning`):
 * ``ki_for(model, kp, ki_rule, pi_zero_factor) -> float``
 * ``gain_report(model, loop, gains, compensator) -> GainReport`` - margins,
   largest stable multiplier and bandwidth of one setting, for before/after.
+* ``design_gains_only(model, loop, present, min_gm_db=8, min_pm_deg=45,
+  resonance_ci_hz=None) -> GainsOnlyDesign`` - a drive without a torque filter:
+  the largest multiple of the present gains keeping the margins uncompensated.
 
 The integral-gain rule ``"pi_zero"``: the PI zero Ki/Kp (rad/s) sits
 ``pi_zero_factor`` below the rigid-body crossover Kp/(Jm + Jl), i.e.
