@@ -10,19 +10,21 @@ designed ones; revert restores the old ones.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from drivers.cia402 import Drive
+from drivers.errors import ProfileError
 from tests.drivers.conftest import owned_sim
 from tuner.archive import RunWriter, read_run
-from tuner.commissioning.apply import run_apply, run_revert
+from tuner.commissioning.apply import run_apply, run_revert, second_mode
 from tuner.commissioning.drive_state import snapshot
 from tuner.commissioning.identify import design_interval, run_identify
 from tuner.commissioning.options import DesignOptions, IdentifyOptions
-from tuner.commissioning.results import IdentifyResult
+from tuner.commissioning.results import IdentifyResult, Mode
 from tuner.design.compensators import BiquadFilterSpec, NoTorqueFilter
 from tuner.design.loop import LoopStructure, SpeedGains, detuned
 from tuner.design.margins import margins
@@ -106,3 +108,36 @@ def test_gains_alone_on_a_drive_without_a_torque_filter(
     with RunWriter.create(tmp_path / "revert", "apply", drive.node_id) as run:
         run_revert(drive, run, apply_run)
     assert snapshot(drive) == pytest.approx(before)
+
+
+def test_a_second_measured_mode_gets_the_second_biquad_stage(
+    sim: tuple[Drive, Any, IdentifyResult],
+) -> None:
+    _drive, _virtual, ident = sim
+    spec = BiquadFilterSpec(rate_hz=8000.0)
+    f0 = ident.model.params().resonance_hz
+    assert second_mode(ident, spec) is None  # the virtual plant has one mode
+    other = Mode(hz=7.7 * f0, damping=0.012, prominence_db=12.0, damping_resolved=True)
+    weak = Mode(hz=5.1 * f0, damping=0.02, prominence_db=3.0, damping_resolved=True)
+    near = Mode(hz=1.1 * f0, damping=0.02, prominence_db=20.0, damping_resolved=True)
+    two = replace(ident, modes=(*ident.modes, near, weak, other))
+    assert second_mode(two, spec) == (other.hz, other.damping)
+    assert second_mode(two, BiquadFilterSpec(rate_hz=8000.0, n_stages=1)) is None
+    assert second_mode(two, NoTorqueFilter()) is None
+    assert second_mode(two, None) is None
+
+
+def test_biquads_on_a_profile_without_their_objects_are_refused_before_any_write(
+    sim: tuple[Drive, Any, IdentifyResult], tmp_path: Path
+) -> None:
+    # The virtual profile has no biquad objects: the design runs, the write is refused.
+    drive, _virtual, ident = sim
+    before = snapshot(drive)
+    with (
+        pytest.raises(ProfileError, match="lacks the objects to write a biquad") as err,
+        RunWriter.create(tmp_path, "apply", drive.node_id) as run,
+    ):
+        run_apply(drive, run, ident, filters=BiquadFilterSpec(rate_hz=8000.0))
+    assert exit_code_for(err.value) == 2
+    assert "torque_filter1_frequency_hz" in str(err.value)
+    assert snapshot(drive) == before

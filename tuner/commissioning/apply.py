@@ -124,6 +124,33 @@ def drive_compensator(
     return active_compensator(drive, loop)
 
 
+#: A second resonance gets the second biquad stage when it stands out this much, dB.
+SECOND_MODE_PROMINENCE_DB = 6.0
+
+
+def second_mode(ident: IdentifyResult, filters: TorqueFilter | None) -> tuple[float, float] | None:
+    """The identified mode (Hz, damping) for a biquad drive's second stage, if any.
+
+    The most prominent resonance more than 15 % away from the modelled one, with its
+    damping resolved and at least :data:`SECOND_MODE_PROMINENCE_DB` of prominence,
+    below the filter's Nyquist frequency. The two-mass model does not hold it, so the
+    margins cannot show what notching it gains: it is notched because it was measured.
+    """
+    if not (isinstance(filters, BiquadFilterSpec) and filters.n_stages >= 2):
+        return None
+    f0 = ident.model.params().resonance_hz
+    for mode in ident.modes:
+        if (
+            abs(mode.hz / f0 - 1.0) > 0.15
+            and mode.damping_resolved
+            and mode.prominence_db >= SECOND_MODE_PROMINENCE_DB
+            and 0.0 < mode.hz < 0.5 * filters.rate_hz
+            and 0.0 <= mode.damping < 0.25
+        ):
+            return (mode.hz, mode.damping)
+    return None
+
+
 def run_apply(
     drive: Drive,
     run: RunWriter,
@@ -188,6 +215,7 @@ def run_apply(
             robust_fir=design.robust_fir,
             criterion="tuned_gain",
             filters=filters,
+            second_mode=second_mode(ident, filters),
         )
         comp = choice.compensator
         reason = choice.reason

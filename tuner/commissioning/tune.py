@@ -11,6 +11,7 @@ from tuner.commissioning.identify import Progress, run_identify
 from tuner.commissioning.options import DesignOptions, IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import TuneResult
 from tuner.commissioning.verify import run_verify
+from tuner.design.compensators import TorqueFilter
 from tuner.errors import InputError
 
 
@@ -25,6 +26,7 @@ def run_tune(
     keep_gains: bool = False,
     store: bool = False,
     progress: Progress | None = None,
+    filters: TorqueFilter | None = None,
 ) -> TuneResult:
     """Identify, design and write the compensator, set the gains, verify.
 
@@ -35,6 +37,7 @@ def run_tune(
     gains. The drift verify requires defaults to the design allowance.
     Verification designed with ``--compensator none`` is allowed to find no compensator.
     The window of the verify step is checked before the axis first moves.
+    ``filters``: what the drive can run (:func:`run_apply`), passed to every step.
     """
     if raise_gain and keep_gains:
         raise InputError("--raise-gain and --keep-gains exclude each other")
@@ -45,11 +48,13 @@ def run_tune(
     )
     vopts.check_window(iopts)
     ident = run_identify(drive, run, iopts, progress)
-    applied = run_apply(drive, run, ident, design, store=store)
+    applied = run_apply(drive, run, ident, design, store=store, filters=filters)
     raised = None
     if not keep_gains:
         mode: GainMode = "raise" if raise_gain else "fit"
-        step = run_raise_gain(drive, run, ident, vopts, design, store=store, mode=mode)
+        step = run_raise_gain(
+            drive, run, ident, vopts, design, store=store, mode=mode, filters=filters
+        )
         raised = step if raise_gain or step.writes else None
-    verified = run_verify(drive, run, ident, vopts, iopts, progress)
+    verified = run_verify(drive, run, ident, vopts, iopts, progress, filters=filters)
     return TuneResult(identify=ident, apply=applied, raise_gain=raised, verify=verified)

@@ -601,6 +601,7 @@ def choose_compensator(
     robust_fir: bool = False,
     criterion: Criterion = "stable_gain",
     filters: TorqueFilter | None = None,
+    second_mode: tuple[float, float] | None = None,
 ) -> Choice:
     """Pick a compensator; ``"auto"`` takes the largest worst-case stable gain.
 
@@ -622,6 +623,7 @@ def choose_compensator(
     :func:`design_biquad_notch` and no FIR is designed; on a
     :class:`NoTorqueFilter` drive only ``none`` is. A mode the drive cannot
     run raises DesignError (:func:`check_runnable`): ``auto`` never picks one.
+    ``second_mode`` (Hz, damping) goes to :func:`design_biquad_notch`.
     """
     check_runnable(mode, filters)
     runnable = runnable_modes(filters)
@@ -639,7 +641,13 @@ def choose_compensator(
     if mode in ("auto", "notch") and isinstance(filters, BiquadFilterSpec):
         try:
             bq = design_biquad_notch(
-                model, loop, filters, gains, resonance_ci_hz, zeta_p=notch_zeta_p
+                model,
+                loop,
+                filters,
+                gains,
+                resonance_ci_hz,
+                zeta_p=notch_zeta_p,
+                second_mode=second_mode,
             )
             designed["biquad"] = (bq.compensator, bq.reason)
         except DesignError as exc:
