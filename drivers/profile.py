@@ -27,11 +27,32 @@ any key of a standard entry (e.g. the velocity unit of a real drive)::
     type = "REAL32"              # BOOLEAN I8 I16 I32 U8 U16 U32 REAL32
     unit = "N m s/rad"
     scale = 1.0                  # SI value = raw * scale (* rated torque if relative)
-    relative_to = "rated_torque" # optional: raw is per rated torque (0x6076) times scale
+    relative_to = "rated_torque" # optional: raw is per rated torque (0x6076) times scale,
+                                 # or "torque_constant": raw is a current, SI = raw*scale*Kt
     min = 0.0                    # allowed range in SI units (optional)
     max = 50.0
     access = "rw"                # "ro" | "rw"
 
+Real drives add (see the shipped ``ingenia-everest``, ``maxon-epos4``, ``nanotec-c5e``)::
+
+    [identity]                   # how connect picks the profile (0x1018:01/02, 0x1000)
+    vendor_id = 0x29C
+    product_codes = [0x2C32001]
+    device_type = 0x00020192     # optional
+
+    [motor]                      # Kt for gains in current units (relative_to = "torque_constant")
+    torque_constant_nm_per_a = 0.1          # a number, a parameter name, or
+    # torque_constant_nm_per_a = { torque = "rated_torque_param", current = "rated_current_param" }
+
+    [speed_loop]
+    integral = "gain"            # speed_ki is an object in N m/rad; "time": the integrator time
+                                 # speed_integral_time_s (Ki = Kp / Ti); "rate": the integral
+                                 # rate speed_integral_rate_hz in 1/s (Ki = Kp * rate)
+
+    [torque_filter]              # the drive's torque-reference filter (see TorqueFilter)
+    kind = "biquad"
+
+A ``[loop]`` entry that names a parameter in Hz is a rate: its period is read.
 Values are SI (rad, rad/s, N m, s, Hz) on the host side.
 """
 
@@ -45,6 +66,23 @@ from pathlib import Path
 from typing import Any
 
 from drivers.errors import ProfileError
+from drivers.filters import BIQUAD_TYPES, biquad_coefficients
+
+__all__ = [
+    "BIQUAD_TYPES",
+    "DEFAULT_PROFILE",
+    "DriveLoop",
+    "Parameter",
+    "Profile",
+    "ProfileIdentity",
+    "TorqueFilter",
+    "TorqueFilterStage",
+    "biquad_coefficients",
+    "load_profile",
+    "match_profile",
+    "parse_profile",
+    "shipped_profiles",
+]
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -89,7 +127,27 @@ _PARAM_KEYS = {
     "access",
     "description",
 }
-_TOP_KEYS = {"profile", "loop", "fir", "signals", "parameters"}
+_TOP_KEYS = {
+    "profile",
+    "identity",
+    "loop",
+    "fir",
+    "signals",
+    "parameters",
+    "motor",
+    "speed_loop",
+    "torque_filter",
+}
+RELATIVE_TO = ("rated_torque", "torque_constant")
+#: How a profile states the speed loop's integral action -> the object that holds it.
+SPEED_INTEGRAL_FORMS: dict[str, str] = {
+    "gain": "speed_ki",
+    "time": "speed_integral_time_s",
+    "rate": "speed_integral_rate_hz",
+}
+TORQUE_FILTER_KINDS = ("biquad", "fir-notch")
+_FILTER_KEYS = {"kind", "formula", "rate_hz", "frequency_resolution_hz", "q_resolution", "stages"}
+_STAGE_KEYS = {"type", "frequency_hz", "q", "gain_db", "type_codes"}
 #: Largest profile file read, bytes.
 MAX_PROFILE_BYTES = 1 << 20
 #: Accepted magnitude of a parameter's scale (SI units per raw unit).
@@ -173,15 +231,37 @@ class Parameter:
         """True when the host may write it."""
         return self.access == "rw"
 
-    def factor(self, rated_torque_nm: float | None) -> float:
-        """SI units per raw unit (raises if a needed rated torque is unknown)."""
+    def factor(
+        self, rated_torque_nm: float | None, torque_constant_nm_per_a: float | None = None
+    ) -> float:
+        """SI units per raw unit (raises if a needed rated torque or torque constant is unknown).
+
+        Parameters
+        ----------
+        rated_torque_nm : float or None
+            Motor rated torque, N m (for ``relative_to = "rated_torque"``).
+        torque_constant_nm_per_a : float or None
+            Motor torque constant, N m/A (for ``relative_to = "torque_constant"``).
+        """
         if self.relative_to is None:
             return self.scale
+        if self.relative_to == "torque_constant":
+            if torque_constant_nm_per_a is None or not torque_constant_nm_per_a > 0.0:
+                raise ProfileError(
+                    f"{self.name} is a current-based gain and the motor torque constant is "
+                    "unknown (set it in the drive, or [motor] torque_constant_nm_per_a)"
+                )
+            return self.scale * torque_constant_nm_per_a
         if rated_torque_nm is None or rated_torque_nm <= 0.0:
             raise ProfileError(f"{self.name} is relative to the rated torque, which is unknown")
         return self.scale * rated_torque_nm
 
-    def to_raw(self, value: float, rated_torque_nm: float | None = None) -> float | int:
+    def to_raw(
+        self,
+        value: float,
+        rated_torque_nm: float | None = None,
+        torque_constant_nm_per_a: float | None = None,
+    ) -> float | int:
         """Check the range of an SI value and convert it to the raw object value.
 
         Raises
@@ -200,7 +280,7 @@ class Parameter:
                 f"{self.name} = {value:g} {self.unit} is outside the allowed range "
                 f"[{_fmt(self.min)}, {_fmt(self.max)}] {self.unit}".rstrip()
             )
-        raw = value / self.factor(rated_torque_nm)
+        raw = value / self.factor(rated_torque_nm, torque_constant_nm_per_a)
         if self.type == "REAL32":
             return float(raw)
         raw_int = round(raw)
@@ -212,9 +292,14 @@ class Parameter:
             )
         return int(raw_int)
 
-    def from_raw(self, raw: float | int, rated_torque_nm: float | None = None) -> float:
+    def from_raw(
+        self,
+        raw: float | int,
+        rated_torque_nm: float | None = None,
+        torque_constant_nm_per_a: float | None = None,
+    ) -> float:
         """Convert a raw object value to its SI value."""
-        return float(raw) * self.factor(rated_torque_nm)
+        return float(raw) * self.factor(rated_torque_nm, torque_constant_nm_per_a)
 
 
 def _fmt(value: float | None) -> str:
@@ -294,6 +379,85 @@ class DriveLoop:
 
 
 @dataclass(frozen=True)
+class ProfileIdentity:
+    """Which drives a profile is for (matched against 0x1018:01/02 and 0x1000).
+
+    Attributes
+    ----------
+    vendor_id : int
+        CiA vendor id (0x1018:01).
+    product_codes : tuple of int
+        Product codes (0x1018:02) of the family.
+    device_type : int or None
+        Device type (0x1000) when the profile requires one.
+    """
+
+    vendor_id: int
+    product_codes: tuple[int, ...]
+    device_type: int | None = None
+
+    def matches(self, vendor_id: int, product_code: int, device_type: int | None) -> bool:
+        """True when a drive with this identity is one of the profile's."""
+        if vendor_id != self.vendor_id or product_code not in self.product_codes:
+            return False
+        return self.device_type is None or device_type is None or device_type == self.device_type
+
+
+@dataclass(frozen=True)
+class TorqueFilterStage:
+    """One biquad of a drive's torque-reference filter: the profile parameters that set it.
+
+    Attributes
+    ----------
+    type, frequency_hz, q, gain_db : str
+        Parameter names of the stage's type (enumeration), frequency (Hz), Q and gain (dB).
+    type_codes : dict of str to int
+        Biquad type name (:data:`drivers.filters.BIQUAD_TYPES`) -> the drive's code.
+    """
+
+    type: str
+    frequency_hz: str
+    q: str
+    gain_db: str
+    type_codes: dict[str, int]
+
+    def type_name(self, code: int) -> str | None:
+        """Biquad type name of a drive code (``None``: a code the profile does not know)."""
+        for name, value in self.type_codes.items():
+            if value == code:
+                return name
+        return None
+
+
+@dataclass(frozen=True)
+class TorqueFilter:
+    """What a drive offers as a filter on its torque (current) reference.
+
+    Attributes
+    ----------
+    kind : str
+        ``"biquad"`` (parametric stages) or ``"fir-notch"`` (the virtual drive's FIR / notch).
+    formula : str
+        Whether the filter maths is the vendor's documented one or an assumed standard.
+    rate_hz : float or str
+        Rate the filter runs at, Hz, or the parameter that holds it.
+    frequency_resolution_hz : float or None
+        Step of the frequency object, Hz (``None``: continuous).
+    q_resolution : float or None
+        Step of the Q object (``None``: a float object).
+    stages : tuple of TorqueFilterStage
+        The biquads in series (empty for ``fir-notch``).
+    """
+
+    kind: str
+    formula: str
+    rate_hz: float | str | None
+    frequency_resolution_hz: float | None
+    q_resolution: float | None
+    stages: tuple[TorqueFilterStage, ...]
+
+
+@dataclass(frozen=True)
 class Profile:
     """A loaded drive profile.
 
@@ -311,6 +475,15 @@ class Profile:
         One of :data:`FIR_REALISATIONS`.
     signals : dict of str to str
         Experiment signal role -> parameter name (see :data:`SIGNAL_KEYS`).
+    identity : ProfileIdentity or None
+        The drives it is for (``None``: picked only by name).
+    torque_filter : TorqueFilter or None
+        The drive's torque-reference filter (``None``: it has none).
+    torque_constant : float, str, tuple of (str, str) or None
+        Motor torque constant: N m/A, a parameter name (N m/A), or the parameter names
+        of (rated torque N m, rated current A) whose ratio it is.
+    speed_integral : str
+        How the integral action is stated, a key of :data:`SPEED_INTEGRAL_FORMS`.
     """
 
     name: str
@@ -320,10 +493,104 @@ class Profile:
     loop: dict[str, float | str]
     fir_realisation: str
     signals: dict[str, str] = field(default_factory=dict)
+    identity: ProfileIdentity | None = None
+    torque_filter: TorqueFilter | None = None
+    torque_constant: float | str | tuple[str, str] | None = None
+    speed_integral: str = "gain"
 
     def has(self, name: str) -> bool:
-        """True when the profile maps ``name`` to an object."""
+        """True when the profile maps ``name`` to an object (``speed_ki`` also when derived)."""
+        if name == "speed_ki" and self.speed_integral != "gain":
+            return SPEED_INTEGRAL_FORMS[self.speed_integral] in self.parameters
         return name in self.parameters
+
+    @property
+    def has_speed_gains(self) -> bool:
+        """True when the drive's speed-loop gains are readable and writable through objects."""
+        return self.has("speed_kp") and self.has("speed_ki")
+
+    @property
+    def speed_gain_objects(self) -> tuple[str, str]:
+        """The parameters that hold Kp and the integral action (``speed_ki`` or Ti or rate)."""
+        return "speed_kp", SPEED_INTEGRAL_FORMS[self.speed_integral]
+
+    def speed_gains_from_raw(
+        self,
+        raw: Mapping[str, float | int],
+        *,
+        rated_torque_nm: float | None = None,
+        torque_constant_nm_per_a: float | None = None,
+    ) -> tuple[float, float]:
+        """SI speed-loop gains from the raw values of :attr:`speed_gain_objects`.
+
+        Returns
+        -------
+        kp : float
+            Proportional gain, N m s/rad.
+        ki : float
+            Integral gain, N m/rad (``Kp / Ti`` or ``Kp * rate`` where the drive says so).
+
+        Raises
+        ------
+        ProfileError
+            A constant the conversion needs is unknown, or an integrator time of 0.
+        """
+        kp_name, i_name = self.speed_gain_objects
+        ctx = (rated_torque_nm, torque_constant_nm_per_a)
+        kp = self.parameter(kp_name).from_raw(raw[kp_name], *ctx)
+        integral = self.parameter(i_name).from_raw(raw[i_name], *ctx)
+        if self.speed_integral == "gain":
+            return kp, integral
+        if self.speed_integral == "rate":
+            return kp, kp * integral
+        if integral <= 0.0:  # Ti = 0 switches the integrator off on such drives
+            return kp, 0.0
+        return kp, kp / integral
+
+    def speed_gains_to_raw(
+        self,
+        kp: float,
+        ki: float,
+        *,
+        rated_torque_nm: float | None = None,
+        torque_constant_nm_per_a: float | None = None,
+    ) -> dict[str, float | int]:
+        """Raw values of :attr:`speed_gain_objects` for SI gains (range-checked).
+
+        Parameters
+        ----------
+        kp : float
+            Proportional gain, N m s/rad (> 0 where the integral is a time or rate).
+        ki : float
+            Integral gain, N m/rad.
+
+        Raises
+        ------
+        ProfileError
+            Out of range, unknown constants, or a gain pair the drive's form cannot hold.
+        """
+        kp_name, i_name = self.speed_gain_objects
+        ctx = (rated_torque_nm, torque_constant_nm_per_a)
+        if self.speed_integral == "gain":
+            integral = ki
+        elif kp <= 0.0:
+            raise ProfileError(
+                f"profile {self.name!r} states the integral action relative to Kp: "
+                f"Kp must be positive, got {kp:g} N m s/rad"
+            )
+        elif self.speed_integral == "rate":
+            integral = ki / kp
+        else:
+            if ki <= 0.0:
+                raise ProfileError(
+                    f"profile {self.name!r} holds an integrator time: Ki must be positive, "
+                    f"got {ki:g} N m/rad"
+                )
+            integral = kp / ki
+        return {
+            kp_name: self.parameter(kp_name).to_raw(kp, *ctx),
+            i_name: self.parameter(i_name).to_raw(integral, *ctx),
+        }
 
     def parameter(self, name: str) -> Parameter:
         """Return the object of a logical parameter.
@@ -344,13 +611,13 @@ class Profile:
     def require(self, names: Iterable[str]) -> list[Parameter]:
         """Return the objects of ``names``, or raise one error naming every missing one."""
         wanted = list(names)
-        missing = [n for n in wanted if n not in self.parameters]
+        missing = [n for n in wanted if n not in self.parameters and not self.has(n)]
         if missing:
             raise ProfileError(
                 f"profile {self.name!r} lacks the objects for {', '.join(missing)} "
                 f"(add them under [parameters.NAME] in a profile of your drive)"
             )
-        return [self.parameters[n] for n in wanted]
+        return [self.parameters[n] for n in wanted if n in self.parameters]
 
     def with_parameter(self, parameter: Parameter) -> Profile:
         """A copy with one parameter added or replaced."""
@@ -484,7 +751,198 @@ def parse_profile(data: Mapping[str, Any], path: Path | None = None) -> Profile:
         if not isinstance(v, str) or v not in params:
             raise fail(f"signals.{k}", f"must name a parameter of the profile, got {v!r}")
         signals[k] = v
-    return Profile(name, description, path, params, loop, realisation, signals)
+    return Profile(
+        name,
+        description,
+        path,
+        params,
+        loop,
+        realisation,
+        signals,
+        identity=_identity(_table(data, "identity", fail), fail),
+        torque_filter=_torque_filter(_table(data, "torque_filter", fail), params, fail),
+        torque_constant=_torque_constant(_table(data, "motor", fail), params, fail),
+        speed_integral=_speed_integral(_table(data, "speed_loop", fail), params, fail),
+    )
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _identity(table: Mapping[str, Any], fail: Any) -> ProfileIdentity | None:
+    if not table:
+        return None
+    for k in table:
+        if k not in ("vendor_id", "product_codes", "device_type"):
+            raise fail(
+                f"identity.{k}", "unknown key (allowed: vendor_id, product_codes, device_type)"
+            )
+    vendor = table.get("vendor_id")
+    if not _is_int(vendor) or not 0 <= vendor <= 0xFFFFFFFF:
+        raise fail("identity.vendor_id", "must be an integer 0..0xFFFFFFFF")
+    codes = table.get("product_codes")
+    if (
+        not isinstance(codes, list)
+        or not codes
+        or not all(_is_int(c) and 0 <= c <= 0xFFFFFFFF for c in codes)
+    ):
+        raise fail("identity.product_codes", "must be a non-empty list of integers 0..0xFFFFFFFF")
+    device_type = table.get("device_type")
+    if device_type is not None and (not _is_int(device_type) or not 0 <= device_type <= 0xFFFFFFFF):
+        raise fail("identity.device_type", "must be an integer 0..0xFFFFFFFF")
+    return ProfileIdentity(vendor, tuple(codes), device_type)
+
+
+def _name_or_number(
+    value: Any, params: Mapping[str, Parameter], key: str, fail: Any, unit: str
+) -> float | str:
+    if isinstance(value, str):
+        if value not in params:
+            raise fail(key, f"names parameter {value!r}, which the profile does not define")
+        return value
+    if not _is_number(value) or value <= 0:
+        raise fail(key, f"must be a positive number ({unit}) or a parameter name")
+    return float(value)
+
+
+def _torque_filter(
+    table: Mapping[str, Any], params: Mapping[str, Parameter], fail: Any
+) -> TorqueFilter | None:
+    if not table:
+        return None
+    for k in table:
+        if k not in _FILTER_KEYS:
+            raise fail(
+                f"torque_filter.{k}", f"unknown key (allowed: {', '.join(sorted(_FILTER_KEYS))})"
+            )
+    kind = table.get("kind")
+    if kind not in TORQUE_FILTER_KINDS:
+        raise fail("torque_filter.kind", f"must be one of {', '.join(TORQUE_FILTER_KINDS)}")
+    formula = table.get("formula", "")
+    if not isinstance(formula, str):
+        raise fail("torque_filter.formula", "must be a string")
+    rate = table.get("rate_hz")
+    rate_hz = (
+        None if rate is None else _name_or_number(rate, params, "torque_filter.rate_hz", fail, "Hz")
+    )
+    steps: list[float | None] = []
+    for k in ("frequency_resolution_hz", "q_resolution"):
+        v = table.get(k)
+        if v is not None and (not _is_number(v) or v <= 0):
+            raise fail(
+                f"torque_filter.{k}", "must be a positive number (omit it for a float object)"
+            )
+        steps.append(None if v is None else float(v))
+    raw_stages = table.get("stages", [])
+    if not isinstance(raw_stages, list) or not all(isinstance(t, dict) for t in raw_stages):
+        raise fail("torque_filter.stages", "must be an array of tables ([[torque_filter.stages]])")
+    if kind == "biquad":
+        if not raw_stages:
+            raise fail("torque_filter.stages", "a biquad filter needs at least one stage")
+        if rate_hz is None:
+            raise fail("torque_filter.rate_hz", "missing (the rate the biquads run at)")
+        if not formula:
+            raise fail("torque_filter.formula", "missing (vendor documented, or assumed standard?)")
+    stages: list[TorqueFilterStage] = []
+    for n, stage in enumerate(raw_stages, start=1):
+        where = f"torque_filter.stages[{n}]"
+        for k in stage:
+            if k not in _STAGE_KEYS:
+                raise fail(
+                    f"{where}.{k}", f"unknown key (allowed: {', '.join(sorted(_STAGE_KEYS))})"
+                )
+        names: list[str] = []
+        for k in ("type", "frequency_hz", "q", "gain_db"):
+            v = stage.get(k)
+            if not isinstance(v, str) or v not in params:
+                raise fail(f"{where}.{k}", f"must name a parameter of the profile, got {v!r}")
+            names.append(v)
+        codes = stage.get("type_codes")
+        if not isinstance(codes, dict) or not codes:
+            raise fail(f"{where}.type_codes", "must be a table of type name -> drive code")
+        for t, c in codes.items():
+            if t not in BIQUAD_TYPES:
+                raise fail(
+                    f"{where}.type_codes.{t}", f"unknown type (one of {', '.join(BIQUAD_TYPES)})"
+                )
+            if not _is_int(c) or c < 0:
+                raise fail(f"{where}.type_codes.{t}", "must be a non-negative integer")
+        if "off" not in codes:
+            raise fail(f"{where}.type_codes", "must give the code of 'off' (to switch it off)")
+        if len(set(codes.values())) != len(codes):
+            raise fail(f"{where}.type_codes", "two types share a code")
+        stages.append(TorqueFilterStage(names[0], names[1], names[2], names[3], dict(codes)))
+    return TorqueFilter(kind, formula, rate_hz, steps[0], steps[1], tuple(stages))
+
+
+def _torque_constant(
+    table: Mapping[str, Any], params: Mapping[str, Parameter], fail: Any
+) -> float | str | tuple[str, str] | None:
+    for k in table:
+        if k != "torque_constant_nm_per_a":
+            raise fail(f"motor.{k}", "unknown key (allowed: torque_constant_nm_per_a)")
+    value = table.get("torque_constant_nm_per_a")
+    key = "motor.torque_constant_nm_per_a"
+    if value is None:
+        if any(p.relative_to == "torque_constant" for p in params.values()):
+            raise fail(key, "missing: a parameter is relative to the torque constant")
+        return None
+    if isinstance(value, dict):
+        if set(value) != {"torque", "current"}:
+            raise fail(key, "a ratio is { torque = PARAMETER, current = PARAMETER }")
+        torque, current = value["torque"], value["current"]
+        for part, name in (("torque", torque), ("current", current)):
+            if not isinstance(name, str) or name not in params:
+                raise fail(f"{key}.{part}", f"must name a parameter of the profile, got {name!r}")
+        return (torque, current)
+    return _name_or_number(value, params, key, fail, "N m/A")
+
+
+def _speed_integral(table: Mapping[str, Any], params: Mapping[str, Parameter], fail: Any) -> str:
+    for k in table:
+        if k != "integral":
+            raise fail(f"speed_loop.{k}", "unknown key (allowed: integral)")
+    form = table.get("integral", "gain")
+    if form not in SPEED_INTEGRAL_FORMS:
+        raise fail("speed_loop.integral", f"must be one of {', '.join(SPEED_INTEGRAL_FORMS)}")
+    needed = SPEED_INTEGRAL_FORMS[form]
+    if form != "gain" and needed not in params:
+        raise fail("speed_loop.integral", f"{form!r} needs [parameters.{needed}]")
+    if form != "gain" and "speed_ki" in params:
+        raise fail("parameters.speed_ki", f"not an object when speed_loop.integral = {form!r}")
+    return str(form)
+
+
+def match_profile(vendor_id: int, product_code: int, device_type: int | None) -> str | None:
+    """The shipped profile whose ``[identity]`` matches a drive's identity.
+
+    Parameters
+    ----------
+    vendor_id, product_code : int
+        0x1018:01 and 0x1018:02 as read from the drive.
+    device_type : int or None
+        0x1000 (``None``: not read; only the vendor and product code then count).
+
+    Returns
+    -------
+    str or None
+        Profile name (``load_profile`` takes it), ``None`` when no shipped profile matches.
+    """
+    for name in shipped_profiles():
+        try:
+            profile = load_profile(name)
+        except ProfileError:
+            continue  # a broken shipped file is caught by the tests, not by connecting
+        if profile.identity is not None and profile.identity.matches(
+            vendor_id, product_code, device_type
+        ):
+            return name
+    return None
 
 
 def _table(data: Mapping[str, Any], key: str, fail: Any) -> dict[str, Any]:
@@ -522,8 +980,8 @@ def _parameter(name: str, entry: Mapping[str, Any], fail: Any) -> Parameter:
                 f"(at least {MIN_SPEED_FULL_SCALE_RAD_S:g} rad/s needed): is the unit right?",
             )
     relative = entry.get("relative_to")
-    if relative not in (None, "rated_torque"):
-        raise fail(f"{key}.relative_to", "must be 'rated_torque' if given")
+    if relative is not None and relative not in RELATIVE_TO:
+        raise fail(f"{key}.relative_to", f"must be one of {', '.join(RELATIVE_TO)} if given")
     bounds: list[float | None] = []
     for b in ("min", "max"):
         v = entry.get(b)

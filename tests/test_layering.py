@@ -20,8 +20,9 @@ RULES: dict[str, set[str]] = {
     "identification": set(),
     "drivers": {"drivers"},
     # The virtual drive is the "hardware": it shares the standard's vocabulary and the
-    # error tree with the host side, nothing of the host's drive link or profiles.
-    "drivers.virtual": {"drivers.errors", "drivers.cia402.states"},
+    # error tree with the host side, nothing of the host's drive link or profiles; and
+    # the biquad formulas (drivers.filters, pure maths) its emulated Ingenia firmware runs.
+    "drivers.virtual": {"drivers.errors", "drivers.cia402.states", "drivers.filters"},
     "tuner": {"tuner", "drivers", "identification"},
     # Pure control maths: no bus, no archive, no command line.
     "tuner.design": {"identification", "tuner.errors"},

@@ -16,13 +16,19 @@ from drivers.bus import open_bus, resolve_bus_config, shutdown_quietly
 from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
 from drivers.errors import BusError, DriveError, DriveStateUnknownError, ProfileError
-from drivers.profile import Profile, load_profile
+from drivers.profile import DEFAULT_PROFILE, Profile, load_profile, match_profile
 
 #: Bus-off bit in an error frame's CAN id (linux/can/error.h CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x40
 #: SDO response timeout on SocketCAN, s (canopen's 0.3 s is short for a busy drive,
 #: e.g. the virtual one on vcan under software emulation, rebuilding its PDO maps).
 SOCKETCAN_SDO_TIMEOUT_S = 1.0
+#: What a drive no shipped profile matches runs without (the one warning line).
+GENERIC_WARNING = (
+    "no shipped profile matches {identity}: using generic-cia402 (standard objects only): "
+    "identify runs open loop in CST unless you give --kp/--ki, and there is no compensator "
+    "to apply (give --profile FILE for your drive)"
+)
 
 
 class _BusOffWatch(can.Listener):
@@ -124,6 +130,65 @@ def node_filters(node: int) -> list[dict[str, int | bool]]:
     ]
 
 
+def _read_identity(
+    network: canopen.Network, node: int, timeout_s: float, sdo_timeout_s: float | None
+) -> tuple[int, int, int] | None:
+    """(vendor id, product code, device type) over SDO, ``None`` if the node does not say.
+
+    Waits for the node like :class:`Drive` does; a node that never answers is left to
+    the :class:`Drive` to report (with its usual message).
+    """
+    probe = canopen.RemoteNode(node, build_object_dictionary(load_profile(DEFAULT_PROFILE)))
+    if sdo_timeout_s is not None:
+        probe.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+    network.add_node(probe)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                device_type = int.from_bytes(probe.sdo.upload(0x1000, 0)[:4], "little")
+                break
+            except canopen.SdoAbortedError:
+                return None
+            except (canopen.SdoCommunicationError, can.CanError, OSError):
+                if time.monotonic() >= deadline:
+                    return None
+                time.sleep(0.05)
+        try:
+            vendor = int.from_bytes(probe.sdo.upload(0x1018, 1)[:4], "little")
+            product = int.from_bytes(probe.sdo.upload(0x1018, 2)[:4], "little")
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, can.CanError, OSError):
+            return None
+        return vendor, product, device_type
+    finally:
+        # The Drive's own node (the profile's dictionary) takes its place.
+        with contextlib.suppress(KeyError):
+            del network[node]  # unsubscribes the probe's SDO channel
+
+
+def pick_profile(
+    network: canopen.Network, node: int, timeout_s: float, sdo_timeout_s: float | None = None
+) -> tuple[Profile, str | None]:
+    """The shipped profile of the drive ``node`` by its identity (0x1018:01/02, 0x1000).
+
+    Returns
+    -------
+    profile : Profile
+        The matching shipped profile, else ``generic-cia402``.
+    warning : str or None
+        One line saying what the generic profile cannot do (``None`` when one matched).
+    """
+    identity = _read_identity(network, node, timeout_s, sdo_timeout_s)
+    if identity is None:
+        return load_profile(DEFAULT_PROFILE), None  # no answer: the Drive reports it
+    vendor, product, device_type = identity
+    name = match_profile(vendor, product, device_type)
+    if name is not None:
+        return load_profile(name), None
+    text = f"node {node} (vendor id 0x{vendor:08X}, product code 0x{product:08X})"
+    return load_profile(DEFAULT_PROFILE), GENERIC_WARNING.format(identity=text)
+
+
 @contextlib.contextmanager
 def connect_drive(
     bus: can.BusABC,
@@ -146,14 +211,23 @@ def connect_drive(
     ``receive_own_messages=True``): experiments then count SYNCs. A drive error
     after a bus-off error frame is raised as :class:`BusError` naming the bus-off.
     ``sdo_timeout_s`` replaces canopen's SDO response timeout (0.3 s), s.
+    ``profile=None`` picks the shipped profile from the drive's identity
+    (:func:`pick_profile`); the drive's :attr:`Drive.profile_warning` then says
+    when none matched.
     """
-    prof = profile if isinstance(profile, Profile) else load_profile(profile)
     label = channel_label or f"{bus.channel_info}"
     watch = _BusOffWatch()
     network = _build_network(bus, listeners, node, own_echo, watch)
     network.connect()
     drive: Drive | None = None
     try:
+        warning: str | None = None
+        if isinstance(profile, Profile):
+            prof = profile
+        elif profile is None:
+            prof, warning = pick_profile(network, node, timeout_s, sdo_timeout_s)
+        else:
+            prof = load_profile(profile)
         remote = canopen.RemoteNode(node, build_object_dictionary(prof))
         if sdo_timeout_s is not None:
             remote.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
@@ -168,6 +242,7 @@ def connect_drive(
             request_heartbeat=request_heartbeat,
             sync_echo=own_echo,
         )
+        drive.profile_warning = warning
         drive.start_heartbeat()
         yield drive
     except DriveError as exc:
@@ -210,7 +285,8 @@ def open_drive(
         Node id of the drive.
     profile : Profile, str, pathlib.Path or None
         Profile object, shipped name or TOML path; default ``virtual`` with
-        ``sim``, else ``generic-cia402``.
+        ``sim``, else the shipped profile matching the drive's identity
+        (``generic-cia402`` with a :attr:`Drive.profile_warning` if none does).
     sim : bool
         Start the virtual drive in this process on a private virtual channel.
     sim_plant : path, optional

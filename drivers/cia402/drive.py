@@ -36,6 +36,7 @@ from drivers.errors import (
     DriveFaultError,
     NodeNotFoundError,
     NotADriveError,
+    ProfileError,
     SdoError,
     SecondMasterError,
 )
@@ -249,6 +250,9 @@ class Drive:
         self._lock = threading.Lock()
         self._heartbeat_task: _HeartbeatProducer | None = None
         self._rated_torque_nm: float | None = None
+        self._torque_constant: float | None = None
+        #: Set by connect: why the profile is generic (no shipped profile matched), else None.
+        self.profile_warning: str | None = None
         self._producer_ms: int | None = None
         self._request_heartbeat = request_heartbeat
         self._nmt_commanded = False
@@ -420,11 +424,57 @@ class Drive:
             self._rated_torque_nm = value
         return self._rated_torque_nm
 
-    def _rated_for(self, param: Parameter) -> float | None:
-        return self.rated_torque_nm if param.relative_to else None
+    @property
+    def torque_constant_nm_per_a(self) -> float:
+        """Motor torque constant as the profile's ``[motor]`` states it, N m/A (read once).
+
+        Raises
+        ------
+        ProfileError
+            The profile states none.
+        DriveError
+            The drive's objects give no positive value (e.g. a torque constant not set yet).
+        """
+        if self._torque_constant is None:
+            source = self.profile.torque_constant
+            if source is None:
+                raise ProfileError(
+                    f"profile {self.profile.name!r} states no motor torque constant "
+                    "([motor] torque_constant_nm_per_a)"
+                )
+            if isinstance(source, tuple):
+                torque, current = (self.read(n) for n in source)
+                value = torque / current if current > 0.0 else 0.0
+                what = f"{source[0]} / {source[1]} = {torque:g} N m / {current:g} A"
+            elif isinstance(source, str):
+                value = self.read(source)
+                what = f"{source} = {value:g} N m/A"
+            else:
+                value, what = float(source), f"[motor] {source:g} N m/A"
+            if not value > 0.0:
+                raise DriveError(
+                    f"node {self.node_id}: the motor torque constant is not known ({what}); "
+                    "set the motor data in the drive first"
+                )
+            self._torque_constant = value
+        return self._torque_constant
+
+    def _context(self, param: Parameter) -> tuple[float | None, float | None]:
+        """(rated torque, torque constant) as far as ``param``'s conversion needs them."""
+        if param.relative_to == "rated_torque":
+            return self.rated_torque_nm, None
+        if param.relative_to == "torque_constant":
+            return None, self.torque_constant_nm_per_a
+        return None, None
+
+    def _derived_ki(self, name: str) -> bool:
+        return name == "speed_ki" and self.profile.speed_integral != "gain"
 
     def read(self, name: str) -> float:
         """Read a logical parameter in SI units.
+
+        ``speed_ki`` of a drive that holds an integrator time or rate is computed
+        from it and Kp (see :meth:`drivers.profile.Profile.speed_gains_from_raw`).
 
         Raises
         ------
@@ -433,8 +483,15 @@ class Drive:
         SdoError
             The drive refused (abort code and its CiA 301 meaning in the message).
         """
+        if self._derived_ki(name):
+            names = self.profile.speed_gain_objects
+            raw = {n: self._upload(self.profile.parameter(n)) for n in names}
+            ctx = self._context(self.profile.parameter(names[0]))
+            return self.profile.speed_gains_from_raw(
+                raw, rated_torque_nm=ctx[0], torque_constant_nm_per_a=ctx[1]
+            )[1]
         param = self.profile.parameter(name)
-        return param.from_raw(self._upload(param), self._rated_for(param))
+        return param.from_raw(self._upload(param), *self._context(param))
 
     def read_raw(self, name: str) -> float | int:
         """Read a logical parameter's raw object value (no scaling)."""
@@ -450,8 +507,11 @@ class Drive:
         SdoError
             The drive refused it.
         """
+        if self._derived_ki(name):
+            self.write_many({name: value})
+            return
         param = self.profile.parameter(name)
-        raw = param.to_raw(float(value), self._rated_for(param))
+        raw = param.to_raw(float(value), *self._context(param))
         self._download(param, raw)
 
     def read_many(self, names: Iterable[str]) -> dict[str, float]:
@@ -461,11 +521,27 @@ class Drive:
         return {name: self.read(name) for name in wanted}
 
     def write_many(self, values: Mapping[str, float]) -> None:
-        """Check every value first, then write them in order."""
-        params = self.profile.require(values)
-        raws = [p.to_raw(float(values[p.name]), self._rated_for(p)) for p in params]
-        for param, raw in zip(params, raws, strict=True):
-            self._download(param, raw)
+        """Check every value first, then write them in order.
+
+        A derived ``speed_ki`` (integrator time or rate) becomes its object's value
+        for the Kp given alongside, else the drive's present Kp.
+        """
+        self.profile.require(values)
+        planned: list[tuple[Parameter, float | int]] = []
+        for name, value in values.items():
+            if self._derived_ki(name):
+                kp_name, i_name = self.profile.speed_gain_objects
+                kp = float(values[kp_name]) if kp_name in values else self.read(kp_name)
+                ctx = self._context(self.profile.parameter(kp_name))
+                raw = self.profile.speed_gains_to_raw(
+                    kp, float(value), rated_torque_nm=ctx[0], torque_constant_nm_per_a=ctx[1]
+                )
+                planned.append((self.profile.parameter(i_name), raw[i_name]))
+                continue
+            param = self.profile.parameter(name)
+            planned.append((param, param.to_raw(float(value), *self._context(param))))
+        for param, raw_value in planned:
+            self._download(param, raw_value)
 
     def store_parameters(self) -> None:
         """Make the drive keep its parameters over a restart (0x1010:1 "save").
@@ -528,7 +604,16 @@ class Drive:
             source = self.profile.loop.get(key)
             if source is None:
                 raise DriveError(f"profile {self.profile.name!r} does not state [loop] {key}")
-            values[key] = self.read(source) if isinstance(source, str) else float(source)
+            if isinstance(source, str):
+                value = self.read(source)
+                if key == "control_period_s" and self.profile.parameter(source).unit == "Hz":
+                    # The drive states a loop rate (e.g. Ingenia 0x2520): its period.
+                    if not value > 0.0:
+                        raise DriveError(f"node {self.node_id} reports a loop rate of {value} Hz")
+                    value = 1.0 / value
+                values[key] = value
+            else:
+                values[key] = float(source)
         return DriveLoop(
             control_period_s=values["control_period_s"],
             current_loop_pole_rad_s=values["current_loop_pole_rad_s"],

@@ -113,6 +113,11 @@ class Firmware:
         self.notch_zeta_z = 0.005
         self.notch_zeta_p = 0.5
         self.feedback_load = cfg.feedback == "load"
+        #: Raw values of an emulated family's vendor objects (drivers.virtual.families).
+        self.vendor_raw: dict[tuple[int, int], float] = {}
+        # Torque-reference biquads (an emulated Ingenia's): (b0, b1, b2), (a1, a2) per stage.
+        self._biquads: list[tuple[tuple[float, float, float], tuple[float, float]]] = []
+        self._bq_state: list[list[float]] = []
         self.max_torque_nm = cfg.torque_limit_nm
         self.max_speed_rad_s = 400.0
         # Setpoints (latched at SYNC by the node).
@@ -142,6 +147,9 @@ class Firmware:
         self._e_prev = 0.0
         self._sat_s = 0.0
         self._comp_in = 0.0
+        self._bq_in = 0.0
+        if self._biquads:
+            self._restart_biquads()
 
     def compensator_changed(self) -> None:
         """Restart the compensator in steady state at its present input."""
@@ -162,6 +170,38 @@ class Firmware:
         g = (k3 - k4 + k5) / den if den != 0.0 else 1.0
         self._nx1 = self._nx2 = x0
         self._ny1 = self._ny2 = g * x0
+
+    def set_biquad(self, stage: int, b: tuple[float, float, float], a: tuple[float, float]) -> None:
+        """Set one torque-reference biquad (``a0 = 1``), restarting it in steady state.
+
+        Stages run in series on the torque reference after the compensator and the
+        torque offset (a drive's current-reference filters), before the torque limit.
+        """
+        while len(self._biquads) <= stage:
+            self._biquads.append(((1.0, 0.0, 0.0), (0.0, 0.0)))
+            self._bq_state.append([0.0, 0.0])
+        self._biquads[stage] = (b, a)
+        self._restart_biquads()
+
+    def _restart_biquads(self) -> None:
+        # Steady state at the present input x0 (transposed direct form II): y = g x0,
+        # s1 = (b1 + b2 - g (a1 + a2)) x0, s2 = (b2 - g a2) x0, so no bump at a change.
+        x = self._bq_in
+        for n, ((b0, b1, b2), (a1, a2)) in enumerate(self._biquads):
+            den = 1.0 + a1 + a2
+            g = (b0 + b1 + b2) / den if den != 0.0 else 1.0
+            self._bq_state[n] = [(b1 + b2 - g * (a1 + a2)) * x, (b2 - g * a2) * x]
+            x = g * x
+
+    def _run_biquads(self, x: float) -> float:
+        self._bq_in = x
+        for n, ((b0, b1, b2), (a1, a2)) in enumerate(self._biquads):
+            s = self._bq_state[n]
+            y = b0 * x + s[0]
+            s[0] = b1 * x - a1 * y + s[1]
+            s[1] = b2 * x - a2 * y
+            x = y
+        return x
 
     def set_operation(self, operation: int) -> None:
         """Switch the power stage: 0 torque off, 1 operation enabled, 2 quick stop."""
@@ -232,6 +272,8 @@ class Firmware:
             self.compensator_changed()  # no inf/NaN left in the filter state
             return
         y += self.torque_offset_nm
+        if self._biquads:
+            y = self._run_biquads(y)
         if y > limit or y < -limit:
             y = limit if y > 0.0 else -limit
             self.limit_active = True

@@ -28,6 +28,7 @@ readable over the bus.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -43,11 +44,12 @@ from types import TracebackType
 
 import can
 import canopen
-from canopen.objectdictionary import ODVariable
+from canopen.objectdictionary import ODRecord, ODVariable
 from canopen.sdo import SdoAbortedError
 
 from drivers.errors import BusError, DriveError, DriveStateFileError
 from drivers.virtual import od as odmod
+from drivers.virtual.families import FAMILIES, Family, firmware_specs
 from drivers.virtual.firmware import (
     ERR_COMMUNICATION,
     ERR_HEARTBEAT,
@@ -123,6 +125,11 @@ class VirtualDrive:
     state_file : pathlib.Path, optional
         Where "store parameters" (0x1010) writes and where start-up reads the
         stored objects. Without it, stored values live only in this object.
+    emulate : str, optional
+        Present a real drive family (a key of
+        :data:`drivers.virtual.families.FAMILIES`): its identity, vendor objects and
+        units, and its loop period, current-loop pole and delay where its profile
+        states them as numbers.
     """
 
     def __init__(
@@ -131,12 +138,24 @@ class VirtualDrive:
         node_id: int = 1,
         plant: PlantConfig | None = None,
         state_file: Path | None = None,
+        emulate: str | None = None,
     ) -> None:
         if not 1 <= node_id <= 127:
             raise DriveError(f"node id must be 1..127, got {node_id}")
+        if emulate is not None and emulate not in FAMILIES:
+            raise DriveError(
+                f"cannot emulate {emulate!r}: the families are {', '.join(sorted(FAMILIES))}"
+            )
+        self.family: Family | None = FAMILIES[emulate] if emulate is not None else None
         self.bus = bus
         self.node_id = node_id
-        self.plant = plant if plant is not None else default_plant()
+        plant = plant if plant is not None else default_plant()
+        if self.family is not None and self.family.loop:
+            loop = dict(self.family.loop)
+            if "computation_delay_samples" in loop:
+                loop["computation_delay_samples"] = int(loop["computation_delay_samples"])
+            plant = dataclasses.replace(plant, **loop)  # type: ignore[arg-type]
+        self.plant = plant
         self.state_file = Path(state_file) if state_file is not None else None
         self._stored_memory: dict[str, str] = {}
         self._lock = threading.RLock()
@@ -152,7 +171,12 @@ class VirtualDrive:
     def _build(self) -> None:
         self.fw = Firmware(self.plant)
         self.cia402 = Cia402StateMachine()
-        self.local = canopen.LocalNode(self.node_id, canopen.import_od(str(EDS_PATH), self.node_id))
+        od = canopen.import_od(str(EDS_PATH), self.node_id)
+        self._params = dict(odmod.FIRMWARE_PARAMS)
+        self._stored_indices = STORED_INDICES
+        if self.family is not None:
+            self._emulate(od, self.family)
+        self.local = canopen.LocalNode(self.node_id, od)
         self.od = self.local.object_dictionary
         self.local.add_read_callback(self._on_read)
         self.local.add_write_callback(self._on_write)
@@ -175,6 +199,61 @@ class VirtualDrive:
         self._pdo_dirty = False
         self._apply_defaults(communication=True, application=True)
 
+    def _emulate(self, od: canopen.ObjectDictionary, family: Family) -> None:
+        """Turn the virtual drive's dictionary into the family's (identity, vendor objects)."""
+        for index in [i for i in od.indices if 0x2000 <= i < 0x6000]:
+            obj = od.indices.pop(index)
+            od.names.pop(obj.name, None)
+        for map_index in (*range(0x1600, 0x1604), *range(0x1A00, 0x1A04)):
+            mapping = od.indices.get(map_index)
+            if not isinstance(mapping, ODRecord):
+                continue
+            entries = [int(mapping[sub].default or 0) for sub in range(1, 9) if sub in mapping]
+            if any(0x2000 <= e >> 16 < 0x6000 for e in entries):
+                mapping[0].default = 0  # a default mapping of a removed object: none
+        identity = od[0x1018]
+        assert isinstance(identity, ODRecord)
+        for sub, value in ((1, family.vendor_id), (2, family.product_code), (3, family.revision)):
+            identity[sub].default = value
+        device_type = od[0x1000]
+        assert isinstance(device_type, ODVariable)
+        device_type.default = family.device_type
+        if family.cycle_period_us is not None:
+            cycle = od[0x1006]
+            assert isinstance(cycle, ODVariable)
+            cycle.default = family.cycle_period_us
+        constants = family.constants_for(self.plant.rated_torque_nm, self.plant.control_period_s)
+        kp = self.plant.speed_kp if self.plant.speed_kp is not None else self.fw.kp
+        ki = self.plant.speed_ki if self.plant.speed_ki is not None else self.fw.ki
+        gains = family.gains_to_raw(kp, ki, family.torque_constant_nm_per_a)
+        records: dict[int, ODRecord] = {}
+        for obj in family.objects:
+            key = (obj.index, obj.subindex)
+            var = ODVariable(obj.name, obj.index, obj.subindex)
+            var.data_type = obj.data_type
+            var.access_type = obj.access
+            default = gains.get(key, constants.get(key, obj.default))
+            var.default = float(default) if obj.data_type == 0x08 else round(default)
+            if obj.subindex == 0:
+                od.add_object(var)
+                continue
+            record = records.get(obj.index)
+            if record is None:
+                record = ODRecord(f"0x{obj.index:04X}", obj.index)
+                top = ODVariable("Highest sub-index supported", obj.index, 0)
+                top.data_type, top.access_type, top.default = 0x05, "ro", 0
+                record.add_member(top)
+                records[obj.index] = record
+                od.add_object(record)
+            record.add_member(var)
+            record[0].default = max(int(record[0].default or 0), obj.subindex)
+        self._params = {k: v for k, v in self._params.items() if k[0] < 0x2000 or k[0] >= 0x6000}
+        self._params.update(firmware_specs(family))
+        self._stored_indices = tuple(
+            [i for i in STORED_INDICES if i < 0x2000 or i >= 0x6000]
+            + sorted({o.index for o in family.objects if o.access == "rw"})
+        )
+
     def _apply_defaults(self, communication: bool, application: bool) -> None:
         """Set objects to EDS defaults, the plant's values, then the stored values.
 
@@ -193,12 +272,13 @@ class VirtualDrive:
             self._put(
                 0x6072, 0, odmod.clamp_int(cfg.torque_limit_nm / cfg.rated_torque_nm * 1e3, 6)
             )
-            self._put(0x2200, 0, 1 if cfg.feedback == "load" else 0)
-            if cfg.speed_kp is not None:
-                self._put(0x2000, 1, cfg.speed_kp)
-            if cfg.speed_ki is not None:
-                self._put(0x2000, 2, cfg.speed_ki)
-            for (index, sub), spec in odmod.FIRMWARE_PARAMS.items():
+            if self.family is None:
+                self._put(0x2200, 0, 1 if cfg.feedback == "load" else 0)
+                if cfg.speed_kp is not None:
+                    self._put(0x2000, 1, cfg.speed_kp)
+                if cfg.speed_ki is not None:
+                    self._put(0x2000, 2, cfg.speed_ki)
+            for (index, sub), spec in self._params.items():
                 var = self._var(index, sub)
                 spec.apply(self.fw, odmod.decode(var.data_type, self.local.get_data(index, sub)))
             self.fw.mode = MODE_CSV
@@ -530,7 +610,7 @@ class VirtualDrive:
 
     def _write(self, index: int, sub: int, var: ODVariable, data: bytes) -> None:
         """Check and apply one write (SDO or PDO); raise SdoAbortedError to refuse it."""
-        spec = odmod.FIRMWARE_PARAMS.get((index, sub))
+        spec = self._params.get((index, sub))
         if spec is not None:
             value = odmod.decode(var.data_type, data)
             code = spec.check(self.fw, value)
@@ -648,7 +728,7 @@ class VirtualDrive:
     # -- store / restore -------------------------------------------------------------------------
     def _store(self) -> None:
         values: dict[str, str] = {}
-        for index in STORED_INDICES:
+        for index in self._stored_indices:
             obj = self.od[index]
             subs = [obj] if isinstance(obj, ODVariable) else list(obj.values())
             for var in subs:

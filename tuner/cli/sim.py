@@ -18,6 +18,7 @@ import click
 
 from drivers.bus import NO_BUS_MESSAGE, open_bus, shutdown_quietly
 from drivers.errors import BusError
+from drivers.virtual.families import FAMILIES
 from drivers.virtual.node import VirtualDrive
 from drivers.virtual.plant import default_plant, load_plant
 from tuner.errors import EXIT_INTERRUPTED
@@ -48,6 +49,12 @@ def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
     metavar="FILE",
     help="Where stored parameters (0x1010) are kept across restarts.",
 )
+@click.option(
+    "--emulate",
+    type=click.Choice(sorted(FAMILIES)),
+    metavar="FAMILY",
+    help="Present a real drive family: its identity, vendor objects and units.",
+)
 def sim(
     interface: str | None,
     channel: str | None,
@@ -55,11 +62,14 @@ def sim(
     node: int,
     plant: Path | None,
     state_file: Path | None,
+    emulate: str | None,
 ) -> int:
     """Run the virtual two-mass CiA 402 drive on a CAN bus until Ctrl-C.
 
     The drive advances its simulation by one communication cycle per SYNC
     from the host. Stored parameters survive a restart with --state-file.
+    --emulate FAMILY makes it look like that family's drive (its identity,
+    objects and units; Ingenia's two biquads run on the torque reference).
     Ctrl-C, SIGTERM and SIGHUP end it with exit code 130.
     """
     config = load_plant(plant) if plant is not None else default_plant()
@@ -78,11 +88,14 @@ def sim(
             ) from None
         raise
     try:
-        with VirtualDrive(bus, node_id=node, plant=config, state_file=state_file) as drive:
+        with VirtualDrive(
+            bus, node_id=node, plant=config, state_file=state_file, emulate=emulate
+        ) as drive:
             try:  # from the banner on: a signal may come as soon as it is out
+                as_family = f", emulating {emulate}" if emulate else ""
                 click.echo(
                     f"servotune sim: node {node} on {bus.channel_info} "
-                    f"(plant {plant.name if plant else 'paper.toml'}); Ctrl-C to stop",
+                    f"(plant {plant.name if plant else 'paper.toml'}{as_family}); Ctrl-C to stop",
                 )
                 shown = ""
                 while True:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import sys
 import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -72,10 +73,16 @@ def sim_state_file(bus: BusOptions, archive: Path) -> Path | None:
 def connect(
     bus: BusOptions, archive: Path, listeners: Sequence[can.Listener] = ()
 ) -> Iterator[Drive]:
-    """Open the drive the options name (with ``--sim``: the archive's virtual drive)."""
+    """Open the drive the options name (with ``--sim``: the archive's virtual drive).
+
+    Without ``--profile`` the profile comes from the drive's identity; when none of
+    the shipped ones matches, one ``warning:`` line on stderr says what is lost.
+    """
     with open_drive(
         **bus.drive_kwargs(), sim_state_file=sim_state_file(bus, archive), listeners=listeners
     ) as drive:
+        if drive.profile_warning:
+            print(f"warning: {drive.profile_warning}", file=sys.stderr, flush=True)
         yield drive
 
 
