@@ -783,7 +783,7 @@ def _identity(table: Mapping[str, Any], fail: Any) -> ProfileIdentity | None:
                 f"identity.{k}", "unknown key (allowed: vendor_id, product_codes, device_type)"
             )
     vendor = table.get("vendor_id")
-    if not _is_int(vendor) or not 0 <= vendor <= 0xFFFFFFFF:
+    if not isinstance(vendor, int) or isinstance(vendor, bool) or not 0 <= vendor <= 0xFFFFFFFF:
         raise fail("identity.vendor_id", "must be an integer 0..0xFFFFFFFF")
     codes = table.get("product_codes")
     if (

@@ -272,6 +272,7 @@ def open_drive(
     sim: bool = False,
     sim_plant: str | Path | None = None,
     sim_state_file: str | Path | None = None,
+    sim_emulate: str | None = None,
     listeners: Sequence[can.Listener] = (),
     timeout_s: float = 2.0,
 ) -> Iterator[Drive]:
@@ -294,6 +295,9 @@ def open_drive(
     sim_state_file : path, optional
         Where the virtual drive keeps stored parameters (default: a temporary
         directory removed on exit).
+    sim_emulate : str, optional
+        Drive family the virtual drive emulates (``servotune sim --emulate``); the
+        profile is then picked from its identity unless given.
     listeners : sequence of can.Listener
         Receive every frame sent and received (for the archive).
     timeout_s : float
@@ -305,11 +309,11 @@ def open_drive(
     """
     if sim:
         with (
-            _sim_drive(node, sim_plant, sim_state_file) as bus,
+            _sim_drive(node, sim_plant, sim_state_file, sim_emulate) as bus,
             connect_drive(
                 bus,
                 node=node,
-                profile=profile if profile is not None else "virtual",
+                profile=profile if profile is not None or sim_emulate else "virtual",
                 listeners=listeners,
                 timeout_s=timeout_s,
                 lockstep=True,
@@ -353,7 +357,10 @@ def open_drive(
 
 @contextlib.contextmanager
 def _sim_drive(
-    node: int, plant_path: str | Path | None, state_file: str | Path | None
+    node: int,
+    plant_path: str | Path | None,
+    state_file: str | Path | None,
+    emulate: str | None = None,
 ) -> Iterator[can.BusABC]:
     """Start the virtual drive on a private channel; yield the host's bus on it."""
     from drivers.virtual.node import VirtualDrive  # imported late: only --sim needs it
@@ -367,7 +374,9 @@ def _sim_drive(
             state_file = Path(tmp) / "virtual-drive-state.json"
         node_bus = can.Bus(interface="virtual", channel=channel)
         stack.callback(node_bus.shutdown)
-        virtual = VirtualDrive(node_bus, node_id=node, plant=plant, state_file=Path(state_file))
+        virtual = VirtualDrive(
+            node_bus, node_id=node, plant=plant, state_file=Path(state_file), emulate=emulate
+        )
         virtual.start()
         stack.callback(virtual.stop)
         host_bus = can.Bus(interface="virtual", channel=channel)

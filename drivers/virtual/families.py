@@ -89,7 +89,12 @@ class Family:
     cycle_period_us : int or None
         Default of 0x1006 (a whole number of the family's control periods).
     kept_standard : frozenset of (index, subindex)
-        Standard objects the emulation keeps although the family's file lacks them.
+        Standard objects (0x1000, 0x1018, 0x6000..) the emulation keeps although the
+        family's file lacks them (tests compare this list with the file).
+    default_gains : (float, float) or None
+        Speed-loop Kp (N m s/rad) and Ki (N m/rad) it comes with when the plant states
+        none: gains its slower or delayed loop is stable with on the default plant
+        (``None``: the virtual drive's own 0.5 and 5.0).
     """
 
     name: str
@@ -106,6 +111,7 @@ class Family:
     loop: dict[str, float] = field(default_factory=dict)
     cycle_period_us: int | None = None
     kept_standard: frozenset[Key] = frozenset()
+    default_gains: tuple[float, float] | None = None
 
     def constants_for(self, rated_torque_nm: float, period_s: float) -> dict[Key, float]:
         """Read-only values for a plant (its rated torque and control period)."""
@@ -153,8 +159,9 @@ INGENIA = Family(
         EmulatedObject(0x250B, 0, "CL_VEL_PID_KI", REAL32, "rw", 0.0, 1e6),
         EmulatedObject(0x2520, 0, "DRV_POS_VEL_RATE", U32, "ro"),
         EmulatedObject(0x2458, 0, "CL_CUR_FREQ", U32, "ro"),
-        EmulatedObject(0x209A, 0, "MOT_RATED_TORQUE", REAL32, "ro"),
-        EmulatedObject(0x2100, 0, "MOT_RATED_CURRENT", REAL32, "ro"),
+        # Motor data: writable, but the physical motor's torque per ampere stays what it is.
+        EmulatedObject(0x209A, 0, "MOT_RATED_TORQUE", REAL32, "rw", 1e-6, 1e6),
+        EmulatedObject(0x2100, 0, "MOT_RATED_CURRENT", REAL32, "rw", 1e-6, 1e6),
         *_filter_objects(1, 0x2580),
         *_filter_objects(2, 0x2588),
     ),
@@ -167,10 +174,10 @@ INGENIA = Family(
         ((0x2588, 0), (0x2589, 0), (0x258A, 0), (0x258B, 0)),
     ),
     loop={"current_loop_pole_rad_s": 2000.0, "computation_delay_samples": 0},
-    # Not in the Summit dictionary; the host's experiments use them.
+    # Not registers of the Summit .xdf (CiA 301 mandatory, or used by the host's experiments).
     kept_standard=frozenset(
-        {(0x1006, 0), (0x1016, 1), (0x1018, 1), (0x1018, 2), (0x1018, 3), (0x1018, 4)}
-        | {(0x1000, 0), (0x1001, 0), (0x1011, 1), (0x603F, 0), (0x6072, 0), (0x6074, 0)}
+        {(0x1000, 0), (0x1018, 1), (0x1018, 2), (0x1018, 3), (0x1018, 4)}
+        | {(0x603F, 0), (0x6072, 0), (0x6074, 0), (0x6080, 0)}
     ),
 )
 
@@ -195,19 +202,22 @@ EPOS4 = Family(
     objects=(
         EmulatedObject(0x30A2, 1, "Velocity controller P gain", U32, "rw"),
         EmulatedObject(0x30A2, 2, "Velocity controller I gain", U32, "rw"),
-        EmulatedObject(0x3001, 5, "Torque constant", U32, "ro"),
+        # Motor data: writable, but the physical motor's torque per ampere stays what it is.
+        EmulatedObject(0x3001, 5, "Torque constant", U32, "rw", 0, 2**32 - 1, 250_000),
     ),
-    constants={_EPOS_KT: 250_000},  # uN m/A
+    constants={},
     gains_to_si=_epos_to_si,
     gains_to_raw=_epos_to_raw,
-    torque_constant_nm_per_a=0.25,
+    torque_constant_nm_per_a=0.25,  # = the 0x3001:05 default, 250000 uN m/A
     loop={
         "control_period_s": 400e-6,
         "current_loop_pole_rad_s": 2000.0,
         "computation_delay_samples": 1,
     },
     cycle_period_us=1200,
-    kept_standard=frozenset({(0x1006, 0), (0x6072, 0), (0x6074, 0), (0x6076, 0)}),
+    default_gains=(0.15, 1.5),
+    # Not in the EPOS4 EDS (its torque limit is 0x3001:02, a current), kept for the host.
+    kept_standard=frozenset({(0x6072, 0), (0x6074, 0)}),
 )
 
 # -- Nanotec C5-E-2-09 (nanotec-c5-e-2-09.eds) ----------------------------------------------------
@@ -240,11 +250,12 @@ NANOTEC = Family(
     gains_to_raw=_nanotec_to_raw,
     torque_constant_nm_per_a=1.0,  # the value nanotec-c5e.toml states for the emulated motor
     loop={
-        "control_period_s": 1e-3,
+        "control_period_s": 250e-6,
         "current_loop_pole_rad_s": 2000.0,
         "computation_delay_samples": 1,
     },
     cycle_period_us=1000,
+    default_gains=(0.15, 1.5),
     # Standard objects the C5-E lacks: rated torque (it has rated current 0x6075 only).
     kept_standard=frozenset({(0x6076, 0)}),
 )

@@ -47,7 +47,7 @@ import canopen
 from canopen.objectdictionary import ODRecord, ODVariable
 from canopen.sdo import SdoAbortedError
 
-from drivers.errors import BusError, DriveError, DriveStateFileError
+from drivers.errors import BusError, DriveError, DriveStateFileError, ProfileError
 from drivers.virtual import od as odmod
 from drivers.virtual.families import FAMILIES, Family, firmware_specs
 from drivers.virtual.firmware import (
@@ -143,7 +143,7 @@ class VirtualDrive:
         if not 1 <= node_id <= 127:
             raise DriveError(f"node id must be 1..127, got {node_id}")
         if emulate is not None and emulate not in FAMILIES:
-            raise DriveError(
+            raise ProfileError(
                 f"cannot emulate {emulate!r}: the families are {', '.join(sorted(FAMILIES))}"
             )
         self.family: Family | None = FAMILIES[emulate] if emulate is not None else None
@@ -173,7 +173,7 @@ class VirtualDrive:
         self.cia402 = Cia402StateMachine()
         od = canopen.import_od(str(EDS_PATH), self.node_id)
         self._params = dict(odmod.FIRMWARE_PARAMS)
-        self._stored_indices = STORED_INDICES
+        self._stored_indices: tuple[int, ...] = STORED_INDICES
         if self.family is not None:
             self._emulate(od, self.family)
         self.local = canopen.LocalNode(self.node_id, od)
@@ -223,8 +223,11 @@ class VirtualDrive:
             assert isinstance(cycle, ODVariable)
             cycle.default = family.cycle_period_us
         constants = family.constants_for(self.plant.rated_torque_nm, self.plant.control_period_s)
-        kp = self.plant.speed_kp if self.plant.speed_kp is not None else self.fw.kp
-        ki = self.plant.speed_ki if self.plant.speed_ki is not None else self.fw.ki
+        kp, ki = family.default_gains or (self.fw.kp, self.fw.ki)
+        if self.plant.speed_kp is not None:
+            kp = self.plant.speed_kp
+        if self.plant.speed_ki is not None:
+            ki = self.plant.speed_ki
         gains = family.gains_to_raw(kp, ki, family.torque_constant_nm_per_a)
         records: dict[int, ODRecord] = {}
         for obj in family.objects:
@@ -233,7 +236,7 @@ class VirtualDrive:
             var.data_type = obj.data_type
             var.access_type = obj.access
             default = gains.get(key, constants.get(key, obj.default))
-            var.default = float(default) if obj.data_type == 0x08 else round(default)
+            var.default = float(default) if obj.data_type == 0x08 else round(default)  # type: ignore[assignment]
             if obj.subindex == 0:
                 od.add_object(var)
                 continue

@@ -53,6 +53,8 @@ def show_identify(r: IdentifyResult) -> None:
                 f"{fmt(r.ringdown.damping, '.4f')} (fit to the free decay)",
             )
         )
+    if r.experiment is not None:
+        rows.append(("experiment", r.experiment))
     emit_table(rows, "identify:")
     for w in r.warnings:
         click.echo(f"warning: {w}", err=True)

@@ -45,7 +45,16 @@ from tuner.commissioning.options import (
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-_BUS_OPTION_NAMES = ("interface", "channel", "bitrate", "node", "profile", "sim", "sim_plant")
+_BUS_OPTION_NAMES = (
+    "interface",
+    "channel",
+    "bitrate",
+    "node",
+    "profile",
+    "sim",
+    "sim_plant",
+    "sim_emulate",
+)
 
 
 def _group(
@@ -102,7 +111,7 @@ def bus_options(func: F) -> F:
             "--profile",
             "-p",
             metavar="NAME|FILE",
-            help="Drive profile: a shipped name (virtual, generic-cia402) or a TOML file.",
+            help="Drive profile: a shipped name or a TOML file [picked from the drive's identity].",
         ),
         click.option(
             "--sim",
@@ -114,6 +123,12 @@ def bus_options(func: F) -> F:
             type=click.Path(exists=True, dir_okay=False, path_type=Path),
             metavar="FILE",
             help="Plant TOML file of the virtual drive (with --sim).",
+        ),
+        click.option(
+            "--sim-emulate",
+            metavar="FAMILY",
+            help="With --sim: the virtual drive emulates a shipped drive family "
+            "(ingenia-everest, maxon-epos4, nanotec-c5e).",
         ),
     ]
     return _group(func, options, _BUS_OPTION_NAMES, "bus", lambda v: BusOptions(**v))
@@ -153,6 +168,8 @@ def _identify_opts(values: dict[str, Any]) -> IdentifyOptions:
         speed_rad_s=values["speed_rad_s"],
         loop_gain=values.get("loop_gain"),
         open_loop=bool(values.get("open_loop", False)),
+        kp=values.get("kp"),
+        ki=values.get("ki"),
         limits=safety_limits(values["max_torque"], values["max_speed"], values["max_travel"]),
     )
 
@@ -229,8 +246,20 @@ def identify_options(*, loop_options: bool = False) -> Callable[[F], F]:
             click.option(
                 "--open-loop", is_flag=True, help="Cyclic synchronous torque instead of velocity."
             ),
+            click.option(
+                "--kp",
+                type=click.FloatRange(min=0.0, min_open=True),
+                metavar="NMS/RAD",
+                help="Speed-loop Kp the drive runs with, N m s/rad (profile without gain objects).",
+            ),
+            click.option(
+                "--ki",
+                type=click.FloatRange(min=0.0),
+                metavar="NM/RAD",
+                help="Speed-loop Ki the drive runs with, N m/rad (with --kp).",
+            ),
         ]
-        names = (*names, "loop_gain", "open_loop")
+        names = (*names, "loop_gain", "open_loop", "kp", "ki")
 
     def decorate(func: F) -> F:
         return _group(func, options, names, "identify_opts", _identify_opts)

@@ -19,7 +19,7 @@ profile and read-only objects.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -113,12 +113,12 @@ def run_identify(
             f"--amplitude {amplitude:g} N m exceeds the torque limit of the experiment "
             f"({limit:g} N m)"
         )
+    opts, gains, notes = choose_loop(drive, opts)
     feedback = feedback_side(drive)
     loop = loop_structure(drive)
     # Identified with the drive as it runs: an active compensator is part of the loop model.
     active = active_compensator(drive, loop)
     signal = make_excitation(opts, period, amplitude)
-    gains = present_gains(drive) if not opts.open_loop else None
     run.write_parameters("before", snapshot(drive))
 
     restore: dict[str, float] = {}
@@ -195,7 +195,7 @@ def run_identify(
         loop=loop,
         compensator=active,
     )
-    warnings = list(found.warnings)
+    warnings = [*notes.warnings, *found.warnings]
     ringdown, has_ringdown = found.ringdown, found.has_ringdown
     if not opts.open_loop and opts.excitation != "step":
         pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
@@ -213,10 +213,67 @@ def run_identify(
             kind=opts.excitation, amplitude_nm=amplitude, duration_s=opts.duration_s
         ),
         gains=Gains.of(gains) if gains is not None else None,
+        experiment=notes.experiment,
     )
     run.write_result("identify", result.as_dict())
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+@dataclass(frozen=True)
+class LoopChoice:
+    """Why identify runs the loop it runs (for the summary and the warnings).
+
+    Attributes
+    ----------
+    experiment : str or None
+        One line for the summary when the choice was not the default closed loop.
+    warnings : tuple of str
+        What the choice loses.
+    """
+
+    experiment: str | None = None
+    warnings: tuple[str, ...] = ()
+
+
+def choose_loop(
+    drive: Drive, opts: IdentifyOptions
+) -> tuple[IdentifyOptions, SpeedGains | None, LoopChoice]:
+    """Closed or open loop, and the gains of the model, from the options and the profile.
+
+    A profile without speed-loop gain objects (generic CiA 402) is identified in
+    open loop, cyclic synchronous torque (0x6071), unless the user states the
+    gains the drive runs with (``--kp``/``--ki``): then in closed loop with those.
+
+    Raises
+    ------
+    InputError
+        ``--kp``/``--ki`` for a profile that reads the gains from the drive.
+    """
+    profile = drive.profile
+    if opts.kp is not None and opts.ki is not None:
+        if profile.has_speed_gains:
+            raise InputError(
+                f"--kp/--ki are for a drive whose gains the profile cannot read; profile "
+                f"{profile.name!r} reads them from the drive (leave --kp/--ki out)"
+            )
+        lost = (
+            f"closed loop with the gains given (Kp {opts.kp:g} N m s/rad, Ki {opts.ki:g} "
+            f"N m/rad), not read from the drive: profile {profile.name!r} has no gain "
+            "objects, so the model is only right if the drive runs exactly these, and apply "
+            "can neither restore nor change them"
+        )
+        note = "closed loop (CSV) with the gains given on the command line (--kp/--ki)"
+        return opts, SpeedGains(kp=opts.kp, ki=opts.ki), LoopChoice(note, (lost,))
+    if opts.open_loop:
+        return opts, None, LoopChoice()
+    if not profile.has_speed_gains:
+        note = (
+            f"open loop in cyclic synchronous torque (0x6071): profile {profile.name!r} has "
+            "no speed-loop gain objects (give --kp/--ki for a closed-loop experiment)"
+        )
+        return replace(opts, open_loop=True), None, LoopChoice(note)
+    return opts, present_gains(drive), LoopChoice()
 
 
 #: CiA 402 error codes of a drive that stopped an unstable or saturated loop:

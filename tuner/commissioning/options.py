@@ -100,6 +100,9 @@ class BusOptions:
         Start the virtual drive in this process on a private ``virtual`` bus.
     sim_plant : pathlib.Path or None
         Plant TOML file of the virtual drive (only with ``sim``).
+    sim_emulate : str or None
+        Drive family the virtual drive emulates (only with ``sim``; the profile is then
+        picked from its identity).
     """
 
     interface: str | None = None
@@ -109,6 +112,7 @@ class BusOptions:
     profile: str | None = None
     sim: bool = False
     sim_plant: Path | None = None
+    sim_emulate: str | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.node <= 127:
@@ -117,6 +121,8 @@ class BusOptions:
             raise InputError(f"--bitrate must be >= 1 bit/s, got {self.bitrate}")
         if self.sim_plant is not None and not self.sim:
             raise InputError("--sim-plant needs --sim")
+        if self.sim_emulate is not None and not self.sim:
+            raise InputError("--sim-emulate needs --sim")
         if self.sim and (self.interface or self.channel):
             raise InputError("--sim runs its own bus: drop --interface/--channel")
 
@@ -130,6 +136,7 @@ class BusOptions:
             "profile": self.profile,
             "sim": self.sim,
             "sim_plant": self.sim_plant,
+            "sim_emulate": self.sim_emulate,
         }
 
 
@@ -156,6 +163,9 @@ class IdentifyOptions:
         the present gains are restored afterwards.
     open_loop : bool
         Cyclic synchronous torque instead of velocity mode.
+    kp, ki : float or None
+        The speed-loop gains the drive runs with, N m s/rad and N m/rad, stated by the
+        user for a profile without gain objects (closed loop without reading them).
     limits : SafetyLimits
         Torque clamp, speed and travel windows.
     seed : int
@@ -171,6 +181,8 @@ class IdentifyOptions:
     open_loop: bool = False
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     seed: int = 1
+    kp: float | None = None
+    ki: float | None = None
 
     def __post_init__(self) -> None:
         if self.excitation not in EXCITATIONS:
@@ -185,6 +197,19 @@ class IdentifyOptions:
                 raise InputError(f"--band needs 0 < F1 < F2, got {lo:g}:{hi:g}")
         if self.loop_gain is not None:
             check_range("--loop-gain", self.loop_gain, 0.0, 1.0, lo_open=True)
+        if (self.kp is None) != (self.ki is None):
+            raise InputError("--kp and --ki go together (the gains the drive runs with)")
+        if self.kp is not None and self.ki is not None:
+            check_positive("--kp", self.kp, " N m s/rad")
+            if not (math.isfinite(self.ki) and self.ki >= 0.0):
+                raise InputError(f"--ki must be a finite number >= 0, got {self.ki:g} N m/rad")
+            if self.open_loop:
+                raise InputError("--kp/--ki are for a closed-loop experiment: drop --open-loop")
+            if self.loop_gain is not None:
+                raise InputError(
+                    "--loop-gain needs gains the drive's objects hold; with --kp/--ki scale them "
+                    "yourself"
+                )
         check_limits(self.limits)
         speed = _number("--speed", self.speed_rad_s)
         if abs(speed) >= self.limits.speed_rad_s:

@@ -189,6 +189,9 @@ class IdentifyResult(Record):
     excitation: Excitation | None = field(default=None, metadata=_OMIT)
     gains: Gains | None = field(default=None, metadata=_OMIT)
     source: str | list[str] | None = field(default=None, metadata=_OMIT)
+    #: Why the experiment ran as it did when identify chose it (open loop for a profile
+    #: without gain objects, closed loop with --kp/--ki); ``None`` for the default.
+    experiment: str | None = field(default=None, metadata=_OMIT)
     has_ringdown: bool = field(default=False, metadata=_INTERNAL)
 
     def as_dict(self) -> dict[str, Any]:
@@ -265,6 +268,7 @@ class IdentifyResult(Record):
             ),
             gains=Gains(kp=float(gains["kp"]), ki=float(gains["ki"])) if gains else None,
             source=data.get("source"),
+            experiment=data.get("experiment"),
         )
 
 

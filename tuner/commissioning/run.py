@@ -66,7 +66,8 @@ def sim_state_file(bus: BusOptions, archive: Path) -> Path | None:
         except OSError:  # the drive's own loader names the problem
             digest = "unreadable"
         plant = f"{clean_name(Path(bus.sim_plant).stem)}-{digest}"
-    return archive / f".sim-state-node{bus.node}-{plant}.json"
+    family = f"-{clean_name(bus.sim_emulate)}" if bus.sim_emulate else ""
+    return archive / f".sim-state-node{bus.node}-{plant}{family}.json"
 
 
 @contextlib.contextmanager
