@@ -44,6 +44,8 @@ Real drives add (see the shipped ``ingenia-everest``, ``maxon-epos4``, ``nanotec
     torque_constant_nm_per_a = 0.1          # a number, a parameter name, or
     # torque_constant_nm_per_a = { torque = "rated_torque_param", current = "rated_current_param" }
 
+    # torque_base = "rated_current"  # per-mille torques relative to 0x6075 * Kt (no 0x6076)
+
     [speed_loop]
     integral = "gain"            # speed_ki is an object in N m/rad; "time": the integrator time
                                  # speed_integral_time_s (Ki = Kp / Ti); "rate": the integral
@@ -146,6 +148,9 @@ SPEED_INTEGRAL_FORMS: dict[str, str] = {
     "rate": "speed_integral_rate_hz",
 }
 TORQUE_FILTER_KINDS = ("biquad", "fir-notch")
+#: What the per-mille torque objects (0x6071, 0x6072, 0x6074, 0x60B2) are relative to:
+#: the rated torque 0x6076, or (drives without it) the rated current 0x6075 times Kt.
+TORQUE_BASES = ("rated_torque", "rated_current")
 _FILTER_KEYS = {"kind", "formula", "rate_hz", "frequency_resolution_hz", "q_resolution", "stages"}
 _STAGE_KEYS = {"type", "frequency_hz", "q", "gain_db", "type_codes"}
 #: Largest profile file read, bytes.
@@ -484,6 +489,8 @@ class Profile:
         of (rated torque N m, rated current A) whose ratio it is.
     speed_integral : str
         How the integral action is stated, a key of :data:`SPEED_INTEGRAL_FORMS`.
+    torque_base : str
+        One of :data:`TORQUE_BASES`: the base of the per-mille torque objects.
     """
 
     name: str
@@ -497,6 +504,7 @@ class Profile:
     torque_filter: TorqueFilter | None = None
     torque_constant: float | str | tuple[str, str] | None = None
     speed_integral: str = "gain"
+    torque_base: str = "rated_torque"
 
     def has(self, name: str) -> bool:
         """True when the profile maps ``name`` to an object (``speed_ki`` also when derived)."""
@@ -762,6 +770,7 @@ def parse_profile(data: Mapping[str, Any], path: Path | None = None) -> Profile:
         identity=_identity(_table(data, "identity", fail), fail),
         torque_filter=_torque_filter(_table(data, "torque_filter", fail), params, fail),
         torque_constant=_torque_constant(_table(data, "motor", fail), params, fail),
+        torque_base=_torque_base(_table(data, "motor", fail), params, fail),
         speed_integral=_speed_integral(_table(data, "speed_loop", fail), params, fail),
     )
 
@@ -884,8 +893,8 @@ def _torque_constant(
     table: Mapping[str, Any], params: Mapping[str, Parameter], fail: Any
 ) -> float | str | tuple[str, str] | None:
     for k in table:
-        if k != "torque_constant_nm_per_a":
-            raise fail(f"motor.{k}", "unknown key (allowed: torque_constant_nm_per_a)")
+        if k not in ("torque_constant_nm_per_a", "torque_base"):
+            raise fail(f"motor.{k}", "unknown key (allowed: torque_constant_nm_per_a, torque_base)")
     value = table.get("torque_constant_nm_per_a")
     key = "motor.torque_constant_nm_per_a"
     if value is None:
@@ -901,6 +910,20 @@ def _torque_constant(
                 raise fail(f"{key}.{part}", f"must name a parameter of the profile, got {name!r}")
         return (torque, current)
     return _name_or_number(value, params, key, fail, "N m/A")
+
+
+def _torque_base(table: Mapping[str, Any], params: Mapping[str, Parameter], fail: Any) -> str:
+    base = table.get("torque_base", "rated_torque")
+    if base not in TORQUE_BASES:
+        raise fail("motor.torque_base", f"must be one of {', '.join(TORQUE_BASES)}")
+    if base == "rated_current":
+        if "motor_rated_current_a" not in params:
+            raise fail(
+                "motor.torque_base", "'rated_current' needs [parameters.motor_rated_current_a]"
+            )
+        if table.get("torque_constant_nm_per_a") is None:
+            raise fail("motor.torque_base", "'rated_current' needs torque_constant_nm_per_a")
+    return str(base)
 
 
 def _speed_integral(table: Mapping[str, Any], params: Mapping[str, Parameter], fail: Any) -> str:

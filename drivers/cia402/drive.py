@@ -415,12 +415,22 @@ class Drive:
 
     @property
     def rated_torque_nm(self) -> float:
-        """Motor rated torque from 0x6076, N m (read once)."""
+        """The base of the per-mille torque objects, N m (read once).
+
+        The rated torque 0x6076, or for a profile with ``[motor] torque_base =
+        "rated_current"`` (a drive without 0x6076) the rated current times Kt.
+        """
         if self._rated_torque_nm is None:
-            param = self.profile.parameter("rated_torque_nm")
-            value = param.from_raw(self._upload(param))
+            if self.profile.torque_base == "rated_current":
+                current = self.read("motor_rated_current_a")
+                value = current * self.torque_constant_nm_per_a
+                what = f"a rated current of {current:g} A"
+            else:
+                param = self.profile.parameter("rated_torque_nm")
+                value = param.from_raw(self._upload(param))
+                what = f"a rated torque of {value} N m"
             if value <= 0.0:
-                raise DriveError(f"node {self.node_id} reports a rated torque of {value} N m")
+                raise DriveError(f"node {self.node_id} reports {what}")
             self._rated_torque_nm = value
         return self._rated_torque_nm
 

@@ -91,6 +91,8 @@ class Family:
     kept_standard : frozenset of (index, subindex)
         Standard objects (0x1000, 0x1018, 0x6000..) the emulation keeps although the
         family's file lacks them (tests compare this list with the file).
+    removed_standard : frozenset of int
+        Standard objects of the virtual drive the family does not have (absent then).
     default_gains : (float, float) or None
         Speed-loop Kp (N m s/rad) and Ki (N m/rad) it comes with when the plant states
         none: gains its slower or delayed loop is stable with on the default plant
@@ -111,6 +113,7 @@ class Family:
     loop: dict[str, float] = field(default_factory=dict)
     cycle_period_us: int | None = None
     kept_standard: frozenset[Key] = frozenset()
+    removed_standard: frozenset[int] = frozenset()
     default_gains: tuple[float, float] | None = None
 
     def constants_for(self, rated_torque_nm: float, period_s: float) -> dict[Key, float]:
@@ -123,6 +126,8 @@ class Family:
             values[(0x2458, 0)] = rate
             values[(0x209A, 0)] = rated_torque_nm
             values[(0x2100, 0)] = rated_torque_nm / self.torque_constant_nm_per_a
+        if self.name == "nanotec-c5e":  # the per-mille base: rated current, mA
+            values[(0x6075, 0)] = round(rated_torque_nm / self.torque_constant_nm_per_a * 1e3)
         return values
 
 
@@ -244,6 +249,8 @@ NANOTEC = Family(
     objects=(
         EmulatedObject(0x321B, 1, "Proportional gain Kp [mA/Hz]", U32, "rw"),
         EmulatedObject(0x321B, 2, "Integrator time Ti [us]", U32, "rw"),
+        # Motor data: writable, but the emulated motor stays what it is.
+        EmulatedObject(0x6075, 0, "Motor rated current", U32, "rw", 1, 2**32 - 1),
     ),
     constants={},
     gains_to_si=_nanotec_to_si,
@@ -256,8 +263,8 @@ NANOTEC = Family(
     },
     cycle_period_us=1000,
     default_gains=(0.15, 1.5),
-    # Standard objects the C5-E lacks: rated torque (it has rated current 0x6075 only).
-    kept_standard=frozenset({(0x6076, 0)}),
+    # The C5-E has no rated torque: its per-mille torques are of the rated current 0x6075.
+    removed_standard=frozenset({0x6076}),
 )
 
 FAMILIES: dict[str, Family] = {f.name: f for f in (INGENIA, EPOS4, NANOTEC)}

@@ -201,7 +201,8 @@ class VirtualDrive:
 
     def _emulate(self, od: canopen.ObjectDictionary, family: Family) -> None:
         """Turn the virtual drive's dictionary into the family's (identity, vendor objects)."""
-        for index in [i for i in od.indices if 0x2000 <= i < 0x6000]:
+        gone = [i for i in od.indices if 0x2000 <= i < 0x6000 or i in family.removed_standard]
+        for index in gone:
             obj = od.indices.pop(index)
             od.names.pop(obj.name, None)
         for map_index in (*range(0x1600, 0x1604), *range(0x1A00, 0x1A04)):

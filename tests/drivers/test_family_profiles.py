@@ -149,6 +149,10 @@ def _profile(extra: str, tmp_path: Path) -> None:
         ),
         ('[speed_loop]\nintegral = "time"\n', "needs [parameters.speed_integral_time_s]"),
         ("[motor]\ntorque_constant_nm_per_a = -1.0\n", "must be a positive number (N m/A)"),
+        (
+            '[motor]\ntorque_constant_nm_per_a = 1.0\ntorque_base = "rated_current"\n',
+            "'rated_current' needs [parameters.motor_rated_current_a]",
+        ),
     ],
 )
 def test_schema_errors_name_the_key(extra: str, message: str, tmp_path: Path) -> None:

@@ -94,8 +94,12 @@ def test_emulated_objects_are_the_families_objects(emulated: tuple[str, VirtualD
     # Communication records (PDOs, SDO server) are the virtual drive's; the settings and
     # identity are compared: vendor objects exactly, standard ones where the file has them.
     compared = {k: v for k, v in presented.items() if k[0] >= 0x2000 or k[0] in (0x1000, 0x1018)}
-    vendor = {k for k in compared if 0x2000 <= k[0] < 0x6000}
-    assert vendor == {(o.index, o.subindex) for o in family.objects}
+    vendor = {(o.index, o.subindex) for o in family.objects}
+    assert vendor == {k for k in compared if 0x2000 <= k[0] < 0x6000} | {
+        k for k in vendor if k[0] >= 0x6000
+    }
+    assert vendor <= compared.keys()
+    assert not {k for k in compared if k[0] in family.removed_standard}
     missing = {k for k in compared if k not in real}
     assert missing == family.kept_standard, f"{name}: not in {FILES[name]}: {sorted(missing)}"
     assert not missing & vendor

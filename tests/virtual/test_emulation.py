@@ -97,6 +97,8 @@ def test_host_picks_the_family_profile_and_speaks_its_units(bench: Bench) -> Non
         drive.write_many({"speed_kp": 0.12, "speed_ki": 2.0})
         assert drive.read("speed_kp") == pytest.approx(0.12, rel=2e-3)
         assert drive.read("speed_ki") == pytest.approx(2.0, rel=2e-3)
+        # The per-mille torque base: 0x6076, or for Nanotec (no 0x6076) 0x6075 * Kt.
+        assert drive.rated_torque_nm == pytest.approx(5.7, rel=1e-3)
         kp_name, i_name = drive.profile.speed_gain_objects
         kp_param, i_param = drive.profile.parameter(kp_name), drive.profile.parameter(i_name)
     # The raw objects, read without any profile, hold the family's units.
@@ -111,6 +113,10 @@ def test_host_picks_the_family_profile_and_speaks_its_units(bench: Bench) -> Non
     else:  # mA/Hz (Hz = rev/s) with Kt 1.0 N m/A; Ti = Kp/Ki in us
         assert kp_raw == round(0.12 * 2 * math.pi * 1e3)
         assert i_raw == pytest.approx(0.12 / 2.0 * 1e6, abs=1000)
+    if family.name == "nanotec-c5e":
+        assert bench.upload(0x6075, 0, "<I") == 5700  # mA
+        with pytest.raises(canopen.SdoAbortedError):
+            bench.upload(0x6076, 0, "<I")
     # ... and the firmware runs the SI gains they stand for.
     assert bench.virtual.fw.kp == pytest.approx(0.12, rel=2e-3)
     assert bench.virtual.fw.ki == pytest.approx(2.0, rel=2e-3)
