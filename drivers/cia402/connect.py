@@ -15,7 +15,13 @@ import canopen
 from drivers.bus import open_bus, resolve_bus_config, shutdown_quietly
 from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
-from drivers.errors import BusError, DriveError, DriveStateUnknownError, ProfileError
+from drivers.errors import (
+    BusError,
+    DriveError,
+    DriveStateUnknownError,
+    NodeNotFoundError,
+    ProfileError,
+)
 from drivers.profile import DEFAULT_PROFILE, Profile, load_profile, match_profile
 
 #: Bus-off bit in an error frame's CAN id (linux/can/error.h CAN_ERR_BUSOFF).
@@ -131,14 +137,22 @@ def node_filters(node: int) -> list[dict[str, int | bool]]:
 
 
 def _read_identity(
-    network: canopen.Network, node: int, timeout_s: float, sdo_timeout_s: float | None
+    network: canopen.Network,
+    node: int,
+    timeout_s: float,
+    sdo_timeout_s: float | None,
+    label: str,
 ) -> tuple[int, int, int] | None:
-    """(vendor id, product code, device type) over SDO, ``None`` if the node does not say.
+    """(vendor id, product code, device type) over SDO, ``None`` if the node refuses them.
 
-    Waits for the node like :class:`Drive` does; a node that never answers is left to
-    the :class:`Drive` to report (with its usual message).
+    Waits for the node like :class:`Drive` does.
+
+    Raises
+    ------
+    NodeNotFoundError
+        The node did not answer within ``timeout_s``.
     """
-    probe = canopen.RemoteNode(node, build_object_dictionary(load_profile(DEFAULT_PROFILE)))
+    probe = canopen.RemoteNode(node, canopen.ObjectDictionary())  # raw SDO: no dictionary
     if sdo_timeout_s is not None:
         probe.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
     network.add_node(probe)
@@ -152,7 +166,9 @@ def _read_identity(
                 return None
             except (canopen.SdoCommunicationError, can.CanError, OSError):
                 if time.monotonic() >= deadline:
-                    return None
+                    raise NodeNotFoundError(
+                        f"no response from node {node} on {label} within {timeout_s:g} s"
+                    ) from None
                 time.sleep(0.05)
         try:
             vendor = int.from_bytes(probe.sdo.upload(0x1018, 1)[:4], "little")
@@ -167,9 +183,18 @@ def _read_identity(
 
 
 def pick_profile(
-    network: canopen.Network, node: int, timeout_s: float, sdo_timeout_s: float | None = None
+    network: canopen.Network,
+    node: int,
+    timeout_s: float,
+    sdo_timeout_s: float | None = None,
+    label: str = "the bus",
 ) -> tuple[Profile, str | None]:
     """The shipped profile of the drive ``node`` by its identity (0x1018:01/02, 0x1000).
+
+    Raises
+    ------
+    NodeNotFoundError
+        The node did not answer.
 
     Returns
     -------
@@ -178,9 +203,9 @@ def pick_profile(
     warning : str or None
         One line saying what the generic profile cannot do (``None`` when one matched).
     """
-    identity = _read_identity(network, node, timeout_s, sdo_timeout_s)
+    identity = _read_identity(network, node, timeout_s, sdo_timeout_s, label)
     if identity is None:
-        return load_profile(DEFAULT_PROFILE), None  # no answer: the Drive reports it
+        return load_profile(DEFAULT_PROFILE), None  # refused: the Drive says what it is
     vendor, product, device_type = identity
     name = match_profile(vendor, product, device_type)
     if name is not None:
@@ -225,7 +250,7 @@ def connect_drive(
         if isinstance(profile, Profile):
             prof = profile
         elif profile is None:
-            prof, warning = pick_profile(network, node, timeout_s, sdo_timeout_s)
+            prof, warning = pick_profile(network, node, timeout_s, sdo_timeout_s, label)
         else:
             prof = load_profile(profile)
         remote = canopen.RemoteNode(node, build_object_dictionary(prof))
