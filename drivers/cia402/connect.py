@@ -15,8 +15,14 @@ import canopen
 from drivers.bus import open_bus, resolve_bus_config, shutdown_quietly
 from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
-from drivers.errors import BusError, DriveError, DriveStateUnknownError, ProfileError
-from drivers.profile import Profile, load_profile
+from drivers.errors import (
+    BusError,
+    DriveError,
+    DriveStateUnknownError,
+    NodeNotFoundError,
+    ProfileError,
+)
+from drivers.profile import DEFAULT_PROFILE, Profile, load_profile, match_profile
 from drivers.timing import scaled, time_scale
 
 #: Bus-off bit in an error frame's CAN id (linux/can/error.h CAN_ERR_BUSOFF).
@@ -24,6 +30,12 @@ CAN_ERR_BUSOFF = 0x40
 #: SDO response timeout on SocketCAN, s (canopen's 0.3 s is short for a busy drive,
 #: e.g. the virtual one on vcan under software emulation, rebuilding its PDO maps).
 SOCKETCAN_SDO_TIMEOUT_S = 1.0
+#: What a drive no shipped profile matches runs without (the one warning line).
+GENERIC_WARNING = (
+    "no shipped profile matches {identity}: using generic-cia402 (standard objects only): "
+    "identify runs open loop in CST unless you give --kp/--ki, and there is no compensator "
+    "to apply (give --profile FILE for your drive)"
+)
 
 
 class _BusOffWatch(can.Listener):
@@ -125,6 +137,86 @@ def node_filters(node: int) -> list[dict[str, int | bool]]:
     ]
 
 
+def _read_identity(
+    network: canopen.Network,
+    node: int,
+    timeout_s: float,
+    sdo_timeout_s: float | None,
+    label: str,
+) -> tuple[int, int, int] | None:
+    """(vendor id, product code, device type) over SDO, ``None`` if the node refuses them.
+
+    Waits for the node like :class:`Drive` does.
+
+    Raises
+    ------
+    NodeNotFoundError
+        The node did not answer within ``timeout_s``.
+    """
+    probe = canopen.RemoteNode(node, canopen.ObjectDictionary())  # raw SDO: no dictionary
+    if sdo_timeout_s is not None:
+        probe.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+    else:  # canopen's default, with the machine's slack
+        probe.sdo.RESPONSE_TIMEOUT *= time_scale()
+    network.add_node(probe)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                device_type = int.from_bytes(probe.sdo.upload(0x1000, 0)[:4], "little")
+                break
+            except canopen.SdoAbortedError:
+                return None
+            except (canopen.SdoCommunicationError, can.CanError, OSError):
+                if time.monotonic() >= deadline:
+                    raise NodeNotFoundError(
+                        f"no response from node {node} on {label} within {timeout_s:g} s"
+                    ) from None
+                time.sleep(0.05)
+        try:
+            vendor = int.from_bytes(probe.sdo.upload(0x1018, 1)[:4], "little")
+            product = int.from_bytes(probe.sdo.upload(0x1018, 2)[:4], "little")
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, can.CanError, OSError):
+            return None
+        return vendor, product, device_type
+    finally:
+        # The Drive's own node (the profile's dictionary) takes its place.
+        with contextlib.suppress(KeyError):
+            del network[node]  # unsubscribes the probe's SDO channel
+
+
+def pick_profile(
+    network: canopen.Network,
+    node: int,
+    timeout_s: float,
+    sdo_timeout_s: float | None = None,
+    label: str = "the bus",
+) -> tuple[Profile, str | None]:
+    """The shipped profile of the drive ``node`` by its identity (0x1018:01/02, 0x1000).
+
+    Raises
+    ------
+    NodeNotFoundError
+        The node did not answer.
+
+    Returns
+    -------
+    profile : Profile
+        The matching shipped profile, else ``generic-cia402``.
+    warning : str or None
+        One line saying what the generic profile cannot do (``None`` when one matched).
+    """
+    identity = _read_identity(network, node, timeout_s, sdo_timeout_s, label)
+    if identity is None:
+        return load_profile(DEFAULT_PROFILE), None  # refused: the Drive says what it is
+    vendor, product, device_type = identity
+    name = match_profile(vendor, product, device_type)
+    if name is not None:
+        return load_profile(name), None
+    text = f"node {node} (vendor id 0x{vendor:08X}, product code 0x{product:08X})"
+    return load_profile(DEFAULT_PROFILE), GENERIC_WARNING.format(identity=text)
+
+
 @contextlib.contextmanager
 def connect_drive(
     bus: can.BusABC,
@@ -147,14 +239,23 @@ def connect_drive(
     ``receive_own_messages=True``): experiments then count SYNCs. A drive error
     after a bus-off error frame is raised as :class:`BusError` naming the bus-off.
     ``sdo_timeout_s`` replaces canopen's SDO response timeout (0.3 s), s.
+    ``profile=None`` picks the shipped profile from the drive's identity
+    (:func:`pick_profile`); the drive's :attr:`Drive.profile_warning` then says
+    when none matched.
     """
-    prof = profile if isinstance(profile, Profile) else load_profile(profile)
     label = channel_label or f"{bus.channel_info}"
     watch = _BusOffWatch()
     network = _build_network(bus, listeners, node, own_echo, watch)
     network.connect()
     drive: Drive | None = None
     try:
+        warning: str | None = None
+        if isinstance(profile, Profile):
+            prof = profile
+        elif profile is None:
+            prof, warning = pick_profile(network, node, timeout_s, sdo_timeout_s, label)
+        else:
+            prof = load_profile(profile)
         remote = canopen.RemoteNode(node, build_object_dictionary(prof))
         if sdo_timeout_s is not None:
             remote.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
@@ -171,6 +272,7 @@ def connect_drive(
             request_heartbeat=request_heartbeat,
             sync_echo=own_echo,
         )
+        drive.profile_warning = warning
         drive.start_heartbeat()
         yield drive
     except DriveError as exc:
@@ -200,6 +302,7 @@ def open_drive(
     sim: bool = False,
     sim_plant: str | Path | None = None,
     sim_state_file: str | Path | None = None,
+    sim_emulate: str | None = None,
     listeners: Sequence[can.Listener] = (),
     timeout_s: float = 2.0,
 ) -> Iterator[Drive]:
@@ -213,7 +316,8 @@ def open_drive(
         Node id of the drive.
     profile : Profile, str, pathlib.Path or None
         Profile object, shipped name or TOML path; default ``virtual`` with
-        ``sim``, else ``generic-cia402``.
+        ``sim``, else the shipped profile matching the drive's identity
+        (``generic-cia402`` with a :attr:`Drive.profile_warning` if none does).
     sim : bool
         Start the virtual drive in this process on a private virtual channel.
     sim_plant : path, optional
@@ -221,6 +325,9 @@ def open_drive(
     sim_state_file : path, optional
         Where the virtual drive keeps stored parameters (default: a temporary
         directory removed on exit).
+    sim_emulate : str, optional
+        Drive family the virtual drive emulates (``servotune sim --emulate``); the
+        profile is then picked from its identity unless given.
     listeners : sequence of can.Listener
         Receive every frame sent and received (for the archive).
     timeout_s : float
@@ -232,11 +339,11 @@ def open_drive(
     """
     if sim:
         with (
-            _sim_drive(node, sim_plant, sim_state_file) as bus,
+            _sim_drive(node, sim_plant, sim_state_file, sim_emulate) as bus,
             connect_drive(
                 bus,
                 node=node,
-                profile=profile if profile is not None else "virtual",
+                profile=profile if profile is not None or sim_emulate else "virtual",
                 listeners=listeners,
                 timeout_s=timeout_s,
                 lockstep=True,
@@ -282,7 +389,10 @@ def open_drive(
 
 @contextlib.contextmanager
 def _sim_drive(
-    node: int, plant_path: str | Path | None, state_file: str | Path | None
+    node: int,
+    plant_path: str | Path | None,
+    state_file: str | Path | None,
+    emulate: str | None = None,
 ) -> Iterator[can.BusABC]:
     """Start the virtual drive on a private channel; yield the host's bus on it."""
     from drivers.virtual.node import VirtualDrive  # imported late: only --sim needs it
@@ -296,7 +406,9 @@ def _sim_drive(
             state_file = Path(tmp) / "virtual-drive-state.json"
         node_bus = can.Bus(interface="virtual", channel=channel)
         stack.callback(node_bus.shutdown)
-        virtual = VirtualDrive(node_bus, node_id=node, plant=plant, state_file=Path(state_file))
+        virtual = VirtualDrive(
+            node_bus, node_id=node, plant=plant, state_file=Path(state_file), emulate=emulate
+        )
         virtual.start()
         stack.callback(virtual.stop)
         host_bus = can.Bus(interface="virtual", channel=channel)
