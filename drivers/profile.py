@@ -600,6 +600,13 @@ class Profile:
             i_name: self.parameter(i_name).to_raw(integral, *ctx),
         }
 
+    def object_of(self, name: str) -> Parameter:
+        """The object that holds logical parameter ``name``: a derived ``speed_ki``'s is the
+        integrator time or rate object (see :attr:`speed_gain_objects`)."""
+        if name == "speed_ki" and self.speed_integral != "gain":
+            return self.parameter(SPEED_INTEGRAL_FORMS[self.speed_integral])
+        return self.parameter(name)
+
     def parameter(self, name: str) -> Parameter:
         """Return the object of a logical parameter.
 

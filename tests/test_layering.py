@@ -25,7 +25,7 @@ RULES: dict[str, set[str]] = {
     "drivers.virtual": {"drivers.errors", "drivers.cia402.states", "drivers.filters"},
     "tuner": {"tuner", "drivers", "identification"},
     # Pure control maths: no bus, no archive, no command line.
-    "tuner.design": {"identification", "tuner.errors"},
+    "tuner.design": {"identification", "tuner.errors", "drivers.filters"},
     "tuner.archive": {"tuner.errors", "tuner"},
     "tuner.commissioning": {
         "drivers",

@@ -539,13 +539,22 @@ class Drive:
         A derived ``speed_ki`` (integrator time or rate) becomes its object's value
         for the Kp given alongside, else the drive's present Kp.
         """
+        for param, raw_value in self._plan(values):
+            self._download(param, raw_value)
+
+    def _plan(self, values: Mapping[str, float]) -> list[tuple[Parameter, float | int]]:
+        """(object, raw value) for each logical value, checked, in order (nothing sent)."""
         self.profile.require(values)
         planned: list[tuple[Parameter, float | int]] = []
         for name, value in values.items():
             if self._derived_ki(name):
                 kp_name, i_name = self.profile.speed_gain_objects
-                kp = float(values[kp_name]) if kp_name in values else self.read(kp_name)
-                ctx = self._context(self.profile.parameter(kp_name))
+                kp_param = self.profile.parameter(kp_name)
+                ctx = self._context(kp_param)
+                if kp_name in values:  # the Kp the drive will hold: whole steps of its unit
+                    kp = kp_param.from_raw(kp_param.to_raw(float(values[kp_name]), *ctx), *ctx)
+                else:
+                    kp = self.read(kp_name)
                 raw = self.profile.speed_gains_to_raw(
                     kp, float(value), rated_torque_nm=ctx[0], torque_constant_nm_per_a=ctx[1]
                 )
@@ -553,8 +562,34 @@ class Drive:
                 continue
             param = self.profile.parameter(name)
             planned.append((param, param.to_raw(float(value), *self._context(param))))
-        for param, raw_value in planned:
-            self._download(param, raw_value)
+        return planned
+
+    def held_values(self, values: Mapping[str, float]) -> dict[str, float]:
+        """The SI values the drive will hold once ``values`` are written (nothing is sent).
+
+        An integer object holds whole steps of its unit (EPOS4 gains in uA, Nanotec's Kp
+        in mA/Hz): what it runs is the value rounded to a step, and that is what a read
+        back finds. A derived ``speed_ki`` is computed with the Kp written alongside.
+        """
+        planned = dict(zip(values, self._plan(values), strict=True))
+        held: dict[str, float] = {}
+        for name, (param, raw) in planned.items():
+            if self._derived_ki(name):
+                kp_name, i_name = self.profile.speed_gain_objects
+                kp_raw = (
+                    planned[kp_name][1]
+                    if kp_name in planned
+                    else self._upload(self.profile.parameter(kp_name))
+                )
+                ctx = self._context(self.profile.parameter(kp_name))
+                held[name] = self.profile.speed_gains_from_raw(
+                    {kp_name: kp_raw, i_name: raw},
+                    rated_torque_nm=ctx[0],
+                    torque_constant_nm_per_a=ctx[1],
+                )[1]
+            else:
+                held[name] = param.from_raw(raw, *self._context(param))
+        return held
 
     def store_parameters(self) -> None:
         """Make the drive keep its parameters over a restart (0x1010:1 "save").

@@ -139,5 +139,5 @@ def test_biquads_on_a_profile_without_their_objects_are_refused_before_any_write
     ):
         run_apply(drive, run, ident, filters=BiquadFilterSpec(rate_hz=8000.0))
     assert exit_code_for(err.value) == 2
-    assert "torque_filter1_frequency_hz" in str(err.value)
+    assert "filter1_frequency_hz" in str(err.value)
     assert snapshot(drive) == before

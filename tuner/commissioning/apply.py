@@ -6,6 +6,7 @@ Every write is backed up into the run, read back, and restored on any failure.
 from __future__ import annotations
 
 import math
+import re
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -20,6 +21,8 @@ from tuner.commissioning import analysis
 from tuner.commissioning.drive_state import (
     active_compensator,
     compensator_writes,
+    drive_filters,
+    integral_after_kp,
     loop_structure,
     ordered_writes,
     present_gains,
@@ -71,8 +74,11 @@ def biquad_names(spec: BiquadFilterSpec) -> list[str]:
     return [biquad_parameter_name(i, f) for i in range(1, spec.n_stages + 1) for f in BIQUAD_FIELDS]
 
 
+_BIQUAD_NAME = re.compile(r"^(filter\d+)_(type|frequency_hz|q|gain_db)$")
+
+
 def _is_biquad_name(name: str) -> bool:
-    return name.startswith("torque_filter")
+    return _BIQUAD_NAME.match(name) is not None
 
 
 def filter_snapshot(drive: Drive, names: list[str]) -> dict[str, float]:
@@ -90,9 +96,9 @@ def biquad_ordered_writes(
     now and stays off is not written.
     """
     out: list[tuple[str, float]] = []
-    stages = sorted({n.split("_", 2)[1] for n in values if _is_biquad_name(n)})
+    stages = sorted({m.group(1) for n in values if (m := _BIQUAD_NAME.match(n))})
     for stage in stages:
-        prefix = f"torque_{stage}_"
+        prefix = f"{stage}_"
         tname = prefix + "type"
         fields_ = [(n, float(v)) for n, v in values.items() if n.startswith(prefix) and n != tname]
         final = values.get(tname)
@@ -176,6 +182,8 @@ def run_apply(
     drive cannot run is refused (DesignError, exit 2) before anything is read or
     written.
     """
+    if filters is None:
+        filters = drive_filters(drive)
     design = design or DesignOptions()
     check_runnable(design.compensator, filters)
     model = ident.model.params()
@@ -261,12 +269,14 @@ def run_apply(
         backup.update(filter_snapshot(drive, biquad_names(filters)))
     run.write_parameters("backup", backup, durable=True)  # on disk before the drive changes
     # The bus order: stage off, coefficients, stage on last (see ordered_writes).
-    order = ordered_writes({n: v for n, v in wanted.items() if not _is_biquad_name(n)}, backup)
+    order = integral_after_kp(
+        drive, ordered_writes({n: v for n, v in wanted.items() if not _is_biquad_name(n)}, backup)
+    )
     order += biquad_ordered_writes(wanted, backup)
     writes = []
     value_now = dict(backup)
     for name, new in order:
-        param = drive.profile.parameter(name)
+        param = drive.profile.object_of(name)
         writes.append(
             ParameterWrite(
                 name=name,
@@ -447,6 +457,8 @@ def run_raise_gain(
     failure; ``apply --revert`` restores them with the compensator. ``filters``: what
     the drive can run (:func:`drive_compensator`).
     """
+    if filters is None:
+        filters = drive_filters(drive)
     design = design or DesignOptions()
     model = ident.model.params()
     loop = loop_structure(drive)
@@ -495,6 +507,8 @@ def run_raise_gain(
     # Lowering: Ki first, so the intermediate (old Kp, new Ki) is the old loop with
     # less integral action; raising: Kp first, the new loop with less integral action.
     order = ("speed_ki", "speed_kp") if action == "lowered" else ("speed_kp", "speed_ki")
+    if drive.profile.speed_integral != "gain":  # Ki follows Kp (integral_after_kp)
+        order = ("speed_kp", "speed_ki")
     values = {"speed_kp": new.kp, "speed_ki": new.ki}
     old = {"speed_kp": before.kp, "speed_ki": before.ki}
     writes: tuple[ParameterWrite, ...] = ()
@@ -502,8 +516,8 @@ def run_raise_gain(
         writes = tuple(
             ParameterWrite(
                 name=name,
-                index=drive.profile.parameter(name).index,
-                subindex=drive.profile.parameter(name).subindex,
+                index=drive.profile.object_of(name).index,
+                subindex=drive.profile.object_of(name).subindex,
                 old=old[name],
                 new=float(values[name]),
             )

@@ -15,9 +15,16 @@ from drivers.cia402 import Drive
 from drivers.errors import DriveError, ProfileError
 from drivers.profile import COMPENSATOR_PARAMETERS
 from tuner.design.compensators import (
+    BIQUAD_FIELDS,
+    BIQUAD_TYPES,
+    BiquadFilterSpec,
     FirCompensator,
+    FirNotchFilter,
     NoCompensator,
     NotchCompensator,
+    NoTorqueFilter,
+    TorqueFilter,
+    biquad_parameter_name,
 )
 from tuner.design.loop import Compensator, LoopStructure, SpeedGains
 from tuner.errors import DesignError, InputError, TuningError
@@ -70,6 +77,50 @@ def feedback_side(drive: Drive) -> Literal["motor", "load"]:
 def loop_structure(drive: Drive) -> LoopStructure:
     """The tuner's loop structure from the drive's profile and read-only objects."""
     return LoopStructure.from_drive(drive.loop, feedback_side(drive))
+
+
+def drive_filters(drive: Drive) -> TorqueFilter:
+    """What the drive can run on its torque reference, from its profile's ``[torque_filter]``.
+
+    A filter rate held in an object is read over the bus. A biquad stage's objects must be
+    named ``filter{i}_{type,frequency_hz,q,gain_db}`` and use the standard type codes (the
+    design writes them by those names and codes).
+
+    Raises
+    ------
+    ProfileError
+        The profile's filter description does not fit that.
+    """
+    spec = drive.profile.torque_filter
+    if spec is None:
+        return NoTorqueFilter()
+    if spec.kind != "biquad":
+        return FirNotchFilter()
+    if spec.rate_hz is None:
+        raise ProfileError(f"profile {drive.profile.name!r}: [torque_filter] needs rate_hz")
+    rate_hz = drive.read(spec.rate_hz) if isinstance(spec.rate_hz, str) else float(spec.rate_hz)
+    standard = {name: code for code, name in enumerate(BIQUAD_TYPES)}
+    for i, stage in enumerate(spec.stages, start=1):
+        named = (stage.type, stage.frequency_hz, stage.q, stage.gain_db)
+        if named != tuple(biquad_parameter_name(i, f) for f in BIQUAD_FIELDS):
+            raise ProfileError(
+                f"profile {drive.profile.name!r}: torque filter stage {i} must use the "
+                f"objects filter{i}_type, filter{i}_frequency_hz, filter{i}_q, filter{i}_gain_db"
+            )
+        if any(standard.get(name) != code for name, code in stage.type_codes.items()):
+            raise ProfileError(
+                f"profile {drive.profile.name!r}: torque filter stage {i} type codes differ "
+                f"from the standard ones {standard}"
+            )
+    try:
+        return BiquadFilterSpec(
+            rate_hz=rate_hz,
+            frequency_resolution_hz=spec.frequency_resolution_hz,
+            q_resolution=spec.q_resolution,
+            n_stages=len(spec.stages),
+        )
+    except DesignError as exc:
+        raise ProfileError(f"profile {drive.profile.name!r}: {exc}") from None
 
 
 def active_compensator(drive: Drive, loop: LoopStructure) -> Compensator:
@@ -226,14 +277,43 @@ def write_parameters(
         if isinstance(values, Mapping)
         else list(values)
     )
+    pairs = integral_after_kp(drive, pairs)
+    # What the drive holds: integer objects keep whole steps of their unit.
+    names = [n for n, _ in pairs]
+    held = drive.held_values({n: v for n, v in pairs if names.count(n) == 1})
     done: list[str] = []
     for name, value in pairs:
         drive.write(name, value)
         back = drive.read(name)
-        if not _same(back, float(value)):
-            raise TuningError(f"{name}: wrote {value:.9g}, drive reads back {back:.9g}")
+        want = held.get(name, float(value))
+        if not _same(back, want):
+            raise TuningError(f"{name}: wrote {want:.9g}, drive reads back {back:.9g}")
         done.append(name)
+    if "speed_kp" in done and "speed_ki" in done:  # the two are coupled in some drives
+        wanted = {**dict(pairs), **held}
+        for name in ("speed_kp", "speed_ki"):
+            back = drive.read(name)
+            if not _same(back, float(wanted[name])):
+                raise TuningError(
+                    f"{name}: wrote {wanted[name]:.9g}, drive reads back {back:.9g} after "
+                    "both gains were written"
+                )
     return done
+
+
+def integral_after_kp(drive: Drive, pairs: list[tuple[str, float]]) -> list[tuple[str, float]]:
+    """Where the drive holds an integrator time or rate (Ki = Kp / Ti, Ki = Kp * rate),
+    Kp is written first: the integral object is computed for the Kp it will run with.
+    The intermediate state (new Kp, old Ti) is the old controller scaled by the Kp ratio."""
+    names = [n for n, _ in pairs]
+    if drive.profile.speed_integral == "gain" or not {"speed_kp", "speed_ki"} <= set(names):
+        return pairs
+    if names.index("speed_kp") < names.index("speed_ki"):
+        return pairs
+    ki = next(p for p in pairs if p[0] == "speed_ki")
+    out = [p for p in pairs if p[0] != "speed_ki"]
+    out.insert(out.index(next(p for p in out if p[0] == "speed_kp")) + 1, ki)
+    return out
 
 
 def restore_parameters(drive: Drive, backup: Mapping[str, float], names: Iterable[str]) -> None:

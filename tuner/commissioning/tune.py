@@ -7,6 +7,7 @@ from dataclasses import replace
 from drivers.cia402 import Drive
 from tuner.archive import RunWriter
 from tuner.commissioning.apply import GainMode, run_apply, run_raise_gain
+from tuner.commissioning.drive_state import drive_filters
 from tuner.commissioning.identify import Progress, run_identify
 from tuner.commissioning.options import DesignOptions, IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import TuneResult
@@ -39,6 +40,8 @@ def run_tune(
     The window of the verify step is checked before the axis first moves.
     ``filters``: what the drive can run (:func:`run_apply`), passed to every step.
     """
+    if filters is None:
+        filters = drive_filters(drive)
     if raise_gain and keep_gains:
         raise InputError("--raise-gain and --keep-gains exclude each other")
     vopts = replace(

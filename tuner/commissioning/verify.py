@@ -13,6 +13,7 @@ from tuner.archive import RunWriter
 from tuner.commissioning import analysis
 from tuner.commissioning.apply import drive_compensator
 from tuner.commissioning.drive_state import (
+    drive_filters,
     loop_structure,
     present_gains,
     snapshot,
@@ -76,6 +77,8 @@ def run_verify(
     read back over the bus (a biquad drive's quantised stages at their rate). A
     drive without a torque filter is verified without one (no ``--allow-none``).
     """
+    if filters is None:
+        filters = drive_filters(drive)
     opts.check_window(iopts)
     model = ident.model.params()
     loop = loop_structure(drive)

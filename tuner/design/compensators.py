@@ -24,7 +24,7 @@ Public API (stable, used by :mod:`tuner.commissioning`):
 * :class:`BiquadStage` ``(type_name, frequency_hz, q, gain_db)``,
   :class:`BiquadCompensator` ``(stages, rate_hz)`` - the stages the drive runs, at
   its rate, seen from the speed loop; ``parameter_values()`` /
-  ``from_parameter_values(values, spec)`` with logical names ``torque_filter{i}_{type,
+  ``from_parameter_values(values, spec)`` with logical names ``filter{i}_{type,
   frequency_hz, q, gain_db}``.
 * ``design_biquad_notch(model, loop, spec, gains=None, resonance_ci_hz=None,
   zeta_p=0.5, second_mode=None) -> BiquadDesign`` - the notch in the biquad family,
@@ -52,6 +52,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from drivers.filters import BIQUAD_TYPES, biquad_coefficients
 from identification.twomass import TwoMassParams
 from tuner.design.gains import tune_gains
 from tuner.design.loop import (
@@ -722,96 +723,23 @@ def choose_compensator(
 # Parametric biquads (drives such as Ingenia Everest) and what a drive can run.
 # --------------------------------------------------------------------------------------
 
-#: The biquad types by their code (Ingenia's enum, the order of A's profile schema).
-BIQUAD_TYPES: tuple[str, ...] = (
-    "off",
-    "low_pass",
-    "high_pass",
-    "band_pass",
-    "peak",
-    "notch",
-    "low_shelf",
-    "high_shelf",
-)
-
 
 def rbj_biquad(
     type_name: str, frequency_hz: float, q: float, gain_db: float, rate_hz: float
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """Coefficients of one RBJ "Audio EQ Cookbook" biquad, normalised to ``a[0] = 1``.
-
-    Parameters
-    ----------
-    type_name : str
-        One of :data:`BIQUAD_TYPES` (``"off"`` is the identity).
-    frequency_hz : float
-        Centre (peak, notch, band pass) or corner frequency, Hz; the bilinear
-        map is pre-warped so that this frequency is exact at ``rate_hz``.
-    q : float
-        Quality factor (> 0).
-    gain_db : float
-        Gain of the peak and shelf types, dB (ignored by the others).
-    rate_hz : float
-        Rate at which the drive runs the filter, Hz.
+    """:func:`drivers.filters.biquad_coefficients` (the one home of the formulas, shared with
+    the virtual drive's firmware), with bad parameters as a one-line :class:`DesignError`.
 
     Returns
     -------
-    b, a : tuple of 3 floats
-        ``H(z) = (b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2)``.
+    b, a : tuple of 3 float
+        Numerator and denominator in powers of z^-1, ``a[0] = 1``.
     """
-    if type_name not in BIQUAD_TYPES:
-        raise DesignError(
-            f"biquad type must be one of {', '.join(BIQUAD_TYPES)}, got {type_name!r}"
-        )
-    if type_name == "off":
-        return (1.0, 0.0, 0.0), (1.0, 0.0, 0.0)
-    if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-        raise DesignError(f"biquad rate must be positive, got {rate_hz!r} Hz")
-    if not 0.0 < frequency_hz < 0.5 * rate_hz:
-        raise DesignError(
-            f"biquad frequency {frequency_hz:g} Hz is not inside (0, {0.5 * rate_hz:g}) Hz, "
-            f"the Nyquist band of its {rate_hz:g} Hz rate"
-        )
-    if not (math.isfinite(q) and q > 0.0):
-        raise DesignError(f"biquad Q must be positive, got {q!r}")
-    w0 = 2.0 * math.pi * frequency_hz / rate_hz
-    cw, sw = math.cos(w0), math.sin(w0)
-    alpha = sw / (2.0 * q)
-    big_a = 10.0 ** (gain_db / 40.0)
-    sa = 2.0 * math.sqrt(big_a) * alpha
-    if type_name == "low_pass":
-        b = ((1.0 - cw) / 2.0, 1.0 - cw, (1.0 - cw) / 2.0)
-        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
-    elif type_name == "high_pass":
-        b = ((1.0 + cw) / 2.0, -(1.0 + cw), (1.0 + cw) / 2.0)
-        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
-    elif type_name == "band_pass":  # constant 0 dB peak gain
-        b = (alpha, 0.0, -alpha)
-        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
-    elif type_name == "notch":
-        b = (1.0, -2.0 * cw, 1.0)
-        a = (1.0 + alpha, -2.0 * cw, 1.0 - alpha)
-    elif type_name == "peak":
-        b = (1.0 + alpha * big_a, -2.0 * cw, 1.0 - alpha * big_a)
-        a = (1.0 + alpha / big_a, -2.0 * cw, 1.0 - alpha / big_a)
-    elif type_name == "low_shelf":
-        ap, am = big_a + 1.0, big_a - 1.0
-        b = (
-            big_a * (ap - am * cw + sa),
-            2.0 * big_a * (am - ap * cw),
-            big_a * (ap - am * cw - sa),
-        )
-        a = (ap + am * cw + sa, -2.0 * (am + ap * cw), ap + am * cw - sa)
-    else:  # high_shelf
-        ap, am = big_a + 1.0, big_a - 1.0
-        b = (
-            big_a * (ap + am * cw + sa),
-            -2.0 * big_a * (am + ap * cw),
-            big_a * (ap + am * cw - sa),
-        )
-        a = (ap - am * cw + sa, 2.0 * (am - ap * cw), ap - am * cw - sa)
-    a0 = a[0]
-    return (b[0] / a0, b[1] / a0, b[2] / a0), (1.0, a[1] / a0, a[2] / a0)
+    try:
+        b, a = biquad_coefficients(type_name, frequency_hz, q, gain_db, rate_hz)
+    except ValueError as exc:
+        raise DesignError(f"biquad {type_name}: {exc}") from None
+    return (float(b[0]), float(b[1]), float(b[2])), (1.0, float(a[1]), float(a[2]))
 
 
 @dataclass(frozen=True)
@@ -952,8 +880,9 @@ BIQUAD_FIELDS: tuple[str, ...] = ("type", "frequency_hz", "q", "gain_db")
 
 
 def biquad_parameter_name(stage: int, field_name: str) -> str:
-    """Logical parameter name of a stage field (stage counted from 1): ``torque_filter1_q``."""
-    return f"torque_filter{stage}_{field_name}"
+    """Logical parameter name of a stage field (stage counted from 1): ``filter1_q``, the
+    names the shipped profiles give their ``[[torque_filter.stages]]`` objects."""
+    return f"filter{stage}_{field_name}"
 
 
 def _stage_state_space(b: tuple[float, ...], a: tuple[float, ...]) -> StateSpace:
