@@ -1,7 +1,9 @@
-"""The keys of `--json` and of the run file's results are a contract: they must not drift.
+"""The keys of `--json`, `--json-full` and of the run file's results are a contract.
 
 The expected keys were captured from `servotune tune --sim --json --raise-gain` before
-the results became dataclasses (and the command line was split one module a command).
+the results became dataclasses (and the command line was split one module a command);
+that full object is now `--json-full` and the run file's. `--json` prints a summary: the
+same keys without the FRF arrays (``ARRAYS``), which the run file keeps.
 """
 
 from __future__ import annotations
@@ -174,6 +176,26 @@ EXPECTED_KEYS: dict[str, list[str]] = {
 }
 
 
+#: The array keys ``--json`` leaves out (each an FRF of hundreds of points).
+ARRAYS: dict[str, list[str]] = {
+    "identify": ["frf", "model_frf"],
+    "apply": ["compensator_frf"],
+    "verify": ["open_loop", "model_open_loop", "model_open_loop_uncompensated"],
+}
+
+
+def summary_keys() -> dict[str, list[str]]:
+    """:data:`EXPECTED_KEYS` without the arrays: the key layout of ``--json``."""
+    out: dict[str, list[str]] = {}
+    for path, keys in EXPECTED_KEYS.items():
+        section, _, key = path.partition(".")
+        dropped = ARRAYS.get(section, [])
+        if key in dropped:
+            continue
+        out[path] = [k for k in keys if "." in path or k not in dropped]
+    return out
+
+
 def key_layout(out: dict[str, Any]) -> dict[str, list[str]]:
     """Keys of each section, of its nested objects and of the first item of its lists."""
     found: dict[str, list[str]] = {}
@@ -187,8 +209,8 @@ def key_layout(out: dict[str, Any]) -> dict[str, list[str]]:
     return found
 
 
-def test_tune_json_and_run_file_keep_their_keys(cli: CliRunner, archive: Path) -> None:
-    result = cli("tune", "--sim", "--json", "--raise-gain")
+def test_tune_json_full_and_run_file_keep_their_keys(cli: CliRunner, archive: Path) -> None:
+    result = cli("tune", "--sim", "--json-full", "--raise-gain")
     assert result.code == 0, result.err
     out = result.json()
     assert list(out) == ["identify", "apply", "raise_gain", "verify"]
@@ -201,6 +223,23 @@ def test_tune_json_and_run_file_keep_their_keys(cli: CliRunner, archive: Path) -
     # An identification read back from the run gives the same JSON again.
     again = IdentifyResult.from_dict(run.results["identify"]).as_dict()
     assert json.loads(json.dumps(to_jsonable(again))) == out["identify"]
+
+
+def test_tune_json_is_the_run_file_result_without_its_arrays(cli: CliRunner, archive: Path) -> None:
+    result = cli("tune", "--sim", "--json", "--raise-gain")
+    assert result.code == 0, result.err
+    out = result.json()
+    assert key_layout(out) == summary_keys()
+    # Every number of the summary is the run file's; only the arrays are left out.
+    (summary,) = list_runs(archive)
+    run = read_run(summary.path)
+    for kind in ("identify", "apply", "raise_gain", "verify"):
+        stored = to_jsonable(run.results[kind])
+        assert all(key in stored for key in ARRAYS.get(kind, [])), kind
+        trimmed = {k: v for k, v in stored.items() if k not in ARRAYS.get(kind, [])}
+        assert trimmed == out[kind], kind
+    # Small enough to read: a few kB, not the 250 kB of the arrays.
+    assert len(result.out) < 20_000, len(result.out)
 
 
 def test_an_old_identification_without_newer_keys_still_designs(

@@ -9,7 +9,13 @@ import click
 
 from tuner.archive.reader import resolve_run
 from tuner.cli.formatting import emit_json, emit_table, fmt
-from tuner.cli.options import archive_option, bus_options, design_options, json_option, store_option
+from tuner.cli.options import (
+    archive_option,
+    bus_options,
+    design_options,
+    result_json_options,
+    store_option,
+)
 from tuner.commissioning.apply import newest_apply_run, read_apply_run, run_apply, run_revert
 from tuner.commissioning.identify import newest_identification
 from tuner.commissioning.options import BusOptions, DesignOptions
@@ -49,7 +55,7 @@ def show_revert(r: RevertResult) -> None:
 @click.command()
 @bus_options
 @archive_option
-@json_option
+@result_json_options
 @design_options
 @click.option(
     "--from",
@@ -64,7 +70,7 @@ def show_revert(r: RevertResult) -> None:
 def apply(
     bus: BusOptions,
     archive: Path,
-    as_json: bool,
+    as_json: str | None,
     design: DesignOptions,
     from_run: str | None,
     store: bool,
@@ -81,10 +87,10 @@ def apply(
             reverted = run_revert(drive, run, apply_run)
             if store:
                 drive.store_parameters()
-        emit_json(reverted) if as_json else show_revert(reverted)
+        emit_json(reverted, as_json) if as_json else show_revert(reverted)
         return 0
     ident = newest_identification(archive, bus.node, from_run)
     with drive_run("apply", bus, archive, sys.argv) as (drive, run):
         result = run_apply(drive, run, ident, design, store=store, dry_run=dry_run)
-    emit_json(result) if as_json else show_apply(result)
+    emit_json(result, as_json) if as_json else show_apply(result)
     return 0

@@ -10,11 +10,23 @@ from typing import Any
 import click
 
 from tuner.archive.format import to_jsonable
+from tuner.commissioning.results import Record
 
 
-def emit_json(obj: Any) -> None:
-    """Print one JSON object on stdout (a mapping, a list, or a result with ``as_dict()``)."""
-    if hasattr(obj, "as_dict"):
+def emit_json(obj: Any, mode: str | None = "full") -> None:
+    """Print one JSON object on stdout (a mapping, a list, or a result with ``as_dict()``).
+
+    Parameters
+    ----------
+    obj
+        What to print.
+    mode
+        ``"summary"`` (``--json``): a result without its arrays (the FRFs, kept in
+        the run file); ``"full"`` (``--json-full``, and anything not a result): all.
+    """
+    if isinstance(obj, Record):
+        obj = obj.as_dict(full=mode != "summary")
+    elif hasattr(obj, "as_dict"):
         obj = obj.as_dict()
     click.echo(json.dumps(to_jsonable(obj), indent=2, sort_keys=False))
 

@@ -13,7 +13,7 @@ from tuner.cli.options import (
     bus_options,
     csv_options,
     identify_options,
-    json_option,
+    result_json_options,
 )
 from tuner.cli.progress import Progress
 from tuner.commissioning.identify import identify_offline, run_identify
@@ -61,7 +61,7 @@ def show_identify(r: IdentifyResult) -> None:
 @click.command()
 @bus_options
 @archive_option
-@json_option
+@result_json_options
 @identify_options(loop_options=True)
 @click.option("--from-run", metavar="RUN", help="Analyse the capture of an earlier run (no bus).")
 @click.option(
@@ -75,7 +75,7 @@ def show_identify(r: IdentifyResult) -> None:
 def identify(
     bus: BusOptions,
     archive: Path,
-    as_json: bool,
+    as_json: str | None,
     identify_opts: IdentifyOptions,
     from_run: str | None,
     from_csv: tuple[Path, ...],
@@ -101,5 +101,5 @@ def identify(
             ),
         ):
             result = run_identify(drive, run, identify_opts, progress)
-    emit_json(result) if as_json else show_identify(result)
+    emit_json(result, as_json) if as_json else show_identify(result)
     return 0

@@ -12,7 +12,9 @@
   ``design`` (:class:`~tuner.commissioning.options.DesignOptions`).
 * ``@verify_options``: the pass criteria (``--min-gm --min-pm --max-residual
   --min-drift --model-only``) and the speed step as ``verify_opts``.
-* ``@json_option`` adds ``--json`` as ``as_json``, ``@archive_option`` ``--archive``,
+* ``@json_option`` adds ``--json`` as ``as_json``; ``@result_json_options`` (identify,
+  apply, verify, tune) ``--json`` (summary) and ``--json-full`` as ``as_json``
+  (``None``, ``"summary"`` or ``"full"``); ``@archive_option`` ``--archive``,
   ``@store_option`` ``--store`` (apply, tune).
 
 The objects check their values (finite, in range) and raise
@@ -397,6 +399,28 @@ def json_option(func: F) -> F:
     return click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")(
         func
     )
+
+
+def result_json_options(func: F) -> F:
+    """Add ``--json`` (a summary) and ``--json-full`` (with the FRF arrays) as ``as_json``.
+
+    The command receives ``as_json`` as ``None`` (text for people), ``"summary"`` or
+    ``"full"``: the summary is the result without its arrays, which the run file
+    holds in any case.
+    """
+    full = click.option(
+        "--json-full",
+        "as_json",
+        flag_value="full",
+        help="Print one JSON object with the FRF arrays too.",
+    )
+    summary = click.option(
+        "--json",
+        "as_json",
+        flag_value="summary",
+        help="Print one JSON object on stdout (a summary; the arrays are in the run file).",
+    )
+    return summary(full(func))
 
 
 def archive_option(func: F) -> F:

@@ -16,7 +16,7 @@ from tuner.cli.options import (
     bus_options,
     design_options,
     identify_options,
-    json_option,
+    result_json_options,
     store_option,
     verify_options,
 )
@@ -63,7 +63,7 @@ def show_raise_gain(rg: RaiseGainResult) -> None:
 @click.command()
 @bus_options
 @archive_option
-@json_option
+@result_json_options
 @identify_options()
 @verify_options
 @design_options
@@ -82,7 +82,7 @@ def show_raise_gain(rg: RaiseGainResult) -> None:
 def tune(
     bus: BusOptions,
     archive: Path,
-    as_json: bool,
+    as_json: str | None,
     identify_opts: IdentifyOptions,
     verify_opts: VerifyOptions,
     design: DesignOptions,
@@ -119,7 +119,7 @@ def tune(
         )
         code = close_with_verdict(run, out.verify.passed)
     if as_json:
-        emit_json(out)
+        emit_json(out, as_json)
     else:
         show_identify(out.identify)
         show_apply(out.apply)

@@ -15,7 +15,7 @@ from tuner.cli.options import (
     archive_option,
     bus_options,
     identify_options,
-    json_option,
+    result_json_options,
     verify_options,
 )
 from tuner.cli.progress import Progress
@@ -149,7 +149,7 @@ def close_with_verdict(run: RunWriter, passed: bool) -> int:
 @click.command()
 @bus_options
 @archive_option
-@json_option
+@result_json_options
 @identify_options()
 @verify_options
 @click.option(
@@ -162,7 +162,7 @@ def close_with_verdict(run: RunWriter, passed: bool) -> int:
 def verify(
     bus: BusOptions,
     archive: Path,
-    as_json: bool,
+    as_json: str | None,
     identify_opts: IdentifyOptions,
     verify_opts: VerifyOptions,
     from_run: str | None,
@@ -181,5 +181,5 @@ def verify(
     ):
         result = run_verify(drive, run, ident, opts, identify_opts, progress)
         code = close_with_verdict(run, result.passed)
-    emit_json(result) if as_json else show_verify(result)
+    emit_json(result, as_json) if as_json else show_verify(result)
     return code

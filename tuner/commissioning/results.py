@@ -8,7 +8,9 @@ version did not write becomes NaN or empty).
 
 Field order is key order. A field with ``metadata={"omit_none": True}`` is left out of
 the dict when ``None`` (a key only some runs have); one with ``{"internal": True}`` is
-never written.
+never written; one with ``{"array": True}`` (the FRFs, hundreds of numbers each) is
+written by ``as_dict()`` (the run file, ``--json-full``) and left out of
+``as_dict(full=False)`` (the summary ``--json`` prints).
 """
 
 from __future__ import annotations
@@ -28,31 +30,41 @@ FrfDict = Mapping[str, Sequence[float]]
 
 _OMIT = {"omit_none": True}
 _INTERNAL = {"internal": True}
+_ARRAY = {"array": True}
 
 
-def _plain(value: Any) -> Any:
+def _plain(value: Any, full: bool) -> Any:
+    if isinstance(value, Record):
+        return value.as_dict(full=full)
     if hasattr(value, "as_dict"):
         return value.as_dict()
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [_plain(v, full) for v in value]
     if isinstance(value, Mapping):
-        return {k: _plain(v) for k, v in value.items()}
+        return {k: _plain(v, full) for k, v in value.items()}
     return value
 
 
 class Record:
     """Base of the result dataclasses: ``as_dict()`` from the fields, in order."""
 
-    def as_dict(self) -> dict[str, Any]:
-        """The result as plain JSON-ready values, keys in field order (see module doc)."""
+    def as_dict(self, *, full: bool = True) -> dict[str, Any]:
+        """The result as plain JSON-ready values, keys in field order (see module doc).
+
+        Parameters
+        ----------
+        full
+            With the array fields (FRFs), as the run file stores them; ``False``
+            gives the summary of ``--json``, every other key unchanged.
+        """
         out: dict[str, Any] = {}
         for f in fields(self):  # type: ignore[arg-type]
-            if f.metadata.get("internal"):
+            if f.metadata.get("internal") or (not full and f.metadata.get("array")):
                 continue
             value = getattr(self, f.name)
             if value is None and f.metadata.get("omit_none"):
                 continue
-            out[f.name] = _plain(value)
+            out[f.name] = _plain(value, full)
         return out
 
 
@@ -179,8 +191,8 @@ class IdentifyResult(Record):
     closed_loop: bool
     sample_period_s: float
     samples: int
-    frf: FrfDict
-    model_frf: FrfDict
+    frf: FrfDict = field(metadata=_ARRAY)
+    model_frf: FrfDict = field(metadata=_ARRAY)
     warnings: tuple[str, ...] = ()
     ringdown: Ringdown | None = None
     node: int | None = None
@@ -191,8 +203,8 @@ class IdentifyResult(Record):
     source: str | list[str] | None = field(default=None, metadata=_OMIT)
     has_ringdown: bool = field(default=False, metadata=_INTERNAL)
 
-    def as_dict(self) -> dict[str, Any]:
-        out = super().as_dict()
+    def as_dict(self, *, full: bool = True) -> dict[str, Any]:
+        out = super().as_dict(full=full)
         if not self.has_ringdown:
             out.pop("ringdown")
         return out
@@ -313,7 +325,7 @@ class ApplyResult(Record):
     design_interval_hz: tuple[float, float]
     robust_fir: bool
     comparison: tuple[DesignCandidate, ...]
-    compensator_frf: FrfDict
+    compensator_frf: FrfDict = field(metadata=_ARRAY)
 
     @property
     def written_names(self) -> list[str]:
@@ -511,9 +523,9 @@ class VerifyResult(Record):
     load_step: StepMetrics | None
     limits: VerifyLimits
     lost_cycles: int
-    open_loop: FrfDict
-    model_open_loop: FrfDict
-    model_open_loop_uncompensated: FrfDict
+    open_loop: FrfDict = field(metadata=_ARRAY)
+    model_open_loop: FrfDict = field(metadata=_ARRAY)
+    model_open_loop_uncompensated: FrfDict = field(metadata=_ARRAY)
     drift: Drift | None = None
     model_only: bool = False
     reasons: tuple[str, ...] = ()
