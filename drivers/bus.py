@@ -4,15 +4,20 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import shutil
 import socket
 import subprocess
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
 import can
 
 from drivers.errors import BusError
+
+logger = logging.getLogger(__name__)
 
 NO_BUS_MESSAGE = (
     "no CAN bus given: pass --interface and --channel (or set CAN_INTERFACE/CAN_CHANNEL "
@@ -225,3 +230,86 @@ def shutdown_quietly(bus: can.BusABC) -> None:
     except Exception:  # whatever the interface raises: it is gone either way
         with contextlib.suppress(AttributeError):
             bus._is_shutdown = True  # python-can's own flag, checked in __del__
+
+
+class InProcessBus(can.BusABC):
+    """One end of a CAN link inside one process, delivering in the sender's thread.
+
+    A frame sent on one end is handed, as a new :class:`can.Message` (``is_rx``
+    true, stamped with the send time), to the receivers of the other end before
+    ``send()`` returns: no queue, no notifier thread hand-off. A host and the
+    virtual drive in one process (``--sim``) then run a SYNC cycle, the drive's
+    TPDOs included, in the host's thread, which a notifier hand-off per frame made
+    several times slower. Real and remote buses keep python-can's notifier.
+
+    Make the two ends with :meth:`pair`; after ``canopen.Network.connect()`` give
+    each end its network's notifier (:meth:`attach`) so that its receivers are the
+    notifier's listeners. Deliveries on a pair are serialised by one re-entrant
+    lock, as frames on a bus are: a receiver may send (an SDO server answering, a
+    node's TPDOs on SYNC), and other threads (heartbeat producers) wait their turn.
+    ``recv()`` never returns a frame (the notifier's thread just idles in it).
+    """
+
+    def __init__(self, channel: str = "in-process", **kwargs: Any) -> None:
+        self.channel_info = f"in-process channel {channel}"
+        self._channel_name = channel
+        self._receivers: list[Any] = []
+        self._peer: InProcessBus | None = None
+        self._lock: threading.RLock = threading.RLock()
+        self._closed = threading.Event()
+        super().__init__(channel=channel, **kwargs)
+
+    @classmethod
+    def pair(cls, channel: str = "in-process") -> tuple[InProcessBus, InProcessBus]:
+        """Two connected ends (the node's and the host's) sharing one delivery lock."""
+        first, second = cls(channel), cls(channel)
+        first._peer, second._peer = second, first
+        second._lock = first._lock
+        return first, second
+
+    def attach(self, notifier: can.Notifier) -> None:
+        """Deliver the other end's frames to ``notifier``'s listeners (its live list)."""
+        self._receivers = notifier.listeners
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Hand ``msg`` to the other end's receivers now, in this thread.
+
+        Raises
+        ------
+        can.CanOperationError
+            This end is shut down.
+        """
+        if self._closed.is_set():
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        peer = self._peer
+        if peer is None or peer._closed.is_set():
+            return  # nobody on the bus: the frame goes unheard, as on a real one
+        frame = can.Message(
+            timestamp=time.time(),
+            arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id,
+            is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame,
+            dlc=msg.dlc,
+            data=bytes(msg.data),
+            channel=self._channel_name,
+            is_rx=True,
+            check=False,
+        )
+        with self._lock:
+            for receiver in list(peer._receivers):
+                try:
+                    receiver(frame)
+                except Exception:  # as a notifier would: one receiver must not stop the rest
+                    logger.exception("in-process bus: a receiver failed on a frame")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        # Frames arrive through send(); the notifier's thread waits here until shutdown.
+        self._closed.wait(timeout if timeout is not None else 1.0)
+        return None, False
+
+    def shutdown(self) -> None:
+        """Close this end: its receivers are dropped, its sends refused."""
+        self._closed.set()
+        self._receivers = []
+        super().shutdown()

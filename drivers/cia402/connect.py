@@ -12,7 +12,7 @@ from pathlib import Path
 import can
 import canopen
 
-from drivers.bus import open_bus, resolve_bus_config, shutdown_quietly
+from drivers.bus import InProcessBus, open_bus, resolve_bus_config, shutdown_quietly
 from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
 from drivers.errors import BusError, DriveError, DriveStateUnknownError, ProfileError
@@ -88,9 +88,11 @@ class _DirectionListener(can.Listener):
 def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None:
     """Hand every frame the host sends to ``listeners`` too (buses do not echo own frames)."""
     original_send = bus.send
+    # An in-process link delivers (and the drive answers) inside send(): record the
+    # frame first so that the run file keeps bus order; elsewhere only once it went out.
+    before = isinstance(bus, InProcessBus)
 
     def send(msg: can.Message, timeout: float | None = None) -> None:
-        original_send(msg, timeout)
         sent = can.Message(
             timestamp=time.time(),
             arbitration_id=msg.arbitration_id,
@@ -101,8 +103,13 @@ def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None
             is_rx=False,
             channel=msg.channel,
         )
+        if not before:
+            original_send(msg, timeout)
+            sent.timestamp = time.time()
         for listener in listeners:
             listener.on_message_received(sent)
+        if before:
+            original_send(msg, timeout)
 
     # Instance attribute: canopen and python-can's thread-based periodic tasks call bus.send.
     bus.send = send  # type: ignore[method-assign]
@@ -152,6 +159,10 @@ def connect_drive(
     watch = _BusOffWatch()
     network = _build_network(bus, listeners, node, own_echo, watch)
     network.connect()
+    if isinstance(bus, InProcessBus):
+        # The drive in this process answers in our thread: frames skip the notifier.
+        assert network.notifier is not None
+        bus.attach(network.notifier)
     drive: Drive | None = None
     try:
         remote = canopen.RemoteNode(node, build_object_dictionary(prof))
@@ -212,7 +223,8 @@ def open_drive(
         Profile object, shipped name or TOML path; default ``virtual`` with
         ``sim``, else ``generic-cia402``.
     sim : bool
-        Start the virtual drive in this process on a private virtual channel.
+        Start the virtual drive in this process on a private in-process link
+        (:class:`drivers.bus.InProcessBus`: frames handled in the sender's thread).
     sim_plant : path, optional
         Plant TOML of the virtual drive (default plant otherwise).
     sim_state_file : path, optional
@@ -289,11 +301,12 @@ def _sim_drive(
         if state_file is None:
             tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="servotune-sim-"))
             state_file = Path(tmp) / "virtual-drive-state.json"
-        node_bus = can.Bus(interface="virtual", channel=channel)
+        # Host and drive share this thread: a frame is handled where it is sent
+        # (lockstep needs no real-time path, and thread hand-offs cost most of a cycle).
+        node_bus, host_bus = InProcessBus.pair(channel)
         stack.callback(node_bus.shutdown)
         virtual = VirtualDrive(node_bus, node_id=node, plant=plant, state_file=Path(state_file))
         virtual.start()
         stack.callback(virtual.stop)
-        host_bus = can.Bus(interface="virtual", channel=channel)
         stack.callback(host_bus.shutdown)
         yield host_bus

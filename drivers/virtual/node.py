@@ -20,7 +20,8 @@ does not shut it down); ``plant=None`` is :func:`default_plant` (paper.toml).
 dictionary is :data:`EDS_PATH` (documented in OBJECTS.md).
 
 Time advances only on SYNC, by the communication cycle period (0x1006), in
-the notifier thread that receives the SYNC: the synchronous TPDOs of sample
+the thread that receives the SYNC (the notifier's, or the sender's on an
+in-process link that delivers in the sender's thread): the synchronous TPDOs of sample
 k are on the bus before the SYNC callback returns. The mechanics are never
 readable over the bus.
 """
@@ -252,6 +253,11 @@ class VirtualDrive:
             network.connect()
         except can.CanError as exc:
             raise BusError(f"cannot listen on the bus: {exc}") from exc
+        # A bus that delivers in the sender's thread (drivers.bus.InProcessBus, the
+        # in-process --sim link) hands frames straight to the notifier's listeners.
+        attach = getattr(self.bus, "attach", None)
+        if callable(attach) and network.notifier is not None:
+            attach(network.notifier)
         self._network = network
         self._boot()
         self._stop_event.clear()

@@ -64,6 +64,7 @@ def test_topics_carry_json_schemas_for_foxglove(archive: Path) -> None:
         run.write_capture("identify", {"t_s": np.arange(3.0)}, 1e-3)
         run.add_frame(can.Message(arbitration_id=1, data=b""), "rx")
         run.write_result("identify", {"resonance_hz": 1.0})
+    binary = {"/capture/identify"}  # sample blocks: binary columns, the preview is JSON
     with open(run.path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -71,14 +72,26 @@ def test_topics_carry_json_schemas_for_foxglove(archive: Path) -> None:
         topics = {c.topic: c for c in summary.channels.values()}
         for channel in topics.values():
             schema = summary.schemas[channel.schema_id]
+            if channel.topic in binary:
+                assert channel.message_encoding == schema.encoding == "servotune.columns.v1"
+                assert json.loads(schema.data)["columns"] == [
+                    {"name": "t_s", "dtype": "<f8", "length": "count"}
+                ]
+                continue
             assert channel.message_encoding == "json"
             assert schema.encoding == "jsonschema"
             assert json.loads(schema.data)["type"] == "object"
-        for _schema, _channel, message in reader.iter_messages():
-            json.loads(message.data)  # strict JSON: NaN would fail Foxglove's parser
-    assert {"/run/meta", "/run/end", "/can/frames", "/capture/identify", "/result/identify"} <= set(
-        topics
-    )
+        for _schema, channel, message in reader.iter_messages():
+            if channel.topic not in binary:
+                json.loads(message.data)  # strict JSON: NaN would fail Foxglove's parser
+    assert {
+        "/run/meta",
+        "/run/end",
+        "/can/frames",
+        "/capture/identify",
+        "/capture/identify/preview",
+        "/result/identify",
+    } <= set(topics)
 
 
 def test_non_finite_values_become_null_and_nan(archive: Path) -> None:
@@ -86,7 +99,8 @@ def test_non_finite_values_become_null_and_nan(archive: Path) -> None:
         run.write_capture("c", {"x": np.array([1.0, np.nan, np.inf])}, 1e-3)
         run.write_result("identify", {"damping": float("nan"), "ci": np.array([1.0, np.nan])})
     data = read_run(run.path)
-    assert np.isnan(data.captures["c"].signals["x"][1:]).all()
+    # Binary sample blocks keep NaN and infinities exactly; JSON (results, preview) has null.
+    np.testing.assert_array_equal(data.captures["c"].signals["x"], [1.0, np.nan, np.inf])
     assert data.results["identify"] == {"damping": None, "ci": [1.0, None]}
 
 

@@ -1,7 +1,10 @@
 """Benchmarks of the virtual drive (run: pytest tests/benchmarks -o python_files='bench_*.py' -s).
 
 * lockstep: simulated seconds per wall second at 1 kHz SYNC with two TPDOs per
-  cycle, the host waiting for both TPDOs before the next SYNC (in-process).
+  cycle, the host waiting for both TPDOs before the next SYNC (in-process): on
+  python-can's ``virtual`` bus (a notifier thread hand-off per frame) and on
+  :class:`drivers.bus.InProcessBus` (the ``--sim`` link: the drive answers in the
+  host's thread), the ratio of the two printed.
 * real time: SYNC every 1 ms by the wall clock; the share of cycles whose two
   TPDOs arrived before the next SYNC (in-process, and across processes over
   python-can-remote on 127.0.0.1).
@@ -20,6 +23,7 @@ import can
 import canopen
 import pytest
 
+from drivers.bus import InProcessBus
 from drivers.virtual.node import EDS_PATH, VirtualDrive
 from tests.processes import free_port, stop, wait_port
 
@@ -86,6 +90,52 @@ def test_lockstep_speed(in_process: tuple[can.BusABC, canopen.Network]) -> None:
         f"({wall_s / LOCKSTEP_CYCLES * 1e6:.0f} us per cycle)"
     )
     assert ratio >= 5.0
+
+
+def lockstep_in_sender_thread(cycles: int) -> float:
+    """Wall seconds for ``cycles`` SYNCs on the --sim link, each answered by 2 TPDOs."""
+    node_bus, host_bus = InProcessBus.pair("bench")
+    drive = VirtualDrive(node_bus, NODE_ID).start()
+    network = canopen.Network(host_bus)
+    network.NOTIFIER_CYCLE = 0.05
+    network.connect()
+    assert network.notifier is not None
+    host_bus.attach(network.notifier)
+    seen: list[int] = []
+    try:
+        prepare(network)
+        for cob_id in TPDOS:
+            network.subscribe(cob_id, lambda can_id, data, ts: seen.append(can_id))
+        start = time.perf_counter()
+        for _ in range(cycles):
+            n = len(seen)
+            network.send_message(0x80, b"")
+            assert len(seen) == n + len(TPDOS)  # answered before send returned
+        return time.perf_counter() - start
+    finally:
+        network.disconnect()
+        drive.stop()
+        host_bus.shutdown()
+        node_bus.shutdown()
+
+
+def test_lockstep_speed_in_sender_thread(in_process: tuple[can.BusABC, canopen.Network]) -> None:
+    raw, _ = in_process
+    start = time.perf_counter()
+    for _ in range(LOCKSTEP_CYCLES // 5):
+        raw.send(SYNC)
+        assert answered(raw, time.perf_counter() + 2.0)
+    handoff_s = (time.perf_counter() - start) / (LOCKSTEP_CYCLES // 5)
+    wall_s = lockstep_in_sender_thread(LOCKSTEP_CYCLES)
+    ratio = LOCKSTEP_CYCLES * CYCLE_S / wall_s
+    per_cycle_s = wall_s / LOCKSTEP_CYCLES
+    print(
+        f"\nlockstep on the --sim link (drive answers in the sender's thread), 1 kHz SYNC, "
+        f"2 TPDOs/cycle: {ratio:.1f}x real time ({per_cycle_s * 1e6:.0f} us per cycle; "
+        f"{handoff_s / per_cycle_s:.1f}x faster than the virtual bus's "
+        f"{handoff_s * 1e6:.0f} us measured now)"
+    )
+    assert ratio >= 20.0
 
 
 def realtime_share(raw: can.BusABC, send: can.BusABC, cycles: int) -> float:

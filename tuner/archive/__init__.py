@@ -66,8 +66,8 @@ Reading (:mod:`tuner.archive.reader`, re-exported here)::
         -> RunSummary | None       # e.g. has_result="identify" also finds tune runs
     resolve_run(archive_dir, run) -> Path        # a path, a name, a unique prefix, "latest"
 
-File format (topics, all JSON with a JSON schema, so Foxglove opens them)
--------------------------------------------------------------------------
+File format (topics, JSON with a JSON schema, so Foxglove opens them; sample blocks binary)
+-------------------------------------------------------------------------------------------
 ``/run/meta``         {run, command, node, argv, command_line, tool_version, started,
                       started_ns, host, python, extra}
 ``/drive/identity``   {identity: {...}}
@@ -76,9 +76,14 @@ File format (topics, all JSON with a JSON schema, so Foxglove opens them)
                       data (hex), direction rx|tx, is_error_frame, is_remote_frame, is_fd,
                       bitrate_switch, error_state_indicator, channel}]}, a batch per
                       100 frames or 100 ms
-``/capture/<name>``   {block, first_index, count, sample_period_s, <signal>: [...] ...},
-                      blocks of 500 samples; the channel metadata holds ``signals``,
-                      ``dtypes``, ``sample_period_s`` and ``meta`` (JSON text)
+``/capture/<name>``   binary sample blocks (``servotune.columns.v1``, little-endian: a
+                      28-byte header {magic STB1, block, first_index, count,
+                      sample_period_s}, then one column of ``count`` values per signal;
+                      layout in :mod:`.format`), blocks of 500 samples; the channel
+                      metadata holds ``signals``, ``dtypes`` (every signal's),
+                      ``sample_period_s`` and ``meta`` (JSON text). Files written
+                      before hold JSON blocks {block, first_index, count,
+                      sample_period_s, <signal>: [...] ...}; both read alike
 ``/capture/<name>/preview``  {index, <signal>: number ...}: one sample per message,
                       decimated to 50 Hz, log time = sample time, for Foxglove's plot
                       panel (arrays plot poorly there); ``preview_hz=None`` turns it off
@@ -94,8 +99,8 @@ block: 500 samples for ``open_capture``, the experiment's block of 250 cycles fo
 ``capture_sink``) and anything after a chunk damaged on disk is still read:
 ``servotune runs recover`` makes a valid file of the rest. What must survive even
 that half second (the parameter backup before ``apply`` writes the drive) is
-written with ``durable=True``. NaN and infinities are stored as ``null`` (and read
-back as NaN in float signals).
+written with ``durable=True``. In JSON (results, the preview) NaN and infinities
+are stored as ``null``; the binary sample blocks keep them.
 """
 
 from tuner.archive.reader import (

@@ -3,7 +3,26 @@
 Shared by the writer (:mod:`tuner.archive`), the reader (:mod:`tuner.archive.reader`)
 and the exports (:mod:`tuner.archive.export`). Every message is JSON
 (``message_encoding="json"``) with a JSON schema (``encoding="jsonschema"``),
-so Foxglove opens and plots the file as it is.
+so Foxglove opens and plots the file as it is, except the sample blocks of the
+captures (``/capture/<name>``): those are binary columns (:data:`BLOCK_ENCODING`,
+layout below), a quarter of the size of JSON numbers and read without parsing; their
+JSON preview topic (``/capture/<name>/preview``) is what Foxglove plots. Files
+written before (JSON sample blocks) are still read.
+
+Binary sample block (``message_encoding`` and schema encoding
+``servotune.columns.v1``), all little-endian::
+
+    offset  size  field
+    0       4     magic b"STB1"
+    4       4     block           uint32, block number from 0
+    8       8     first_index     uint64, sample index of the block's first sample
+    16      4     count           uint32, samples in the block (n)
+    20      8     sample_period_s float64, s
+    28      ...   one column per signal, in the channel's ``signals`` order: n values
+                  of the signal's dtype (channel metadata ``dtypes``: ``<f8``, ``<f4``,
+                  ``<i8``, ``<u2``, ... or ``|b1``, a bool as one byte 0/1); NaN stays NaN
+
+The schema record (:func:`block_schema`) states the same as JSON text.
 """
 
 from __future__ import annotations
@@ -12,6 +31,7 @@ import dataclasses
 import json
 import math
 import re
+import struct
 from collections.abc import Iterable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
@@ -19,7 +39,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from tuner.errors import ArchiveError
+from tuner.errors import ArchiveError, InputError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SUFFIX = ".mcap"
@@ -153,6 +173,90 @@ def capture_schema(name: str, signals: list[str]) -> dict[str, Any]:
         "properties": properties,
         "required": ["block", "first_index", "count", "sample_period_s", *signals],
     }
+
+
+#: ``message_encoding`` (and schema encoding) of binary capture blocks (layout above).
+BLOCK_ENCODING = "servotune.columns.v1"
+BLOCK_MAGIC = b"STB1"
+#: magic, block, first_index, count, sample_period_s (little-endian, no padding).
+BLOCK_HEADER = struct.Struct("<4sIQId")
+#: dtype of a signal whose dtype the writer was not told.
+DEFAULT_DTYPE = "<f8"
+
+
+def block_dtype(text: str) -> np.dtype[Any]:
+    """The little-endian dtype a signal of dtype ``text`` is stored in.
+
+    Raises
+    ------
+    InputError
+        Not a bool, integer or float dtype.
+    """
+    try:
+        dtype = np.dtype(text)
+    except TypeError as exc:
+        raise InputError(f"not a numpy dtype: {text!r}") from exc
+    if dtype.kind == "b":
+        return np.dtype("|b1")
+    if dtype.kind not in "iuf":
+        raise InputError(f"a capture signal must be bool, integer or float, not {dtype}")
+    return dtype.newbyteorder("<")
+
+
+def block_schema(name: str, signals: list[str], dtypes: Mapping[str, str]) -> dict[str, Any]:
+    """The schema record of a binary capture channel: its layout as JSON text."""
+    return {
+        "title": f"servotune.CaptureColumns.{name}",
+        "encoding": BLOCK_ENCODING,
+        "byte_order": "little",
+        "header": [
+            {"name": "magic", "type": "bytes4", "value": BLOCK_MAGIC.decode()},
+            {"name": "block", "type": "uint32"},
+            {"name": "first_index", "type": "uint64"},
+            {"name": "count", "type": "uint32"},
+            {"name": "sample_period_s", "type": "float64"},
+        ],
+        "columns": [{"name": s, "dtype": dtypes[s], "length": "count"} for s in signals],
+    }
+
+
+def encode_block(
+    block: int,
+    first_index: int,
+    sample_period_s: float,
+    columns: list[np.ndarray],
+    dtypes: list[np.dtype[Any]],
+) -> bytes:
+    """One binary sample block (layout in the module doc); columns of equal length."""
+    count = len(columns[0]) if columns else 0
+    parts = [BLOCK_HEADER.pack(BLOCK_MAGIC, block, first_index, count, sample_period_s)]
+    for column, dtype in zip(columns, dtypes, strict=True):
+        parts.append(np.ascontiguousarray(column, dtype=dtype).tobytes())
+    return b"".join(parts)
+
+
+def decode_block(data: bytes, dtypes: list[np.dtype[Any]]) -> tuple[int, int, list[np.ndarray]]:
+    """``(first_index, count, columns)`` of a binary sample block.
+
+    Raises
+    ------
+    ValueError
+        Not a block of this layout, or its length does not match its count.
+    """
+    if len(data) < BLOCK_HEADER.size:
+        raise ValueError(f"sample block of {len(data)} bytes is shorter than its header")
+    magic, _block, first_index, count, _period = BLOCK_HEADER.unpack_from(data)
+    if magic != BLOCK_MAGIC:
+        raise ValueError(f"sample block starts with {magic!r}, not {BLOCK_MAGIC!r}")
+    expected = BLOCK_HEADER.size + count * sum(d.itemsize for d in dtypes)
+    if len(data) != expected:
+        raise ValueError(f"sample block of {count} samples has {len(data)} bytes, not {expected}")
+    columns = []
+    offset = BLOCK_HEADER.size
+    for dtype in dtypes:
+        columns.append(np.frombuffer(data, dtype=dtype, count=count, offset=offset))
+        offset += count * dtype.itemsize
+    return first_index, count, columns
 
 
 def preview_capture_schema(name: str, signals: list[str]) -> dict[str, Any]:

@@ -28,7 +28,9 @@ from mcap.writer import CompressionType, Writer
 
 from tuner import __version__
 from tuner.archive.format import (
+    BLOCK_ENCODING,
     CAPTURE_PREFIX,
+    DEFAULT_DTYPE,
     MCAP_MAGIC,
     PREVIEW_SUFFIX,
     RESULT_PREFIX,
@@ -43,7 +45,9 @@ from tuner.archive.format import (
     TOPIC_IDENTITY,
     TOPIC_META,
     TOPIC_PARAMETERS,
+    block_dtype,
     create_exclusive,
+    decode_block,
     encode,
     iso_utc,
     schema_bytes,
@@ -235,21 +239,50 @@ def _column(values: list[Any], dtype: str | None) -> np.ndarray:
 
 
 class _CaptureBuilder:
-    def __init__(self, channel: Channel) -> None:
+    """Collects the blocks of one capture: binary columns, or JSON (files before 0.x)."""
+
+    def __init__(self, channel: Channel, path: Path) -> None:
         meta = channel.metadata
+        self.path = path
         self.name = channel.topic[len(CAPTURE_PREFIX) :]
         self.signals: list[str] = json.loads(meta.get("signals", "[]"))
         self.dtypes: dict[str, str] = json.loads(meta.get("dtypes", "{}"))
         self.meta: dict[str, Any] = json.loads(meta.get("meta", "{}"))
         self.sample_period_s = float(meta.get("sample_period_s", "nan"))
+        self.binary = channel.message_encoding == BLOCK_ENCODING
         self.blocks: list[tuple[int, dict[str, Any]]] = []
+        self.columns: list[tuple[int, list[np.ndarray]]] = []
+        if self.binary:
+            try:
+                self._block_dtypes = [
+                    block_dtype(self.dtypes.get(s, DEFAULT_DTYPE)) for s in self.signals
+                ]
+            except InputError as exc:
+                raise ArchiveError(f"run file {path}, capture {self.name}: {exc}") from None
 
-    def add(self, block: dict[str, Any]) -> None:
-        self.blocks.append((int(block["first_index"]), block))
+    def add(self, message: Message) -> None:
+        if not self.binary:
+            block = _decode(message, self.path)
+            self.blocks.append((int(block["first_index"]), block))
+            return
+        try:
+            first, _count, columns = decode_block(message.data, self._block_dtypes)
+        except ValueError as exc:
+            raise ArchiveError(f"run file {self.path}, capture {self.name}: {exc}") from None
+        self.columns.append((first, columns))
 
     def build(self) -> RunCapture:
-        self.blocks.sort(key=lambda item: item[0])
         signals: dict[str, np.ndarray] = {}
+        if self.binary:
+            self.columns.sort(key=lambda item: item[0])
+            for i, signal in enumerate(self.signals):
+                parts = [columns[i] for _first, columns in self.columns]
+                signals[signal] = (
+                    np.concatenate(parts) if parts else np.empty(0, self._block_dtypes[i])
+                )
+            self.columns.clear()  # the blocks' bytes go as soon as the arrays are built
+            return RunCapture(self.name, self.sample_period_s, signals, self.meta)
+        self.blocks.sort(key=lambda item: item[0])
         for signal in self.signals:
             values: list[Any] = []
             for _first, block in self.blocks:
@@ -288,6 +321,12 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
                 batch = _decode(message, path)
                 run.frames.extend(_frame_from_record(r) for r in batch["frames"])
             continue
+        if topic.startswith(CAPTURE_PREFIX) and "/" not in topic[len(CAPTURE_PREFIX) :]:
+            builder = captures.get(topic)
+            if builder is None:
+                builder = captures[topic] = _CaptureBuilder(channel, path)
+            builder.add(message)
+            continue
         obj = _decode(message, path)
         if topic == TOPIC_META:
             run.meta = obj
@@ -299,11 +338,6 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
             run.parameters[str(obj["tag"])] = obj.get("parameters", {})
         elif topic.startswith(RESULT_PREFIX):
             run.results[topic[len(RESULT_PREFIX) :]] = obj
-        elif topic.startswith(CAPTURE_PREFIX) and "/" not in topic[len(CAPTURE_PREFIX) :]:
-            builder = captures.get(topic)
-            if builder is None:
-                builder = captures[topic] = _CaptureBuilder(channel)
-            builder.add(obj)
     if not run.meta:
         raise ArchiveError(f"run file {path} has no /run/meta: not a servotune run")
     run.captures = {b.name: b.build() for b in captures.values()}

@@ -26,7 +26,9 @@ from numpy.typing import ArrayLike
 
 from tuner import __version__
 from tuner.archive.format import (
+    BLOCK_ENCODING,
     CAPTURE_PREFIX,
+    DEFAULT_DTYPE,
     PREVIEW_SUFFIX,
     RESULT_PREFIX,
     SCHEMA_END,
@@ -45,10 +47,12 @@ from tuner.archive.format import (
     TOPIC_META,
     TOPIC_PARAMETERS,
     array_to_json,
-    capture_schema,
+    block_dtype,
+    block_schema,
     clean_name,
     create_exclusive,
     encode,
+    encode_block,
     iso_utc,
     preview_capture_schema,
     run_file_stem,
@@ -138,9 +142,12 @@ class CaptureStream:
         start_ns: int,
         block_samples: int,
         preview: tuple[int, int] | None = None,
+        dtypes: Mapping[str, str] | None = None,
     ) -> None:
         self._writer = writer
         self._channel_id = channel_id
+        dtypes = dtypes or {}
+        self._dtypes = [block_dtype(dtypes.get(s, DEFAULT_DTYPE)) for s in signals]
         # (channel id, every how many samples) of the scalar preview stream, if any
         self._preview = preview
         self.signals = signals
@@ -197,34 +204,35 @@ class CaptureStream:
             self._emit(self._block_samples)
 
     def _emit(self, count: int) -> None:
-        joined = {s: np.concatenate(parts) for s, parts in self._pending.items()}
-        message: dict[str, Any] = {
-            "block": self._block,
-            "first_index": self._written,
-            "count": count,
-            "sample_period_s": self.sample_period_s,
-        }
-        for s, column in joined.items():
-            message[s] = array_to_json(column[:count])
+        columns: list[np.ndarray] = []
+        for s in self.signals:
+            parts = self._pending[s]
+            column = parts[0] if len(parts) == 1 else np.concatenate(parts)
+            columns.append(column[:count])
             rest = column[count:]
             self._pending[s] = [rest] if len(rest) else []
+        data = encode_block(self._block, self._written, self.sample_period_s, columns, self._dtypes)
         log_time = self._start_ns + round(self._written * self.sample_period_s * 1e9)
-        self._writer._add(self._channel_id, encode(message), log_time)
+        self._writer._add(self._channel_id, data, log_time)
         if self._preview is not None:
-            self._emit_preview(message, count)
+            self._emit_preview(columns, count)
         self._written += count
         self._pending_count -= count
         self._block += 1
 
-    def _emit_preview(self, block: Mapping[str, Any], count: int) -> None:
+    def _emit_preview(self, columns: list[np.ndarray], count: int) -> None:
         # One scalar message per preview step, log time = sample time: what Foxglove's
         # plot panel wants (it plots message fields against log time, not arrays).
         assert self._preview is not None
         channel_id, step = self._preview
         first = (-self._written) % step
-        for i in range(first, count, step):
+        picked = [
+            array_to_json(np.asarray(c[first:count:step], dtype=d))
+            for c, d in zip(columns, self._dtypes, strict=True)
+        ]
+        for j, i in enumerate(range(first, count, step)):
             index = self._written + i
-            scalars = {s: block[s][i] for s in self.signals}
+            scalars = {s: values[j] for s, values in zip(self.signals, picked, strict=True)}
             log_time = self._start_ns + round(index * self.sample_period_s * 1e9)
             self._writer._add(channel_id, encode({"index": index, **scalars}), log_time)
 
@@ -447,13 +455,25 @@ class RunWriter:
         except OSError as exc:
             raise self._failed(exc) from exc
 
-    def _channel(self, topic: str, schema: Mapping[str, Any], **metadata: str) -> int:
+    def _channel(
+        self,
+        topic: str,
+        schema: Mapping[str, Any],
+        *,
+        encoding: str = "json",
+        **metadata: str,
+    ) -> int:
         channel_id = self._channels.get(topic)
         if channel_id is None:
             title = str(schema.get("title", topic))
+            schema_encoding = "jsonschema" if encoding == "json" else encoding
             with self._lock, self._writing():
-                schema_id = self._writer.register_schema(title, "jsonschema", schema_bytes(schema))
-                channel_id = self._writer.register_channel(topic, "json", schema_id, dict(metadata))
+                schema_id = self._writer.register_schema(
+                    title, schema_encoding, schema_bytes(schema)
+                )
+                channel_id = self._writer.register_channel(
+                    topic, encoding, schema_id, dict(metadata)
+                )
             self._channels[topic] = channel_id
         return channel_id
 
@@ -616,8 +636,9 @@ class RunWriter:
         block_samples : int
             Samples per message.
         dtypes : mapping of str to str, optional
-            numpy dtype text per signal (``"<f8"``, ``"|b1"``); the reader
-            restores them. Without, the reader infers bool, int or float.
+            numpy dtype text per signal (``"<f8"``, ``"|b1"``), bool, integer or
+            float; the reader restores them. A signal not named is stored as
+            float64.
         preview_hz : float or None
             Rate, Hz, of the scalar preview stream ``/capture/<name>/preview``
             (one message per sample, decimated, for Foxglove's plot panel);
@@ -632,13 +653,15 @@ class RunWriter:
         with self._lock:
             if topic in self._channels:
                 raise InputError(f"capture {name!r} is already in run {self.name}")
+            stored = {s: block_dtype((dtypes or {}).get(s, DEFAULT_DTYPE)).str for s in names}
             channel_id = self._channel(
                 topic,
-                capture_schema(clean_name(name), names),
+                block_schema(clean_name(name), names, stored),
+                encoding=BLOCK_ENCODING,
                 signals=encode(names).decode(),
                 sample_period_s=repr(float(sample_period_s)),
                 meta=encode(to_jsonable(dict(meta or {}))).decode(),
-                dtypes=encode(dict(dtypes or {})).decode(),
+                dtypes=encode(stored).decode(),
             )
             preview = None
             if preview_hz:
@@ -653,6 +676,7 @@ class RunWriter:
             time.time_ns() if start_ns is None else start_ns,
             block_samples,
             preview,
+            stored,
         )
 
     def capture_sink(
