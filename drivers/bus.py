@@ -254,6 +254,7 @@ class InProcessBus(can.BusABC):
         self.channel_info = f"in-process channel {channel}"
         self._channel_name = channel
         self._receivers: list[Any] = []
+        self._taps: list[can.Listener] = []
         self._peer: InProcessBus | None = None
         self._lock: threading.RLock = threading.RLock()
         self._closed = threading.Event()
@@ -271,6 +272,14 @@ class InProcessBus(can.BusABC):
         """Deliver the other end's frames to ``notifier``'s listeners (its live list)."""
         self._receivers = notifier.listeners
 
+    def tap(self, listeners: list[can.Listener]) -> None:
+        """Hand every frame sent on this end to ``listeners`` too (``is_rx`` false).
+
+        Under the delivery lock and before the other end hears it, so that a record
+        of both directions keeps bus order even with several sending threads.
+        """
+        self._taps = list(listeners)
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Hand ``msg`` to the other end's receivers now, in this thread.
 
@@ -282,10 +291,24 @@ class InProcessBus(can.BusABC):
         if self._closed.is_set():
             raise can.CanOperationError(f"{self.channel_info} is shut down")
         peer = self._peer
-        if peer is None or peer._closed.is_set():
-            return  # nobody on the bus: the frame goes unheard, as on a real one
-        frame = can.Message(
-            timestamp=time.time(),
+        with self._lock:
+            now = time.time()
+            if self._taps:
+                sent = self._copy(msg, now, is_rx=False)
+                for listener in self._taps:
+                    listener.on_message_received(sent)
+            if peer is None or peer._closed.is_set():
+                return  # nobody on the bus: the frame goes unheard, as on a real one
+            frame = self._copy(msg, now, is_rx=True)
+            for receiver in list(peer._receivers):
+                try:
+                    receiver(frame)
+                except Exception:  # as a notifier would: one receiver must not stop the rest
+                    logger.exception("in-process bus: a receiver failed on a frame")
+
+    def _copy(self, msg: can.Message, timestamp: float, *, is_rx: bool) -> can.Message:
+        return can.Message(
+            timestamp=timestamp,
             arbitration_id=msg.arbitration_id,
             is_extended_id=msg.is_extended_id,
             is_remote_frame=msg.is_remote_frame,
@@ -293,15 +316,9 @@ class InProcessBus(can.BusABC):
             dlc=msg.dlc,
             data=bytes(msg.data),
             channel=self._channel_name,
-            is_rx=True,
+            is_rx=is_rx,
             check=False,
         )
-        with self._lock:
-            for receiver in list(peer._receivers):
-                try:
-                    receiver(frame)
-                except Exception:  # as a notifier would: one receiver must not stop the rest
-                    logger.exception("in-process bus: a receiver failed on a frame")
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         # Frames arrive through send(); the notifier's thread waits here until shutdown.

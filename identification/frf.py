@@ -35,6 +35,8 @@ ComplexArray = NDArray[np.complex128]
 
 #: Fewest Welch segments accepted: below this the coherence means nothing.
 MIN_AVERAGES = 2
+#: Samples of the segments transformed at once (about 2 MB of float64 per signal).
+_BATCH_SAMPLES = 1 << 18
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,14 +170,30 @@ def _spectra(
 ) -> tuple[FloatArray, FloatArray, list[ComplexArray], list[FloatArray]]:
     # One FFT pass per signal (scipy's csd would redo the input's for every output).
     win = np.asarray(sps.get_window(window, nperseg), dtype=np.float64)
-    fx = _segments_fft(x, nperseg, noverlap, win)
-    fys = [_segments_fft(y, nperseg, noverlap, win) for y in ys]
+    step = nperseg - noverlap
+    n_seg = 1 + (x.size - nperseg) // step
+    n_bins = nperseg // 2 + 1
+    sxx = np.zeros(n_bins)
+    sxy = [np.zeros(n_bins, dtype=np.complex128) for _ in ys]
+    syy = [np.zeros(n_bins) for _ in ys]
+    # Segments a batch at a time: a long record's thousands of segments would otherwise
+    # hold several copies of the whole record in temporaries (memory, cache misses).
+    batch = max(1, _BATCH_SAMPLES // nperseg)
+    for first in range(0, n_seg, batch):
+        count = min(batch, n_seg - first)
+        span = slice(first * step, (first + count - 1) * step + nperseg)
+        fx = _segments_fft(x[span], nperseg, noverlap, win)
+        sxx += np.sum(fx.real**2 + fx.imag**2, axis=0)
+        for i, y in enumerate(ys):
+            fy = _segments_fft(y[span], nperseg, noverlap, win)
+            sxy[i] += np.sum(np.conj(fx) * fy, axis=0)
+            syy[i] += np.sum(fy.real**2 + fy.imag**2, axis=0)
     freq = np.asarray(np.fft.rfftfreq(nperseg, sample_period_s), dtype=np.float64)
     # Common scale factors cancel in every ratio below; keep a density scale anyway.
-    scale = 2.0 * sample_period_s / float(win @ win)
-    sxx = np.mean(np.abs(fx) ** 2, axis=0) * scale
-    sxy = [np.mean(np.conj(fx) * fy, axis=0) * scale for fy in fys]
-    syy = [np.mean(np.abs(fy) ** 2, axis=0) * scale for fy in fys]
+    scale = 2.0 * sample_period_s / float(win @ win) / n_seg
+    sxx = sxx * scale
+    sxy = [v * scale for v in sxy]
+    syy = [v * scale for v in syy]
     # Drop DC: detrending empties it and a speed loop's integrator makes it meaningless.
     return freq[1:], sxx[1:], [v[1:] for v in sxy], [v[1:] for v in syy]
 

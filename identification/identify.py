@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.fft import next_fast_len
 
 from identification._models import SpeedLoop
 from identification._signals import as_signal, check_not_saturated, check_period, same_length
@@ -115,8 +116,11 @@ def _line_spectrum(excitation: np.ndarray) -> bool:
     """Whether the excitation repeats itself within the record (a multisine, a short PRBS)."""
     x = excitation - excitation.mean()
     n = x.size
-    spec = np.fft.rfft(x, 2 * n)
-    acf = np.fft.irfft(np.abs(spec) ** 2)[: n // 2 + 1]
+    # Zero-padded to at least 2n (no circular wrap) and to a length with small prime
+    # factors: 2n itself can hold a large prime (an hour at 1 kHz: 7x slower).
+    size = next_fast_len(2 * n, real=True)
+    spec = np.fft.rfft(x, size)
+    acf = np.fft.irfft(np.abs(spec) ** 2, size)[: n // 2 + 1]
     overlap = n - np.arange(n // 2 + 1)
     normalised = acf / (overlap * float(np.mean(x**2)))
     return bool(n >= 64 and np.max(normalised[32:]) > 0.95)

@@ -87,12 +87,15 @@ class _DirectionListener(can.Listener):
 
 def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None:
     """Hand every frame the host sends to ``listeners`` too (buses do not echo own frames)."""
+    if isinstance(bus, InProcessBus):
+        # It delivers (and the drive answers) inside send(): it records the frame first,
+        # under its delivery lock, so that the run file keeps bus order.
+        bus.tap(list(listeners))
+        return
     original_send = bus.send
-    # An in-process link delivers (and the drive answers) inside send(): record the
-    # frame first so that the run file keeps bus order; elsewhere only once it went out.
-    before = isinstance(bus, InProcessBus)
 
     def send(msg: can.Message, timeout: float | None = None) -> None:
+        original_send(msg, timeout)
         sent = can.Message(
             timestamp=time.time(),
             arbitration_id=msg.arbitration_id,
@@ -103,13 +106,8 @@ def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None
             is_rx=False,
             channel=msg.channel,
         )
-        if not before:
-            original_send(msg, timeout)
-            sent.timestamp = time.time()
         for listener in listeners:
             listener.on_message_received(sent)
-        if before:
-            original_send(msg, timeout)
 
     # Instance attribute: canopen and python-can's thread-based periodic tasks call bus.send.
     bus.send = send  # type: ignore[method-assign]

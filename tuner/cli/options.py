@@ -423,6 +423,36 @@ def result_json_options(func: F) -> F:
     return summary(full(func))
 
 
+def complete_run_names(
+    ctx: click.Context, param: click.Parameter, incomplete: str
+) -> list[click.shell_completion.CompletionItem]:
+    """Shell completion of a RUN argument: ``latest`` and the run names in the archive.
+
+    Reads only the directory listing (file names), not the files, so that a TAB
+    answers at once; the archive is ``--archive`` when it came before the argument,
+    else ``SERVOTUNE_ARCHIVE`` or the default.
+    """
+    import os
+
+    from click.shell_completion import CompletionItem
+
+    archive = ctx.params.get("archive") or os.environ.get(ARCHIVE_ENVVAR) or DEFAULT_ARCHIVE_DIR
+    try:
+        names = sorted(
+            (e.name[: -len(".mcap")] for e in os.scandir(archive) if e.name.endswith(".mcap")),
+            reverse=True,  # newest first: the names start with their UTC time
+        )
+    except OSError:
+        names = []
+    return [CompletionItem(n) for n in ["latest", *names] if n.startswith(incomplete)]
+
+
+def run_argument(func: F) -> F:
+    """Add the ``RUN`` argument (a path, a run name, a unique prefix or ``latest``) as ``run``,
+    with shell completion of the run names (:func:`complete_run_names`)."""
+    return click.argument("run", shell_complete=complete_run_names)(func)
+
+
 def archive_option(func: F) -> F:
     """Add ``--archive DIR`` (env ``SERVOTUNE_ARCHIVE``, default ``./servotune-runs``).
 

@@ -7,11 +7,11 @@ from pathlib import Path
 import click
 
 from tuner.archive import read_run, resolve_run
-from tuner.cli.options import archive_option
+from tuner.cli.options import archive_option, run_argument
 
 
 @click.command("report")
-@click.argument("run")
+@run_argument
 @click.option(
     "--out",
     "-o",

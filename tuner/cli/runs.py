@@ -11,7 +11,7 @@ import click
 from tuner.archive import list_runs, read_run, recover_run, resolve_run
 from tuner.archive.export import export_frames, export_samples_csv
 from tuner.archive.format import to_jsonable
-from tuner.cli.options import archive_option, json_option
+from tuner.cli.options import archive_option, json_option, run_argument
 from tuner.errors import InputError
 
 _SHOW_PARAMETER_ROWS = 40
@@ -77,7 +77,7 @@ def _short(value: Any) -> str:
 
 
 @runs.command("show")
-@click.argument("run")
+@run_argument
 @archive_option
 @json_option
 def show_command(run: str, archive: Path, as_json: bool) -> int:
@@ -136,7 +136,7 @@ def show_command(run: str, archive: Path, as_json: bool) -> int:
 
 
 @runs.command("export")
-@click.argument("run")
+@run_argument
 @click.option(
     "--samples",
     type=click.Path(dir_okay=False, path_type=Path),
@@ -170,7 +170,7 @@ def export_command(
 
 
 @runs.command("recover")
-@click.argument("run")
+@run_argument
 @click.option(
     "--out",
     type=click.Path(dir_okay=False, path_type=Path),

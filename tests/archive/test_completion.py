@@ -1,0 +1,49 @@
+"""Shell completion of run names (click's _SERVOTUNE_COMPLETE protocol), as bash asks."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from tuner.archive import RunWriter
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _complete(words: str, archive: Path | None, cwd: Path) -> list[str]:
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "_SERVOTUNE_COMPLETE": "bash_complete",
+        "COMP_WORDS": words,
+        "COMP_CWORD": str(len(words.split(" ")) - 1),
+    }
+    env.pop("SERVOTUNE_ARCHIVE", None)
+    if archive is not None:
+        env["SERVOTUNE_ARCHIVE"] = str(archive)
+    proc = subprocess.run(
+        [sys.executable, "-m", "tuner"], capture_output=True, text=True, env=env, cwd=cwd
+    )
+    assert proc.returncode == 0, proc.stderr
+    return [line.split(",", 1)[1] for line in proc.stdout.splitlines()]
+
+
+def test_run_arguments_complete_the_archives_run_names(tmp_path: Path) -> None:
+    archive = tmp_path / "runs"
+    names = []
+    for command in ("identify", "tune"):
+        with RunWriter.create(archive, command, 1, []) as run:
+            names.append(run.name)
+    newest_first = sorted(names, reverse=True)
+    assert _complete("servotune runs show ", archive, tmp_path) == ["latest", *newest_first]
+    tune = [n for n in names if "-tune-" in n]
+    prefix = tune[0][: tune[0].index("-tune-") + 3]
+    assert _complete(f"servotune report {prefix}", archive, tmp_path) == tune
+    assert _complete("servotune runs export la", archive, tmp_path) == ["latest"]
+    # --archive given before the argument wins over the environment.
+    words = f"servotune runs show --archive {archive} 2"
+    assert _complete(words, tmp_path / "elsewhere", tmp_path) == newest_first
+    # No archive yet: only "latest", no error.
+    assert _complete("servotune runs show ", tmp_path / "none", tmp_path) == ["latest"]
