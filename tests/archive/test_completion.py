@@ -47,3 +47,9 @@ def test_run_arguments_complete_the_archives_run_names(tmp_path: Path) -> None:
     assert _complete(words, tmp_path / "elsewhere", tmp_path) == newest_first
     # No archive yet: only "latest", no error.
     assert _complete("servotune runs show ", tmp_path / "none", tmp_path) == ["latest"]
+
+
+def test_command_names_complete_from_the_table(tmp_path: Path) -> None:
+    assert _complete("servotune ru", None, tmp_path) == ["runs"]
+    assert _complete("servotune re", None, tmp_path) == ["report", "reset"]
+    assert "--version" in _complete("servotune --", None, tmp_path)

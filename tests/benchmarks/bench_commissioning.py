@@ -6,6 +6,7 @@ Run: pytest tests/benchmarks/bench_commissioning.py -o python_files='bench_*.py'
 from __future__ import annotations
 
 import json
+import resource
 import subprocess
 import sys
 import time
@@ -26,7 +27,7 @@ from tuner.commissioning.identify import capture_arrays
 TUNE_TARGET_S = 20.0
 
 
-def test_tune_sim_wall_time(tmp_path: Path) -> None:
+def _tune(tmp_path: Path, json_option: str) -> tuple[float, str]:
     start = time.perf_counter()
     proc = subprocess.run(
         [
@@ -35,7 +36,7 @@ def test_tune_sim_wall_time(tmp_path: Path) -> None:
             "tuner",
             "tune",
             "--sim",
-            "--json",
+            json_option,
             "--archive",
             str(tmp_path / "runs"),
         ],
@@ -45,13 +46,37 @@ def test_tune_sim_wall_time(tmp_path: Path) -> None:
     )
     wall_s = time.perf_counter() - start
     assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+    return wall_s, proc.stdout
+
+
+def test_tune_sim_wall_time(tmp_path: Path) -> None:
+    from tuner.archive.reader import list_runs, read_run
+
+    wall_s, stdout = _tune(tmp_path, "--json")
+    out = json.loads(stdout)
+    # The axis time simulated: one SYNC per sample period, counted in the run file.
+    (summary,) = list_runs(tmp_path / "runs")
+    run = read_run(summary.path, frames=True)
+    syncs = sum(1 for f in run.frames if f.arbitration_id == 0x80 and not f.is_rx)
+    axis_s = syncs * out["identify"]["sample_period_s"]
     print(
-        f"\nservotune tune --sim: {wall_s:.1f} s wall (target < {TUNE_TARGET_S:.0f} s); "
+        f"\nservotune tune --sim: {wall_s:.1f} s wall for {axis_s:.1f} s of axis time "
+        f"({axis_s / wall_s:.2f}x real time; target < {TUNE_TARGET_S:.0f} s); "
         f"resonance {out['identify']['resonance_hz']:.2f} Hz, "
         f"compensator {out['apply']['compensator']}, passed {out['verify']['passed']}"
     )
     assert wall_s < TUNE_TARGET_S
+
+
+def test_tune_sim_json_size(tmp_path: Path) -> None:
+    _, summary = _tune(tmp_path, "--json")
+    _, full = _tune(tmp_path, "--json-full")
+    print(
+        f"\ntune --sim --json: {len(summary.encode()):,} bytes, {summary.count(chr(10)):,} "
+        f"lines; --json-full {len(full.encode()):,} bytes, {full.count(chr(10)):,} lines "
+        f"(the summary is {len(full) / len(summary):.0f}x smaller)"
+    )
+    assert len(summary) < 20_000
 
 
 def _hour_capture(tmp_path: Path) -> Path:
@@ -91,10 +116,34 @@ def _hour_capture(tmp_path: Path) -> Path:
         return run.path
 
 
+def _plain_welch_peak_hz(signals: dict[str, np.ndarray], sample_period_s: float) -> float:
+    """Resonance as a user would find it: H1 = S_du,y / S_du of scipy's Welch, its peak."""
+    from scipy import signal as sps
+
+    fs = 1.0 / sample_period_s
+    d, y = signals["torque_offset_nm"], signals["speed_rad_s"]
+    u = signals["torque_demand_nm"]
+    f, s_dy = sps.csd(d, y, fs=fs, nperseg=1000)
+    _, s_du = sps.csd(d, u, fs=fs, nperseg=1000)
+    h = np.abs(s_dy / s_du)
+    band = (f > 20.0) & (f < 0.45 * fs)
+    return float(f[band][np.argmax(h[band])])
+
+
 @pytest.mark.timeout(1200)
 def test_identify_from_run_on_one_hour_of_data(tmp_path: Path) -> None:
     path = _hour_capture(tmp_path)
     size_mb = path.stat().st_size / 1e6
+    from tuner.archive.reader import read_run
+
+    # The baseline of issue 14: what a user would write, a plain Welch H1 + peak of
+    # the same hour with scipy (on the arrays already in memory).
+    start = time.perf_counter()
+    cap = read_run(path).captures["identify"]
+    read_s = time.perf_counter() - start
+    start = time.perf_counter()
+    welch_hz = _plain_welch_peak_hz(cap.signals, cap.sample_period_s)
+    welch_s = time.perf_counter() - start
     start = time.perf_counter()
     proc = subprocess.run(
         [
@@ -113,16 +162,17 @@ def test_identify_from_run_on_one_hour_of_data(tmp_path: Path) -> None:
         timeout=900,
     )
     wall_s = time.perf_counter() - start
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e3
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     print(
         f"\nidentify --from-run, 1 h of 1 kHz data ({size_mb:.0f} MB run file): "
-        f"{wall_s:.1f} s wall; resonance {out['resonance_hz']:.3f} Hz"
+        f"{wall_s:.1f} s wall, {peak_rss_mb:.0f} MB peak RSS (largest child so far); "
+        f"resonance {out['resonance_hz']:.3f} Hz. Baseline, a plain scipy Welch H1 + peak: "
+        f"{welch_s:.2f} s ({welch_hz:.2f} Hz): {wall_s / welch_s:.1f}x of it "
+        f"(issue 14: within 2x); reading the run file in-process {read_s:.2f} s"
     )
     # The analysis alone, in this process, with its peak memory.
-    from tuner.archive.reader import read_run
-
-    cap = read_run(path).captures["identify"]
     capture = Capture.from_dict(
         {**cap.signals, "sample_period_s": cap.sample_period_s, "mode": "velocity"}
     )

@@ -245,10 +245,18 @@ class _CaptureBuilder:
         meta = channel.metadata
         self.path = path
         self.name = channel.topic[len(CAPTURE_PREFIX) :]
-        self.signals: list[str] = json.loads(meta.get("signals", "[]"))
-        self.dtypes: dict[str, str] = json.loads(meta.get("dtypes", "{}"))
-        self.meta: dict[str, Any] = json.loads(meta.get("meta", "{}"))
-        self.sample_period_s = float(meta.get("sample_period_s", "nan"))
+        try:
+            self.signals: list[str] = json.loads(meta.get("signals", "[]"))
+            self.dtypes: dict[str, str] = json.loads(meta.get("dtypes", "{}"))
+            self.meta: dict[str, Any] = json.loads(meta.get("meta", "{}"))
+            self.sample_period_s = float(meta.get("sample_period_s", "nan"))
+            if not isinstance(self.dtypes, dict) or not isinstance(self.signals, list):
+                raise ValueError("signals or dtypes of the wrong kind")
+        except ValueError as exc:
+            raise ArchiveError(
+                f"run file {path} is damaged (capture {self.name}: {exc}); "
+                f"run `servotune runs recover {path}` to save what it holds"
+            ) from None
         self.binary = channel.message_encoding == BLOCK_ENCODING
         self.blocks: list[tuple[int, dict[str, Any]]] = []
         self.columns: list[tuple[int, list[np.ndarray]]] = []
