@@ -12,7 +12,7 @@ from pathlib import Path
 import can
 import canopen
 
-from drivers.bus import open_bus, resolve_bus_config, shutdown_quietly
+from drivers.bus import InProcessBus, open_bus, resolve_bus_config, shutdown_quietly
 from drivers.cia402.dictionary import build_object_dictionary
 from drivers.cia402.drive import Drive
 from drivers.errors import (
@@ -100,6 +100,11 @@ class _DirectionListener(can.Listener):
 
 def _tap_sent_frames(bus: can.BusABC, listeners: Sequence[can.Listener]) -> None:
     """Hand every frame the host sends to ``listeners`` too (buses do not echo own frames)."""
+    if isinstance(bus, InProcessBus):
+        # It delivers (and the drive answers) inside send(): it records the frame first,
+        # under its delivery lock, so that the run file keeps bus order.
+        bus.tap(list(listeners))
+        return
     original_send = bus.send
 
     def send(msg: can.Message, timeout: float | None = None) -> None:
@@ -247,6 +252,10 @@ def connect_drive(
     watch = _BusOffWatch()
     network = _build_network(bus, listeners, node, own_echo, watch)
     network.connect()
+    if isinstance(bus, InProcessBus):
+        # The drive in this process answers in our thread: frames skip the notifier.
+        assert network.notifier is not None
+        bus.attach(network.notifier)
     drive: Drive | None = None
     try:
         warning: str | None = None
@@ -319,7 +328,8 @@ def open_drive(
         ``sim``, else the shipped profile matching the drive's identity
         (``generic-cia402`` with a :attr:`Drive.profile_warning` if none does).
     sim : bool
-        Start the virtual drive in this process on a private virtual channel.
+        Start the virtual drive in this process on a private in-process link
+        (:class:`drivers.bus.InProcessBus`: frames handled in the sender's thread).
     sim_plant : path, optional
         Plant TOML of the virtual drive (default plant otherwise).
     sim_state_file : path, optional
@@ -404,13 +414,14 @@ def _sim_drive(
         if state_file is None:
             tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="servotune-sim-"))
             state_file = Path(tmp) / "virtual-drive-state.json"
-        node_bus = can.Bus(interface="virtual", channel=channel)
+        # Host and drive share this thread: a frame is handled where it is sent
+        # (lockstep needs no real-time path, and thread hand-offs cost most of a cycle).
+        node_bus, host_bus = InProcessBus.pair(channel)
         stack.callback(node_bus.shutdown)
         virtual = VirtualDrive(
             node_bus, node_id=node, plant=plant, state_file=Path(state_file), emulate=emulate
         )
         virtual.start()
         stack.callback(virtual.stop)
-        host_bus = can.Bus(interface="virtual", channel=channel)
         stack.callback(host_bus.shutdown)
         yield host_bus

@@ -12,7 +12,9 @@
   ``design`` (:class:`~tuner.commissioning.options.DesignOptions`).
 * ``@verify_options``: the pass criteria (``--min-gm --min-pm --max-residual
   --min-drift --model-only``) and the speed step as ``verify_opts``.
-* ``@json_option`` adds ``--json`` as ``as_json``, ``@archive_option`` ``--archive``,
+* ``@json_option`` adds ``--json`` as ``as_json``; ``@result_json_options`` (identify,
+  apply, verify, tune) ``--json`` (summary) and ``--json-full`` as ``as_json``
+  (``None``, ``"summary"`` or ``"full"``); ``@archive_option`` ``--archive``,
   ``@store_option`` ``--store`` (apply, tune).
 
 The objects check their values (finite, in range) and raise
@@ -426,6 +428,58 @@ def json_option(func: F) -> F:
     return click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")(
         func
     )
+
+
+def result_json_options(func: F) -> F:
+    """Add ``--json`` (a summary) and ``--json-full`` (with the FRF arrays) as ``as_json``.
+
+    The command receives ``as_json`` as ``None`` (text for people), ``"summary"`` or
+    ``"full"``: the summary is the result without its arrays, which the run file
+    holds in any case.
+    """
+    full = click.option(
+        "--json-full",
+        "as_json",
+        flag_value="full",
+        help="Print one JSON object with the FRF arrays too.",
+    )
+    summary = click.option(
+        "--json",
+        "as_json",
+        flag_value="summary",
+        help="Print one JSON object on stdout (a summary; the arrays are in the run file).",
+    )
+    return summary(full(func))
+
+
+def complete_run_names(
+    ctx: click.Context, param: click.Parameter, incomplete: str
+) -> list[click.shell_completion.CompletionItem]:
+    """Shell completion of a RUN argument: ``latest`` and the run names in the archive.
+
+    Reads only the directory listing (file names), not the files, so that a TAB
+    answers at once; the archive is ``--archive`` when it came before the argument,
+    else ``SERVOTUNE_ARCHIVE`` or the default.
+    """
+    import os
+
+    from click.shell_completion import CompletionItem
+
+    archive = ctx.params.get("archive") or os.environ.get(ARCHIVE_ENVVAR) or DEFAULT_ARCHIVE_DIR
+    try:
+        names = sorted(
+            (e.name[: -len(".mcap")] for e in os.scandir(archive) if e.name.endswith(".mcap")),
+            reverse=True,  # newest first: the names start with their UTC time
+        )
+    except OSError:
+        names = []
+    return [CompletionItem(n) for n in ["latest", *names] if n.startswith(incomplete)]
+
+
+def run_argument(func: F) -> F:
+    """Add the ``RUN`` argument (a path, a run name, a unique prefix or ``latest``) as ``run``,
+    with shell completion of the run names (:func:`complete_run_names`)."""
+    return click.argument("run", shell_complete=complete_run_names)(func)
 
 
 def archive_option(func: F) -> F:
