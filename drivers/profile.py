@@ -89,7 +89,8 @@ _PARAM_KEYS = {
     "access",
     "description",
 }
-_TOP_KEYS = {"profile", "loop", "fir", "signals", "parameters"}
+_TOP_KEYS = {"profile", "identity", "loop", "fir", "signals", "parameters"}
+_IDENTITY_KEYS = ("vendor_id", "product_codes", "device_type")
 #: Largest profile file read, bytes.
 MAX_PROFILE_BYTES = 1 << 20
 #: Accepted magnitude of a parameter's scale (SI units per raw unit).
@@ -294,6 +295,37 @@ class DriveLoop:
 
 
 @dataclass(frozen=True)
+class ProfileIdentity:
+    """Which drives a profile is for: the ``[identity]`` table (0x1018:1/2, 0x1000).
+
+    Attributes
+    ----------
+    vendor_id : int
+        CiA vendor id (0x1018:1).
+    product_codes : tuple of int
+        Product codes (0x1018:2) of the family; empty matches any product of the vendor.
+    device_type : int or None
+        Device type (0x1000) the drive must report, ``None`` for any.
+    """
+
+    vendor_id: int
+    product_codes: tuple[int, ...] = ()
+    device_type: int | None = None
+
+    def matches(self, vendor_id: int, product_code: int, device_type: int | None) -> bool:
+        """True when a drive of this identity is one the profile is for."""
+        if vendor_id != self.vendor_id:
+            return False
+        if self.product_codes and product_code not in self.product_codes:
+            return False
+        return not (
+            self.device_type is not None
+            and device_type is not None
+            and device_type != self.device_type
+        )
+
+
+@dataclass(frozen=True)
 class Profile:
     """A loaded drive profile.
 
@@ -311,6 +343,8 @@ class Profile:
         One of :data:`FIR_REALISATIONS`.
     signals : dict of str to str
         Experiment signal role -> parameter name (see :data:`SIGNAL_KEYS`).
+    identity : ProfileIdentity or None
+        The drives the profile is for (``[identity]``), ``None`` for any.
     """
 
     name: str
@@ -320,6 +354,7 @@ class Profile:
     loop: dict[str, float | str]
     fir_realisation: str
     signals: dict[str, str] = field(default_factory=dict)
+    identity: ProfileIdentity | None = None
 
     def has(self, name: str) -> bool:
         """True when the profile maps ``name`` to an object."""
@@ -362,6 +397,26 @@ class Profile:
 def shipped_profiles() -> list[str]:
     """Names of the profiles shipped in ``drivers/profiles``."""
     return sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
+
+
+def match_profile(vendor_id: int, product_code: int, device_type: int | None) -> str | None:
+    """The shipped profile whose ``[identity]`` names this drive, or ``None``.
+
+    Parameters
+    ----------
+    vendor_id, product_code : int
+        The drive's 0x1018:1 and 0x1018:2.
+    device_type : int or None
+        The drive's 0x1000 (``None``: not read).
+    """
+    for name in shipped_profiles():
+        try:
+            ident = load_profile(name).identity
+        except ProfileError:
+            continue
+        if ident is not None and ident.matches(vendor_id, product_code, device_type):
+            return name
+    return None
 
 
 def load_profile(name_or_path: str | Path | None) -> Profile:
@@ -484,7 +539,34 @@ def parse_profile(data: Mapping[str, Any], path: Path | None = None) -> Profile:
         if not isinstance(v, str) or v not in params:
             raise fail(f"signals.{k}", f"must name a parameter of the profile, got {v!r}")
         signals[k] = v
-    return Profile(name, description, path, params, loop, realisation, signals)
+    identity = _identity(data, fail)
+    return Profile(name, description, path, params, loop, realisation, signals, identity)
+
+
+def _identity(data: Mapping[str, Any], fail: Any) -> ProfileIdentity | None:
+    if "identity" not in data:
+        return None
+    table = _table(data, "identity", fail)
+    for k in table:
+        if k not in _IDENTITY_KEYS:
+            raise fail(f"identity.{k}", f"unknown key (allowed: {', '.join(_IDENTITY_KEYS)})")
+
+    def u32(key: str, value: Any) -> int:
+        if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 2**32:
+            raise fail(f"identity.{key}", "must be an integer 0..0xFFFFFFFF")
+        return value
+
+    if "vendor_id" not in table:
+        raise fail("identity.vendor_id", "missing")
+    codes = table.get("product_codes", [])
+    if not isinstance(codes, list):
+        raise fail("identity.product_codes", "must be a list of integers")
+    device_type = table.get("device_type")
+    return ProfileIdentity(
+        vendor_id=u32("vendor_id", table["vendor_id"]),
+        product_codes=tuple(u32("product_codes", c) for c in codes),
+        device_type=None if device_type is None else u32("device_type", device_type),
+    )
 
 
 def _table(data: Mapping[str, Any], key: str, fail: Any) -> dict[str, Any]:

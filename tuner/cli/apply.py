@@ -8,7 +8,8 @@ from pathlib import Path
 import click
 
 from tuner.archive.reader import resolve_run
-from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.axes import for_each_axis, single_axis
+from tuner.cli.formatting import emit_table, fmt
 from tuner.cli.options import archive_option, bus_options, design_options, json_option, store_option
 from tuner.commissioning.apply import newest_apply_run, read_apply_run, run_apply, run_revert
 from tuner.commissioning.identify import newest_identification
@@ -62,7 +63,7 @@ def show_revert(r: RevertResult) -> None:
 @click.option("--dry-run", is_flag=True, help="Show the writes, write nothing.")
 @click.option("--revert", is_flag=True, help="Restore the values backed up by the newest apply.")
 def apply(
-    bus: BusOptions,
+    bus: list[BusOptions],
     archive: Path,
     as_json: bool,
     design: DesignOptions,
@@ -72,19 +73,26 @@ def apply(
     revert: bool,
 ) -> int:
     """Design the FIR or notch compensator and write it into the drive."""
+    if from_run is not None:
+        single_axis(bus, "apply --from")
     if revert:
-        if from_run is not None:
-            apply_run = read_apply_run(resolve_run(archive, from_run))
-        else:
-            apply_run = newest_apply_run(archive, bus.node)
-        with drive_run("apply", bus, archive, sys.argv) as (drive, run):
-            reverted = run_revert(drive, run, apply_run)
-            if store:
-                drive.store_parameters()
-        emit_json(reverted) if as_json else show_revert(reverted)
-        return 0
-    ident = newest_identification(archive, bus.node, from_run)
-    with drive_run("apply", bus, archive, sys.argv) as (drive, run):
-        result = run_apply(drive, run, ident, design, store=store, dry_run=dry_run)
-    emit_json(result) if as_json else show_apply(result)
-    return 0
+
+        def revert_one(axis: BusOptions) -> tuple[int, RevertResult]:
+            if from_run is not None:
+                apply_run = read_apply_run(resolve_run(archive, from_run))
+            else:
+                apply_run = newest_apply_run(archive, axis.node)
+            with drive_run("apply", axis, archive, sys.argv) as (drive, run):
+                reverted = run_revert(drive, run, apply_run)
+                if store:
+                    drive.store_parameters()
+            return 0, reverted
+
+        return for_each_axis(bus, as_json, revert_one, show_revert)
+
+    def apply_one(axis: BusOptions) -> tuple[int, ApplyResult]:
+        ident = newest_identification(archive, axis.node, from_run)
+        with drive_run("apply", axis, archive, sys.argv) as (drive, run):
+            return 0, run_apply(drive, run, ident, design, store=store, dry_run=dry_run)
+
+    return for_each_axis(bus, as_json, apply_one, show_apply)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from tuner.cli.axes import for_each_axis, single_axis
 from tuner.cli.formatting import emit_json, emit_table, fmt
 from tuner.cli.options import (
     archive_option,
@@ -73,7 +74,7 @@ def show_identify(r: IdentifyResult) -> None:
 )
 @csv_options
 def identify(
-    bus: BusOptions,
+    bus: list[BusOptions],
     archive: Path,
     as_json: bool,
     identify_opts: IdentifyOptions,
@@ -83,23 +84,24 @@ def identify(
 ) -> int:
     """Excite the axis, log speed and torque, find the resonance."""
     if from_run or from_csv:
+        one = single_axis(bus, "identify --from-run/--from-csv")
         result = identify_offline(
             archive,
-            bus.node,
+            one.node,
             identify_opts,
             from_run=from_run,
             from_csv=from_csv,
             csv=csv,
             argv=sys.argv,
         )
-    else:
+        emit_json(result) if as_json else show_identify(result)
+        return 0
+
+    def run_one(axis: BusOptions) -> tuple[int, IdentifyResult]:
         with (
             Progress(not as_json) as progress,
-            drive_run("identify", bus, archive, sys.argv) as (
-                drive,
-                run,
-            ),
+            drive_run("identify", axis, archive, sys.argv) as (drive, run),
         ):
-            result = run_identify(drive, run, identify_opts, progress)
-    emit_json(result) if as_json else show_identify(result)
-    return 0
+            return 0, run_identify(drive, run, identify_opts, progress)
+
+    return for_each_axis(bus, as_json, run_one, show_identify)

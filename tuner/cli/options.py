@@ -1,7 +1,9 @@
 """The option groups of the commands, each defined once, each handing over one typed object.
 
 * ``@bus_options``: ``--interface --channel --bitrate --node --profile --sim
-  --sim-plant`` as ``bus`` (:class:`~tuner.commissioning.options.BusOptions`). Values
+  --sim-plant`` as ``bus``: a list of
+  :class:`~tuner.commissioning.options.BusOptions`, one per ``--node`` id (``--node
+  1,2,3`` names several axes; :mod:`tuner.cli.axes` runs a command on each). Values
   not given are left ``None`` so that python-can's own configuration (``~/.canrc``,
   ``CAN_INTERFACE``, ``CAN_CHANNEL``) can fill them later.
 * ``@identify_options()``: the excitation experiment and its safety windows as
@@ -48,6 +50,47 @@ F = TypeVar("F", bound=Callable[..., Any])
 _BUS_OPTION_NAMES = ("interface", "channel", "bitrate", "node", "profile", "sim", "sim_plant")
 
 
+class NodeList(click.ParamType):
+    """``--node 1,2,3``: one or more CANopen node ids (1..127), each once, in the order given."""
+
+    name = "ID[,ID...]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, tuple):
+            return value
+        if isinstance(value, int):
+            value = str(value)
+        nodes: list[int] = []
+        for part in str(value).split(","):
+            try:
+                node = int(part.strip(), 0)
+            except ValueError:
+                self.fail(
+                    f"expected node ids 1..127 separated by commas, got {value!r}", param, ctx
+                )
+            if not 1 <= node <= 127:
+                self.fail(f"node id {node} is not in 1..127", param, ctx)
+            if node in nodes:
+                self.fail(f"node {node} is given twice", param, ctx)
+            nodes.append(node)
+        return tuple(nodes)
+
+
+NODE_LIST = NodeList()
+
+
+def node_list_option(help_text: str) -> Callable[[F], F]:
+    """``--node/-n ID[,ID...]`` as ``node``: a tuple of node ids (default ``(1,)``)."""
+    return click.option(
+        "--node", "-n", type=NODE_LIST, default="1", show_default=True, help=help_text
+    )
+
+
+def _bus_options_per_node(values: dict[str, Any]) -> list[BusOptions]:
+    """One :class:`BusOptions` per ``--node`` id (the axes in the order given)."""
+    return [BusOptions(**{**values, "node": node}) for node in values["node"]]
+
+
 def _group(
     func: F,
     options: list[Callable[[Any], Any]],
@@ -90,14 +133,7 @@ def bus_options(func: F) -> F:
             metavar="BIT/S",
             help="CAN bit rate in bit/s.",
         ),
-        click.option(
-            "--node",
-            "-n",
-            type=click.IntRange(1, 127),
-            default=1,
-            show_default=True,
-            help="CANopen node id of the drive.",
-        ),
+        node_list_option("CANopen node id of the drive; several (1,2,3): one axis after another."),
         click.option(
             "--profile",
             "-p",
@@ -116,7 +152,7 @@ def bus_options(func: F) -> F:
             help="Plant TOML file of the virtual drive (with --sim).",
         ),
     ]
-    return _group(func, options, _BUS_OPTION_NAMES, "bus", lambda v: BusOptions(**v))
+    return _group(func, options, _BUS_OPTION_NAMES, "bus", _bus_options_per_node)
 
 
 def _band(value: str | None) -> tuple[float, float] | None:

@@ -8,6 +8,7 @@ import click
 
 from drivers.cia402.drive import FaultReset
 from drivers.errors import DriveError
+from tuner.cli.axes import single_axis
 from tuner.cli.formatting import emit_json, emit_table
 from tuner.cli.options import BusOptions, archive_option, bus_options, json_option
 from tuner.commissioning.run import connect
@@ -30,14 +31,14 @@ def _print(node: int, result: FaultReset) -> None:
 @bus_options
 @archive_option
 @json_option
-def reset(bus: BusOptions, archive: Path, as_json: bool) -> int:
+def reset(bus: list[BusOptions], archive: Path, as_json: bool) -> int:
     """Show the drive's fault (error code 0x603F, EMCYs seen), then clear it.
 
     Sends the CiA 402 fault reset only to a drive in FAULT; a drive in any other
     state is left alone. Exit code 0 when the drive ends in SWITCH ON DISABLED,
     3 otherwise.
     """
-    with connect(bus, archive) as drive:
+    with connect(single_axis(bus, "reset"), archive) as drive:
         result = drive.clear_fault()
         node = drive.node_id
     if as_json:

@@ -8,18 +8,21 @@ driven by a real-time host. Ends on Ctrl-C, SIGTERM or SIGHUP with exit code 130
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import threading
 import time
 from pathlib import Path
 from types import FrameType
 
+import can
 import click
 
 from drivers.bus import NO_BUS_MESSAGE, open_bus, shutdown_quietly
 from drivers.errors import BusError
 from drivers.virtual.node import VirtualDrive
 from drivers.virtual.plant import default_plant, load_plant
+from tuner.cli.options import node_list_option
 from tuner.errors import EXIT_INTERRUPTED
 
 POLL_S = 0.1
@@ -29,13 +32,18 @@ def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
+def _state_file_of(state_file: Path | None, node: int, several: bool) -> Path | None:
+    """One flash per node: with several nodes, ``FILE`` becomes ``FILE-stem.nodeN.suffix``."""
+    if state_file is None or not several:
+        return state_file
+    return state_file.with_name(f"{state_file.stem}.node{node}{state_file.suffix}")
+
+
 @click.command("sim")
 @click.option("--interface", "-i", metavar="NAME", help="python-can interface (remote, ...).")
 @click.option("--channel", "-c", metavar="CHANNEL", help="python-can channel.")
 @click.option("--bitrate", "-b", type=click.IntRange(min=1), metavar="BIT/S", help="Bit rate.")
-@click.option(
-    "--node", "-n", type=click.IntRange(1, 127), default=1, show_default=True, help="Node id."
-)
+@node_list_option("Node id; several (1,2,3) run as separate drives, each with its own plant.")
 @click.option(
     "--plant",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -46,13 +54,14 @@ def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
     "--state-file",
     type=click.Path(dir_okay=False, path_type=Path),
     metavar="FILE",
-    help="Where stored parameters (0x1010) are kept across restarts.",
+    help="Where stored parameters (0x1010) are kept across restarts "
+    "(several nodes: FILE's name gets .nodeN before its suffix).",
 )
 def sim(
     interface: str | None,
     channel: str | None,
     bitrate: int | None,
-    node: int,
+    node: tuple[int, ...],
     plant: Path | None,
     state_file: Path | None,
 ) -> int:
@@ -60,16 +69,61 @@ def sim(
 
     The drive advances its simulation by one communication cycle per SYNC
     from the host. Stored parameters survive a restart with --state-file.
-    Ctrl-C, SIGTERM and SIGHUP end it with exit code 130.
+    Several --node ids host that many drives on the bus, each with its own
+    plant (a copy of --plant) and state. Ctrl-C, SIGTERM and SIGHUP end it
+    with exit code 130.
     """
-    config = load_plant(plant) if plant is not None else default_plant()
     if threading.current_thread() is threading.main_thread():
         # A closed terminal (SIGHUP) or a service manager (SIGTERM) stops it like Ctrl-C.
         for name in ("SIGTERM", "SIGHUP"):
             if hasattr(signal, name):
                 signal.signal(getattr(signal, name), _raise_interrupt)
+    several = len(node) > 1
+    with contextlib.ExitStack() as stack:
+        drives: list[VirtualDrive] = []
+        label = ""
+        for node_id in node:
+            config = load_plant(plant) if plant is not None else default_plant()
+            # One bus connection per node: each node's canopen network reads its own frames.
+            bus = _open(interface, channel, bitrate)
+            stack.callback(shutdown_quietly, bus)
+            label = str(bus.channel_info)
+            drive = VirtualDrive(
+                bus,
+                node_id=node_id,
+                plant=config,
+                state_file=_state_file_of(state_file, node_id, several),
+            )
+            drives.append(stack.enter_context(drive))
+        try:  # from the banner on: a signal may come as soon as it is out
+            ids = ", ".join(str(n) for n in node)
+            click.echo(
+                f"servotune sim: node{'s' if several else ''} {ids} on {label} "
+                f"(plant {plant.name if plant else 'paper.toml'}); Ctrl-C to stop",
+            )
+            shown = {d.node_id: "" for d in drives}
+            while True:
+                for drive in drives:
+                    if drive.bus_error is not None:
+                        raise BusError(
+                            f"node {drive.node_id}: lost the CAN bus ({drive.bus_error}); "
+                            "the drive faulted (torque off)"
+                        )
+                    status = f"NMT {drive.nmt_state}, CiA 402 {drive.state.name}"
+                    if status != shown[drive.node_id]:
+                        click.echo(f"node {drive.node_id}: {status}")
+                        shown[drive.node_id] = status
+                time.sleep(POLL_S)
+        except KeyboardInterrupt:
+            for drive in drives:
+                click.echo(f"node {drive.node_id}: stopped after {drive.time_s:.3f} s simulated")
+    # Only a signal ends it: the exit code says "interrupted", as for every command.
+    return EXIT_INTERRUPTED
+
+
+def _open(interface: str | None, channel: str | None, bitrate: int | None) -> can.BusABC:
     try:
-        bus = open_bus(interface, channel, bitrate)
+        return open_bus(interface, channel, bitrate)
     except BusError as exc:
         if str(exc) == NO_BUS_MESSAGE:  # its hint at --sim makes no sense here
             raise BusError(
@@ -77,28 +131,3 @@ def sim(
                 "(or set CAN_INTERFACE/CAN_CHANNEL or ~/.canrc)"
             ) from None
         raise
-    try:
-        with VirtualDrive(bus, node_id=node, plant=config, state_file=state_file) as drive:
-            try:  # from the banner on: a signal may come as soon as it is out
-                click.echo(
-                    f"servotune sim: node {node} on {bus.channel_info} "
-                    f"(plant {plant.name if plant else 'paper.toml'}); Ctrl-C to stop",
-                )
-                shown = ""
-                while True:
-                    if drive.bus_error is not None:
-                        raise BusError(
-                            f"node {node}: lost the CAN bus ({drive.bus_error}); the drive "
-                            "faulted (torque off)"
-                        )
-                    status = f"NMT {drive.nmt_state}, CiA 402 {drive.state.name}"
-                    if status != shown:
-                        click.echo(f"node {node}: {status}")
-                        shown = status
-                    time.sleep(POLL_S)
-            except KeyboardInterrupt:
-                click.echo(f"node {node}: stopped after {drive.time_s:.3f} s simulated")
-    finally:
-        shutdown_quietly(bus)
-    # Only a signal ends it: the exit code says "interrupted", as for every command.
-    return EXIT_INTERRUPTED

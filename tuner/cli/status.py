@@ -11,7 +11,8 @@ from drivers.cia402 import Drive
 from drivers.codes import emcy_text
 from drivers.errors import DriveError
 from drivers.profile import COMPENSATOR_PARAMETERS
-from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.axes import for_each_axis
+from tuner.cli.formatting import emit_table, fmt
 from tuner.cli.options import archive_option, bus_options, json_option
 from tuner.commissioning.options import BusOptions
 from tuner.commissioning.run import connect
@@ -138,12 +139,11 @@ def _print(status: dict[str, Any]) -> None:
 @bus_options
 @archive_option
 @json_option
-def status(bus: BusOptions, archive: Path, as_json: bool) -> int:
+def status(bus: list[BusOptions], archive: Path, as_json: bool) -> int:
     """Show the drive: identity, NMT and CiA 402 state, mode, gains, compensator, faults."""
-    with connect(bus, archive) as drive:
-        result = collect_status(drive)
-    if as_json:
-        emit_json(result)
-    else:
-        _print(result)
-    return 0
+
+    def run_one(axis: BusOptions) -> tuple[int, dict[str, Any]]:
+        with connect(axis, archive) as drive:
+            return 0, collect_status(drive)
+
+    return for_each_axis(bus, as_json, run_one, _print)

@@ -9,7 +9,8 @@ from pathlib import Path
 import click
 
 from tuner.cli.apply import show_apply
-from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.axes import for_each_axis
+from tuner.cli.formatting import emit_table, fmt
 from tuner.cli.identify import show_identify
 from tuner.cli.options import (
     archive_option,
@@ -23,7 +24,7 @@ from tuner.cli.options import (
 from tuner.cli.progress import Progress
 from tuner.cli.verify import close_with_verdict, show_verify
 from tuner.commissioning.options import BusOptions, DesignOptions, IdentifyOptions, VerifyOptions
-from tuner.commissioning.results import GainPoint, RaiseGainResult
+from tuner.commissioning.results import GainPoint, RaiseGainResult, TuneResult
 from tuner.commissioning.run import drive_run
 from tuner.commissioning.tune import run_tune
 from tuner.errors import InputError
@@ -80,7 +81,7 @@ def show_raise_gain(rg: RaiseGainResult) -> None:
 )
 @store_option
 def tune(
-    bus: BusOptions,
+    bus: list[BusOptions],
     archive: Path,
     as_json: bool,
     identify_opts: IdentifyOptions,
@@ -99,31 +100,30 @@ def tune(
     if raise_gain and keep_gains:
         raise InputError("--raise-gain and --keep-gains exclude each other")
     verify_opts.check_window(identify_opts)
-    with (
-        Progress(not as_json) as progress,
-        drive_run("tune", bus, archive, sys.argv) as (
-            drive,
-            run,
-        ),
-    ):
-        out = run_tune(
-            drive,
-            run,
-            identify_opts,
-            design,
-            verify_opts,
-            raise_gain=raise_gain,
-            keep_gains=keep_gains,
-            store=store,
-            progress=progress,
-        )
-        code = close_with_verdict(run, out.verify.passed)
-    if as_json:
-        emit_json(out)
-    else:
+
+    def run_one(axis: BusOptions) -> tuple[int, TuneResult]:
+        with (
+            Progress(not as_json) as progress,
+            drive_run("tune", axis, archive, sys.argv) as (drive, run),
+        ):
+            out = run_tune(
+                drive,
+                run,
+                identify_opts,
+                design,
+                verify_opts,
+                raise_gain=raise_gain,
+                keep_gains=keep_gains,
+                store=store,
+                progress=progress,
+            )
+            return close_with_verdict(run, out.verify.passed), out
+
+    def show(out: TuneResult) -> None:
         show_identify(out.identify)
         show_apply(out.apply)
         if out.raise_gain is not None:
             show_raise_gain(out.raise_gain)
         show_verify(out.verify)
-    return code
+
+    return for_each_axis(bus, as_json, run_one, show)

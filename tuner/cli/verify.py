@@ -10,7 +10,8 @@ from pathlib import Path
 import click
 
 from tuner.archive import RunWriter
-from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.axes import for_each_axis, single_axis
+from tuner.cli.formatting import emit_table, fmt
 from tuner.cli.options import (
     archive_option,
     bus_options,
@@ -160,7 +161,7 @@ def close_with_verdict(run: RunWriter, passed: bool) -> int:
 )
 @click.option("--allow-none", is_flag=True, help="Verify even with no compensator active.")
 def verify(
-    bus: BusOptions,
+    bus: list[BusOptions],
     archive: Path,
     as_json: bool,
     identify_opts: IdentifyOptions,
@@ -171,15 +172,16 @@ def verify(
     """Measure the loop with the compensator in; check gain and phase margin."""
     opts = replace(verify_opts, allow_none=allow_none)
     opts.check_window(identify_opts)
-    ident = newest_identification(archive, bus.node, from_run)
-    with (
-        Progress(not as_json) as progress,
-        drive_run("verify", bus, archive, sys.argv) as (
-            drive,
-            run,
-        ),
-    ):
-        result = run_verify(drive, run, ident, opts, identify_opts, progress)
-        code = close_with_verdict(run, result.passed)
-    emit_json(result) if as_json else show_verify(result)
-    return code
+    if from_run is not None:
+        single_axis(bus, "verify --from")
+
+    def run_one(axis: BusOptions) -> tuple[int, VerifyResult]:
+        ident = newest_identification(archive, axis.node, from_run)
+        with (
+            Progress(not as_json) as progress,
+            drive_run("verify", axis, archive, sys.argv) as (drive, run),
+        ):
+            result = run_verify(drive, run, ident, opts, identify_opts, progress)
+            return close_with_verdict(run, result.passed), result
+
+    return for_each_axis(bus, as_json, run_one, show_verify)
