@@ -131,10 +131,14 @@ def read_device_description(path: str | Path) -> DeviceDescription:
         raise ProfileError(f"{path}: larger than {MAX_FILE_BYTES} bytes")
     suffix = path.suffix.lower()
     if suffix in (".eds", ".dcf"):
-        return _read_eds(path)
-    if suffix in (".xdf", ".xml"):
-        return _read_xdf(path)
-    raise ProfileError(f"{path}: expected an .eds, .dcf or .xdf file")
+        desc = _read_eds(path)
+    elif suffix in (".xdf", ".xml"):
+        desc = _read_xdf(path)
+    else:
+        raise ProfileError(f"{path}: expected an .eds, .dcf or .xdf file")
+    if not desc.objects:
+        raise ProfileError(f"{path}: holds no objects, not a drive's object dictionary")
+    return desc
 
 
 def _read_eds(path: Path) -> DeviceDescription:

@@ -20,6 +20,7 @@ import click
 
 from drivers.bus import NO_BUS_MESSAGE, open_bus, shutdown_quietly
 from drivers.errors import BusError
+from drivers.virtual.hub import BusHub
 from drivers.virtual.node import VirtualDrive
 from drivers.virtual.plant import default_plant, load_plant
 from tuner.cli.options import node_list_option
@@ -81,20 +82,23 @@ def sim(
     several = len(node) > 1
     with contextlib.ExitStack() as stack:
         drives: list[VirtualDrive] = []
-        label = ""
-        for node_id in node:
-            config = load_plant(plant) if plant is not None else default_plant()
-            # One bus connection per node: each node's canopen network reads its own frames.
-            bus = _open(interface, channel, bitrate)
-            stack.callback(shutdown_quietly, bus)
-            label = str(bus.channel_info)
+        configs = [load_plant(plant) if plant is not None else default_plant() for _ in node]
+        bus = _open(interface, channel, bitrate)
+        stack.callback(shutdown_quietly, bus)
+        label = str(bus.channel_info)
+        # Several nodes read the one connection through a hub (drivers/virtual/hub.py).
+        hub = BusHub(bus) if several else None
+        for node_id, config in zip(node, configs, strict=True):
+            node_bus: can.BusABC = bus if hub is None else hub.tap()
             drive = VirtualDrive(
-                bus,
+                node_bus,
                 node_id=node_id,
                 plant=config,
                 state_file=_state_file_of(state_file, node_id, several),
             )
             drives.append(stack.enter_context(drive))
+        if hub is not None:
+            stack.enter_context(hub)
         try:  # from the banner on: a signal may come as soon as it is out
             ids = ", ".join(str(n) for n in node)
             click.echo(
