@@ -26,8 +26,14 @@ ANSWER_WINDOW_S = 0.3
 SDO_TIMEOUT_S = 0.5
 #: Longest producer heartbeat period (0x1017) waited for to learn the NMT state, s.
 MAX_HEARTBEAT_WAIT_S = 1.0
-#: Heartbeat byte -> NMT state (CiA 301 7.2.8.3.2.1).
-NMT_STATES = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
+#: Heartbeat byte -> NMT state (CiA 301 7.2.8.3.2.1); a node is pre-operational right
+#: after its boot-up message.
+NMT_STATES = {
+    0x00: "PRE-OPERATIONAL",
+    0x04: "STOPPED",
+    0x05: "OPERATIONAL",
+    0x7F: "PRE-OPERATIONAL",
+}
 #: NMT state shown for a node that answers SDO but sends no heartbeat.
 NO_HEARTBEAT = "no heartbeat (answers SDO: not stopped)"
 _ABORT = 0x80
