@@ -71,9 +71,7 @@ def test_a_bus_failure_stops_the_remaining_axes(cli: CliRunner) -> None:
         ("128", "not in 1..127"),
     ],
 )
-def test_bad_node_lists_are_one_line_usage_errors(
-    cli: CliRunner, value: str, message: str
-) -> None:
+def test_bad_node_lists_are_one_line_usage_errors(cli: CliRunner, value: str, message: str) -> None:
     out = cli("status", "--sim", "--node", value)
     assert out.code == 2
     assert message in out.err and out.err.count("\n") == 1

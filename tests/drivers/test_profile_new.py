@@ -9,7 +9,11 @@ import pytest
 from drivers.eds import read_device_description
 from drivers.errors import ProfileError
 from drivers.profile import load_profile, match_profile
-from drivers.profile_skeleton import render_skeleton, speed_gain_candidates, torque_filter_candidates
+from drivers.profile_skeleton import (
+    render_skeleton,
+    speed_gain_candidates,
+    torque_filter_candidates,
+)
 from tuner.cli import run
 
 REPO = Path(__file__).resolve().parents[2]
