@@ -95,7 +95,10 @@ def test_bus_options_are_collected_into_one_object() -> None:
         "generic-cia402",
     ]
     assert run(argv, make_group(None, seen)) == 0
-    assert seen == [BusOptions("socketcan", "vcan0", 500000, 7, "generic-cia402", False, None)]
+    # One object per axis: ``--node 7`` is one axis, ``--node 7,3`` two, in that order.
+    assert seen == [[BusOptions("socketcan", "vcan0", 500000, 7, "generic-cia402", False, None)]]
+    assert run([*argv[:-3], "7,3", *argv[-2:]], make_group(None, seen)) == 0
+    assert [b.node for b in seen[-1]] == [7, 3]
 
 
 @pytest.mark.parametrize(
@@ -127,7 +130,7 @@ def test_the_lazy_command_table_matches_the_commands() -> None:
     modules = {
         p.stem
         for p in (Path(__file__).resolve().parents[1] / "tuner" / "cli").glob("*.py")
-        if p.stem not in ("__init__", "options", "formatting", "progress")
+        if p.stem not in ("__init__", "options", "formatting", "progress", "axes")
     }
     assert modules == set(COMMANDS)
     for name, short_help in COMMANDS.items():

@@ -114,6 +114,14 @@ def test_tune_three_axes_one_after_another_then_params_round_trip(
     for summary in runs:
         frames = read_run(summary.path, frames=True).frames
         spans.append((frames[0].timestamp, frames[-1].timestamp, summary.node))
+        # The axes before it were left silent (NMT pre-operational): no TPDO of another
+        # node is on the bus during this axis's run.
+        others = {
+            f.arbitration_id
+            for f in frames
+            if 0x181 <= f.arbitration_id <= 0x4FF and f.arbitration_id & 0x7F != summary.node
+        }
+        assert others == set(), (summary.node, sorted(map(hex, others)))
     spans.sort()
     assert [node for _, _, node in spans] == list(NODES)  # in the order given
     for (_, end, _), (start, _, _) in itertools.pairwise(spans):

@@ -9,6 +9,7 @@ interrupted. The exit code is the worst of the axes' codes.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import traceback
@@ -17,7 +18,8 @@ from typing import Any
 
 import click
 
-from drivers.errors import BusError
+from drivers.errors import BusError, DriveError
+from drivers.nmt import enter_pre_operational
 from tuner.archive.format import to_jsonable
 from tuner.cli.formatting import emit_json
 from tuner.commissioning.options import BusOptions
@@ -85,7 +87,14 @@ def for_each_axis(
         if not as_json:
             click.echo(f"== node {bus.node} ==")
         try:
-            code, result = run_one(bus)
+            try:
+                code, result = run_one(bus)
+            except BusError:
+                raise  # no bus to send on
+            except BaseException:
+                _quiet(bus)
+                raise
+            _quiet(bus)
         except (Exception, KeyboardInterrupt) as exc:
             code = exit_code_for(exc)
             if code == 70 and ("--debug" in sys.argv or os.environ.get("SERVOTUNE_DEBUG")):
@@ -113,6 +122,19 @@ def for_each_axis(
     else:
         _summary(rows)
     return EXIT_INTERRUPTED if stop_reason == "not run (interrupted)" else worst
+
+
+def _quiet(bus: BusOptions) -> None:
+    """Leave the axis silent (NMT PRE-OPERATIONAL) before the next one starts.
+
+    The experiment left it disabled but OPERATIONAL, sending its TPDOs on every
+    SYNC of the next axis. A private ``--sim`` drive needs nothing; a failure
+    here is the next axis's to report.
+    """
+    if bus.sim:
+        return
+    with contextlib.suppress(DriveError):
+        enter_pre_operational(bus.interface, bus.channel, bus.bitrate, bus.node)
 
 
 def _summary(rows: list[tuple[str, str, str]]) -> None:

@@ -41,8 +41,19 @@ def _print(found: list[ScannedNode], elapsed_s: float) -> None:
 @click.option("--interface", "-i", metavar="NAME", help="python-can interface.")
 @click.option("--channel", "-c", metavar="CHANNEL", help="python-can channel.")
 @click.option("--bitrate", "-b", type=click.IntRange(min=1), metavar="BIT/S", help="Bit rate.")
+@click.option(
+    "--wait",
+    "wait_s",
+    type=click.FloatRange(0.0, 600.0),
+    default=0.0,
+    show_default=True,
+    metavar="S",
+    help="Scan again until a node answers or S seconds have passed (drives still booting).",
+)
 @json_option
-def scan(interface: str | None, channel: str | None, bitrate: int | None, as_json: bool) -> int:
+def scan(
+    interface: str | None, channel: str | None, bitrate: int | None, wait_s: float, as_json: bool
+) -> int:
     """List the nodes on the bus: identity, NMT state and matched profile.
 
     Every node id 1..127 is asked for 0x1000 (device type) at once; each node
@@ -54,6 +65,8 @@ def scan(interface: str | None, channel: str | None, bitrate: int | None, as_jso
     try:
         start = time.monotonic()
         found = scan_bus(bus)
+        while not found and time.monotonic() - start < wait_s:
+            found = scan_bus(bus)
         elapsed_s = time.monotonic() - start
     finally:
         shutdown_quietly(bus)
