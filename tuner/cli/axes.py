@@ -3,8 +3,9 @@
 Each axis runs the whole single-node command (its own connection and run file);
 the drive link's context disables that drive before the next axis is touched, so
 no two axes ever move at once. A failure on one axis is reported and the next
-axis runs, unless the bus itself failed (then the rest are not tried) or the user
-interrupted. The exit code is the worst of the axes' codes.
+axis runs, unless the bus itself failed, an axis could not be confirmed disabled
+(then the rest are not tried) or the user interrupted. The exit code is the worst
+of the axes' codes.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 
 import click
 
-from drivers.errors import BusError, DriveError
+from drivers.errors import BusError, DriveError, DriveStateUnknownError
 from drivers.nmt import enter_pre_operational
 from tuner.archive.format import to_jsonable
 from tuner.cli.formatting import emit_json
@@ -51,6 +52,8 @@ def for_each_axis(
     as_json: bool,
     run_one: RunOne,
     show: Callable[[Any], None],
+    *,
+    quiet_after: bool = False,
 ) -> int:
     """Run a command on each axis of ``buses`` in turn; print and return the worst exit code.
 
@@ -65,6 +68,10 @@ def for_each_axis(
         The command on one axis: returns (exit code, result).
     show : callable
         Prints one axis's result for people.
+    quiet_after : bool
+        The command runs experiments: put each axis into NMT PRE-OPERATIONAL
+        after it (its PDOs stop) before the next axis starts. Read-only
+        commands leave the NMT state alone.
 
     Returns
     -------
@@ -92,9 +99,11 @@ def for_each_axis(
             except BusError:
                 raise  # no bus to send on
             except BaseException:
-                _quiet(bus)
+                if quiet_after:
+                    _quiet(bus)
                 raise
-            _quiet(bus)
+            if quiet_after:
+                _quiet(bus)
         except (Exception, KeyboardInterrupt) as exc:
             code = exit_code_for(exc)
             if code == 70 and ("--debug" in sys.argv or os.environ.get("SERVOTUNE_DEBUG")):
@@ -108,6 +117,9 @@ def for_each_axis(
                 stop_reason = "not run (interrupted)"
             elif isinstance(exc, BusError):
                 stop_reason = "not run (the bus failed)"
+            elif isinstance(exc, DriveStateUnknownError):
+                # Never two axes moving at once: one that may still be enabled stops the rest.
+                stop_reason = f"not run (node {bus.node} may still be enabled)"
             continue
         data = _as_dict(result)
         if "node" not in data:

@@ -104,4 +104,4 @@ def identify(
         ):
             return 0, run_identify(drive, run, identify_opts, progress)
 
-    return for_each_axis(bus, as_json, run_one, show_identify)
+    return for_each_axis(bus, as_json, run_one, show_identify, quiet_after=True)

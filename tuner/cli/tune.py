@@ -126,4 +126,4 @@ def tune(
             show_raise_gain(out.raise_gain)
         show_verify(out.verify)
 
-    return for_each_axis(bus, as_json, run_one, show)
+    return for_each_axis(bus, as_json, run_one, show, quiet_after=True)

@@ -184,4 +184,4 @@ def verify(
             result = run_verify(drive, run, ident, opts, identify_opts, progress)
             return close_with_verdict(run, result.passed), result
 
-    return for_each_axis(bus, as_json, run_one, show_verify)
+    return for_each_axis(bus, as_json, run_one, show_verify, quiet_after=True)
