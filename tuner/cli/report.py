@@ -1,4 +1,4 @@
-"""``servotune report RUN --out FILE.html [--png-dir DIR]``: plots of one run."""
+"""``servotune report RUN [RUN ...] --out FILE.html [--png-dir DIR]``: one run or several."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from tuner.cli.options import archive_option
 
 
 @click.command("report")
-@click.argument("run")
+@click.argument("runs", metavar="RUN...", nargs=-1, required=True)
 @click.option(
     "--out",
     "-o",
@@ -27,17 +27,19 @@ from tuner.cli.options import archive_option
     help="Also write each plot as a PNG into DIR.",
 )
 @archive_option
-def report(run: str, out: Path, png_dir: Path | None, archive: Path) -> int:
+def report(runs: tuple[str, ...], out: Path, png_dir: Path | None, archive: Path) -> int:
     """Bode plots (FRF, model, compensator, loop with margins) and step responses of RUN.
 
-    RUN is a file path, a run name, a unique prefix of one, or `latest`.
+    RUN is a file path, a run name, a unique prefix of one, or `latest`. The page
+    opens with the verdict and the numbers that matter. Several RUNs are overlaid
+    on shared axes (before/after a change, or several axes).
     Needs matplotlib (pip install 'servotune[plot]').
     """
     # Imported here: plotting pulls in scipy and matplotlib, which other commands do not need.
     from tuner.report import require_matplotlib, write_report
 
     require_matplotlib()  # before reading a long run
-    data = read_run(resolve_run(archive, run))
+    data = [read_run(resolve_run(archive, run)) for run in runs]
     written = write_report(data, out, png_dir)
     click.echo(
         f"wrote {written[0]}" + (f" and {len(written) - 1} PNGs" if len(written) > 1 else "")
