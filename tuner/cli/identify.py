@@ -7,10 +7,11 @@ from pathlib import Path
 
 import click
 
-from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.formatting import emit_json, emit_table, fmt, motion_plan, warn
 from tuner.cli.options import (
     archive_option,
     bus_options,
+    confirm_motion,
     csv_options,
     identify_options,
     json_option,
@@ -55,7 +56,7 @@ def show_identify(r: IdentifyResult) -> None:
         )
     emit_table(rows, "identify:")
     for w in r.warnings:
-        click.echo(f"warning: {w}", err=True)
+        warn(w)
 
 
 @click.command()
@@ -93,6 +94,7 @@ def identify(
             argv=sys.argv,
         )
     else:
+        confirm_motion(bus, motion_plan(identify_opts), "identify")
         with (
             Progress(not as_json) as progress,
             drive_run("identify", bus, archive, sys.argv) as (

@@ -3,7 +3,8 @@
 * ``@bus_options``: ``--interface --channel --bitrate --node --profile --sim
   --sim-plant`` as ``bus`` (:class:`~tuner.commissioning.options.BusOptions`). Values
   not given are left ``None`` so that python-can's own configuration (``~/.canrc``,
-  ``CAN_INTERFACE``, ``CAN_CHANNEL``) can fill them later.
+  ``CAN_INTERFACE``, ``CAN_CHANNEL``) can fill them later. ``--yes`` is kept in the
+  click context for :func:`confirm_motion` (commands that move the axis call it).
 * ``@identify_options()``: the excitation experiment and its safety windows as
   ``identify_opts`` (:class:`~tuner.commissioning.options.IdentifyOptions`);
   ``loop_options=True`` adds ``--loop-gain`` and ``--open-loop`` (``identify`` only).
@@ -22,7 +23,8 @@ The objects check their values (finite, in range) and raise
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -41,6 +43,7 @@ from tuner.commissioning.options import (
     VerifyOptions,
     safety_limits,
 )
+from tuner.errors import InputError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -115,8 +118,62 @@ def bus_options(func: F) -> F:
             metavar="FILE",
             help="Plant TOML file of the virtual drive (with --sim).",
         ),
+        click.option(
+            "--yes",
+            "-y",
+            "assume_yes",
+            is_flag=True,
+            help="Move the axis without asking first (needed when stdin is not a terminal).",
+        ),
     ]
-    return _group(func, options, _BUS_OPTION_NAMES, "bus", lambda v: BusOptions(**v))
+
+    def build(values: dict[str, Any]) -> BusOptions:
+        click.get_current_context().meta[_YES_KEY] = bool(values.pop("assume_yes"))
+        return BusOptions(**values)
+
+    return _group(func, options, (*_BUS_OPTION_NAMES, "assume_yes"), "bus", build)
+
+
+_YES_KEY = "servotune.assume_yes"
+#: The one line a motion command refuses with when it cannot ask and was not told --yes.
+NOT_CONFIRMED = (
+    "stdin is not a terminal, so servotune cannot ask before the axis moves: "
+    "pass --yes to move it without asking"
+)
+
+
+def confirm_motion(bus: BusOptions, plan: Sequence[tuple[str, str]], what: str) -> None:
+    """Show what is about to move on a real bus and ask; return only if it may go ahead.
+
+    Never asks with ``--sim`` (nothing real moves) or with ``--yes``. Called before
+    connecting, so a refusal leaves the drive untouched.
+
+    Parameters
+    ----------
+    bus : BusOptions
+        The bus the command runs on.
+    plan : sequence of (label, text)
+        What will happen (mode, speed, amplitude, duration, windows), in words.
+    what : str
+        The command, for the question (``identify``, ``verify``, ``tune``).
+
+    Raises
+    ------
+    InputError
+        stdin is not a terminal (cannot ask) and ``--yes`` was not given, or the
+        answer was no (exit 2: nothing was enabled).
+    """
+    ctx = click.get_current_context(silent=True)
+    if bus.sim or (ctx is not None and ctx.meta.get(_YES_KEY)):
+        return
+    if not sys.stdin.isatty():
+        raise InputError(NOT_CONFIRMED)
+    # Imported here: formatting pulls in the archive's JSON helpers.
+    from tuner.cli.formatting import emit_table
+
+    emit_table(plan, f"{what} will move the axis on node {bus.node}:", err=True)
+    if not click.confirm("Go ahead?", default=False, err=True):
+        raise InputError(f"{what} not confirmed: the axis did not move")
 
 
 def _band(value: str | None) -> tuple[float, float] | None:

@@ -10,10 +10,11 @@ from pathlib import Path
 import click
 
 from tuner.archive import RunWriter
-from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.formatting import emit_json, emit_table, fmt, motion_plan, warn
 from tuner.cli.options import (
     archive_option,
     bus_options,
+    confirm_motion,
     identify_options,
     json_option,
     verify_options,
@@ -80,18 +81,19 @@ def show_verify(r: VerifyResult) -> None:
     rows += [
         (
             "gain G",
-            f"{fmt(r.relative_gain, '.3g')} now (G = Kp / ((Jm + Jl) omega_p), "
-            "the paper's relative gain)",
+            f"{fmt(r.relative_gain, '.3g')} now (relative speed-loop gain "
+            "G = Kp / ((Jm + Jl) omega_p), the paper's)",
         ),
         (
             "max stable G",
             f"{fmt(r.max_stable_gain.compensated, '.3g')} compensated, "
-            f"{fmt(r.max_stable_gain.uncompensated, '.3g')} without (stability limit, "
-            "no margins)",
+            f"{fmt(r.max_stable_gain.uncompensated, '.3g')} without (the G at which the "
+            "loop becomes unstable: no margin left)",
         ),
         (
             "gain multiplier",
-            fmt(r.gain_multiplier, ".3g", "x present gains to the stability limit"),
+            fmt(r.gain_multiplier, ".3g", "")
+            + " (factor on the present Kp and Ki that reaches max stable G)",
         ),
         ("bandwidth", f"{fmt(r.bandwidth_hz, '.1f', 'Hz')} closed loop (-3 dB)"),
         (
@@ -123,7 +125,7 @@ def show_verify(r: VerifyResult) -> None:
             )
         )
     for w in r.warnings:
-        click.echo(f"warning: {w}", err=True)
+        warn(w)
     if r.passed:
         verdict = "PASSED" + (
             " (margins not measured taken from the model: --model-only)"
@@ -172,6 +174,7 @@ def verify(
     opts = replace(verify_opts, allow_none=allow_none)
     opts.check_window(identify_opts)
     ident = newest_identification(archive, bus.node, from_run)
+    confirm_motion(bus, motion_plan(identify_opts, opts, identifies=False), "verify")
     with (
         Progress(not as_json) as progress,
         drive_run("verify", bus, archive, sys.argv) as (
