@@ -39,13 +39,13 @@ def test_three_commands_then_status_after_a_restart(
     url, flash = remote
     sim = start_sim(url, NODE, flash)
     try:
-        ident = cli("identify", *bus_args(url), "--json")
+        ident = cli("identify", *bus_args(url), "--yes", "--json")
         assert ident.code == 0, ident.err
         assert ident.json()["resonance_hz"] == pytest.approx(157.65, rel=0.005)
         applied = cli("apply", *bus_args(url), "--compensator", "fir", "--store", "--json")
         assert applied.code == 0, applied.err
         assert applied.json()["stored"] is True
-        verified = cli("verify", *bus_args(url), "--json")
+        verified = cli("verify", *bus_args(url), "--yes", "--json")
         # The paper plant with the drive's gains and the default FIR passes.
         assert verified.code == 0, verified.out + verified.err
         v = verified.json()
@@ -81,6 +81,7 @@ def test_ctrl_c_during_identify_disables_the_drive_and_keeps_the_run(
                 "tuner",
                 "identify",
                 *bus_args(url),
+                "--yes",
                 "--duration",
                 "8",
                 "--archive",

@@ -38,6 +38,7 @@ def test_a_dead_bus_server_ends_host_and_drive_with_one_line(tmp_path: Path) -> 
                 str(NODE),
                 "--profile",
                 "virtual",
+                "--yes",
                 "--duration",
                 "20",
                 "--archive",

@@ -89,6 +89,7 @@ def test_tune_over_socketcan(sim_on_socketcan: str, tmp_path: Path) -> None:
     code = run(
         [
             "tune",
+            "--yes",
             "-i",
             "socketcan",
             "-c",

@@ -57,9 +57,9 @@ with open_drive(interface="socketcan", channel=sys.argv[1], node=1, profile="vir
 PY
 
 export SERVOTUNE_ARCHIVE="$runs"
-step identify servotune identify "${bus[@]}" --profile virtual --duration "${SERVOTUNE_E2E_DURATION_S:-8}"
+step identify servotune identify "${bus[@]}" --profile virtual --yes --duration "${SERVOTUNE_E2E_DURATION_S:-8}"
 step apply servotune apply "${bus[@]}" --profile virtual --store
-step verify servotune verify "${bus[@]}" --profile virtual
+step verify servotune verify "${bus[@]}" --profile virtual --yes
 step status servotune status "${bus[@]}" --profile virtual
 
 kill -INT "$sim_pid"

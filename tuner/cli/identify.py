@@ -95,13 +95,9 @@ def identify(
         )
     else:
         confirm_motion(bus, motion_plan(identify_opts), "identify")
-        with (
-            Progress(not as_json) as progress,
-            drive_run("identify", bus, archive, sys.argv) as (
-                drive,
-                run,
-            ),
-        ):
-            result = run_identify(drive, run, identify_opts, progress)
+        with Progress(not as_json) as progress:
+            progress.stage("connect")
+            with drive_run("identify", bus, archive, sys.argv) as (drive, run):
+                result = run_identify(drive, run, identify_opts, progress)
     emit_json(result) if as_json else show_identify(result)
     return 0

@@ -232,25 +232,21 @@ def tune(
         emit_json(planned) if as_json else show_dry_run(planned, plan)
         return 0
     confirm_motion(bus, plan, "tune")
-    with (
-        Progress(not as_json) as progress,
-        drive_run("tune", bus, archive, sys.argv) as (
-            drive,
-            run,
-        ),
-    ):
-        out = run_tune(
-            drive,
-            run,
-            identify_opts,
-            design,
-            verify_opts,
-            raise_gain=raise_gain,
-            keep_gains=keep_gains,
-            store=store,
-            progress=progress,
-        )
-        code = close_with_verdict(run, out.verify.passed)
+    with Progress(not as_json) as progress:
+        progress.stage("connect")
+        with drive_run("tune", bus, archive, sys.argv) as (drive, run):
+            out = run_tune(
+                drive,
+                run,
+                identify_opts,
+                design,
+                verify_opts,
+                raise_gain=raise_gain,
+                keep_gains=keep_gains,
+                store=store,
+                progress=progress,
+            )
+            code = close_with_verdict(run, out.verify.passed)
     if as_json:
         emit_json(out)
     else:

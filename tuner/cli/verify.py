@@ -175,14 +175,10 @@ def verify(
     opts.check_window(identify_opts)
     ident = newest_identification(archive, bus.node, from_run)
     confirm_motion(bus, motion_plan(identify_opts, opts, identifies=False), "verify")
-    with (
-        Progress(not as_json) as progress,
-        drive_run("verify", bus, archive, sys.argv) as (
-            drive,
-            run,
-        ),
-    ):
-        result = run_verify(drive, run, ident, opts, identify_opts, progress)
-        code = close_with_verdict(run, result.passed)
+    with Progress(not as_json) as progress:
+        progress.stage("connect")
+        with drive_run("verify", bus, archive, sys.argv) as (drive, run):
+            result = run_verify(drive, run, ident, opts, identify_opts, progress)
+            code = close_with_verdict(run, result.passed)
     emit_json(result) if as_json else show_verify(result)
     return code

@@ -45,7 +45,8 @@ from tuner.commissioning.results import Excitation, Gains, IdentifyResult, Ringd
 from tuner.design.loop import SpeedGains
 from tuner.errors import InputError
 
-#: Progress callback: (label, samples done, samples total).
+#: Progress callback: (label, samples done, samples total); total 0 starts a stage of
+#: unknown length (analysis, ring-down, design).
 Progress = Callable[[str, int, int], None]
 
 
@@ -172,6 +173,8 @@ def run_identify(
     finally:
         if restore:
             drive.write_many(restore)
+    if progress is not None:
+        progress("analysis", 0, 0)  # a stage of unknown length: the fits
     problem = analysis.capture_problem(
         capture,
         skip=n_settle,
@@ -199,6 +202,8 @@ def run_identify(
     ringdown, has_ringdown = found.ringdown, found.has_ringdown
     if not opts.open_loop and opts.excitation != "step":
         pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+        if progress is not None:
+            progress("ring-down", 0, 0)
         ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
         has_ringdown = True
     result = replace(

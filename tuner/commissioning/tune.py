@@ -45,6 +45,8 @@ def run_tune(
     )
     vopts.check_window(iopts)
     ident = run_identify(drive, run, iopts, progress)
+    if progress is not None:
+        progress("design, writes", 0, 0)
     applied = run_apply(drive, run, ident, design, store=store)
     raised = None
     if not keep_gains:
