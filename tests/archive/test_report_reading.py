@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.archive.factory import PAPER, write_tune_run
+from tests.archive.factory import PAPER, SAMPLE_PERIOD_S, frf_obj, write_tune_run
 from tuner.archive import RunWriter, read_run
 from tuner.cli import run
 from tuner.report import Frf, all_crossings, headlines, key_numbers, verdict
@@ -91,6 +91,39 @@ def test_a_failed_run_says_why_first_and_the_table_reads_like_the_drive(
     assert table["verify.gain_margin_db"] == "4.2 dB"
     assert table["apply.fir_delay_s"].endswith(" s")
     assert "True" not in page and "False" not in page
+
+
+def test_notes_say_where_a_curve_is_another_quantity_or_the_speed_quantum(
+    archive: Path, tmp_path: Path
+) -> None:
+    freq = np.geomspace(5.0, 450.0, 200)
+    plant = PAPER.motor_speed_tf(2j * np.pi * freq)
+    quantum = 0.15
+    t = np.arange(600) * SAMPLE_PERIOD_S
+    dip = np.where(t > 0.1, -1.2 * np.exp(-(t - 0.1) / 0.05), 0.0)
+    speed = 10.0 + quantum * np.round(dip / quantum)  # what a coarse encoder reports
+    with RunWriter.create(archive, "verify", 1, ["servotune", "verify"]) as writer:
+        writer.write_result(
+            "identify",
+            {
+                "frf": frf_obj(freq, plant / (1 + 0.5 * plant)),  # a closed-loop estimate
+                "closed_loop": True,
+                "model": {"jm": PAPER.jm, "jl": PAPER.jl, "ks": PAPER.ks, "kv": PAPER.kv},
+                "resonance_hz": PAPER.resonance_hz,
+            },
+        )
+        writer.write_result(
+            "verify",
+            {"passed": True, "speed_quantum_rad_s": quantum, "load_step": {"peak_deviation": 1.2}},
+        )
+        writer.write_capture(
+            "load_step", {"t_s": t, "speed_rad_s": speed}, SAMPLE_PERIOD_S, {"step_index": 100}
+        )
+    out = tmp_path / "notes.html"
+    assert run(["report", str(writer.path), "--out", str(out)]) == 0
+    page = " ".join(out.read_text(encoding="utf-8").split())
+    assert "the model is the plant alone, so its peak is higher" in page
+    assert "steps of 0.15 rad/s" in page and "dominated by that quantum" in page
 
 
 def test_headlines_carry_units_and_a_sentence_each(archive: Path) -> None:

@@ -192,6 +192,21 @@ def test_colour_on_a_terminal_only_and_never_with_no_color(
     assert code == 0 and "warning" in plain and "\x1b[33" not in plain
 
 
+def test_on_a_terminal_the_verdict_is_coloured_and_each_stage_drawn(
+    tune_run: tuple[Path, str, str],
+) -> None:
+    archive, _, _ = tune_run
+    code, screen = on_a_tty("verify", "--sim", "--allow-none", "--archive", str(archive))
+    assert code in (0, 1), screen
+    verdict = "\x1b[32m\x1b[1mPASSED" if code == 0 else "\x1b[31m\x1b[1mFAILED"
+    assert verdict in screen
+    text = ANSI.sub("", screen)
+    for stage in ("connect", "verify: open loop", "verify: speed step"):
+        assert re.search(rf"{re.escape(stage)} +done in \d+\.\d s", text), stage
+    assert re.search(r"verify: open loop +\[#*-*\] +\d+%  \d+\.\d s left", text)
+    assert "00:00:00" not in text
+
+
 def test_progress_names_the_stage_and_its_real_remaining_time() -> None:
     class Screen(io.StringIO):
         def isatty(self) -> bool:

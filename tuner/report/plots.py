@@ -158,7 +158,11 @@ def plot_identify(figure: type[Figure], identify: Mapping[str, Any]) -> Plot | N
             "damps the peak); the model is the plant alone, so its peak is higher: "
             "different quantities, not a misfit."
         )
-    fig.suptitle("Identification: frequency response (speed per torque)")
+    title = "Identification: frequency response (speed per torque)"
+    if closed and model is not None:
+        # Said on the figure too: a PNG is often looked at without the page.
+        title += "\nmeasured: closed-loop estimate; model: the plant alone (peaks differ)"
+    fig.suptitle(title, fontsize=10 if closed else None)
     return Plot("frf", "Identification: FRF, coherence and fitted model", _png(fig), caption)
 
 
@@ -436,7 +440,16 @@ def plot_capture(
     what = "pulse" if kind == "ringdown" else "step"
     axes[-1].set_xlabel(f"time from the {what}, ms" if event is not None else "time, ms")
     title = CAPTURE_TITLES.get(kind, "Time response")
-    fig.suptitle(f"{title} ({capture.name})")
+    quantum_note = next((n for n in notes if n.startswith("The motor speed moves")), None)
+    if quantum_note is not None:
+        quantum = number(verify, "speed_quantum_rad_s")
+        fig.suptitle(
+            f"{title} ({capture.name})\nspeed measured in steps of {quantum:.3g} rad/s: "
+            "the trace shows that quantum",
+            fontsize=10,
+        )
+    else:
+        fig.suptitle(f"{title} ({capture.name})")
     return Plot(f"capture-{capture.name}", f"{title}: {capture.name}", _png(fig), " ".join(notes))
 
 
