@@ -235,3 +235,28 @@ def test_progress_names_the_stage_and_its_real_remaining_time() -> None:
     quiet = Progress(True, stream=io.StringIO())  # not a terminal: nothing drawn
     quiet("identify", 10, 100)
     assert quiet.lines == []
+
+
+def test_report_completes_run_names_without_loading_the_maths(
+    tune_run: tuple[Path, str, str],
+) -> None:
+    archive, name, _ = tune_run
+    probe = (
+        "import atexit, sys; "
+        "atexit.register(lambda: print('scipy loaded' if 'scipy' in sys.modules else "
+        "'scipy not loaded', file=sys.stderr)); "
+        "from tuner.cli import main; main()"
+    )
+    env = {
+        **os.environ,
+        "_SERVOTUNE_COMPLETE": "bash_complete",
+        "COMP_WORDS": f"servotune report {name[:8]}",
+        "COMP_CWORD": "2",
+        "SERVOTUNE_ARCHIVE": str(archive),
+    }
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=60
+    )
+    assert f"plain,{name}" in done.stdout.splitlines(), done.stdout + done.stderr
+    assert "plain,latest" not in done.stdout  # does not start with the prefix typed
+    assert done.stderr.strip() == "scipy not loaded"

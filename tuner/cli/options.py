@@ -23,6 +23,7 @@ The objects check their values (finite, in range) and raise
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -30,7 +31,7 @@ from typing import Any, TypeVar
 
 import click
 
-from tuner.archive.format import ARCHIVE_ENVVAR, DEFAULT_ARCHIVE_DIR
+from tuner.archive.format import ARCHIVE_ENVVAR, DEFAULT_ARCHIVE_DIR, SUFFIX
 from tuner.commissioning.options import (
     COMPENSATOR_MODES,
     DEFAULT_ALLOWANCE,
@@ -454,6 +455,25 @@ def json_option(func: F) -> F:
     return click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")(
         func
     )
+
+
+def complete_run_names(
+    ctx: click.Context, param: click.Parameter, incomplete: str
+) -> list[click.shell_completion.CompletionItem]:
+    """Shell completion of a RUN argument: ``latest`` and the archive's run names.
+
+    Lists the archive directory only (no run file is opened), so it answers at once.
+    """
+    from click.shell_completion import CompletionItem
+
+    archive = Path(
+        ctx.params.get("archive") or os.environ.get(ARCHIVE_ENVVAR) or DEFAULT_ARCHIVE_DIR
+    )
+    try:
+        names = sorted(p.name[: -len(SUFFIX)] for p in archive.glob(f"*{SUFFIX}"))
+    except OSError:
+        names = []
+    return [CompletionItem(n) for n in ["latest", *names] if n.startswith(incomplete)]
 
 
 def archive_option(func: F) -> F:

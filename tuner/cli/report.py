@@ -7,11 +7,13 @@ from pathlib import Path
 import click
 
 from tuner.archive import read_run, resolve_run
-from tuner.cli.options import archive_option
+from tuner.cli.options import archive_option, complete_run_names
 
 
 @click.command("report")
-@click.argument("runs", metavar="RUN...", nargs=-1, required=True)
+@click.argument(
+    "runs", metavar="RUN...", nargs=-1, required=True, shell_complete=complete_run_names
+)
 @click.option(
     "--out",
     "-o",
