@@ -149,9 +149,9 @@ def test_several_runs_are_overlaid_on_one_page(archive: Path, tmp_path: Path) ->
         assert page.count(read_run(path).name) >= 2  # its banner and its table
     assert page.count('id="verdict"') == 2
     assert sorted(p.name for p in pngs.iterdir()) == [
-        "overlay-overlay-frf.png",
-        "overlay-overlay-open_loop.png",
-        "overlay-overlay-step.png",
+        "overlay-frf.png",
+        "overlay-loop.png",
+        "overlay-step.png",
     ]
 
 

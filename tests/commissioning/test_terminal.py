@@ -172,7 +172,7 @@ def test_on_a_terminal_the_plan_is_shown_and_no_stops_it(tmp_path: Path) -> None
     )  # fmt: skip
     text = " ".join(ANSI.sub("", screen).split())
     assert code == 2, screen
-    assert "identify will move the axis on node 1:" in text
+    assert "identify will move the axis of node 1 on virtual no-drive-here:" in text
     assert "mode velocity control at 5 rad/s with prbs torque added" in text
     assert "amplitude 0.2 N m" in text and "duration 4 s of excitation" in text
     assert "windows torque demand <= 30 % of rated, speed <= 60 rad/s" in text

@@ -1,7 +1,8 @@
 """Printing results: one JSON object for scripts, or aligned text for people.
 
 Text fits the terminal (``shutil.get_terminal_size``, which honours ``COLUMNS``):
-values wrap at word boundaries under their column. Verdicts and warnings are
+values wrap at word boundaries under their column. Piped output without ``COLUMNS``
+is not wrapped: one line a row, for grep and scripts. Verdicts and warnings are
 coloured on a terminal; colour is off when the stream is piped or ``NO_COLOR`` is set.
 """
 
@@ -11,6 +12,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import textwrap
 from collections.abc import Iterable
 from typing import Any
@@ -29,6 +31,18 @@ _MIN_VALUE_COLUMNS = 30
 def terminal_columns() -> int:
     """Columns of the terminal (``COLUMNS`` wins), at least 40."""
     return max(40, shutil.get_terminal_size((FALLBACK_COLUMNS, 24)).columns)
+
+
+def wrap_columns(err: bool = False) -> int | None:
+    """Width to wrap a stream's text to: the terminal's, ``COLUMNS`` when piped, else none."""
+    stream = sys.stderr if err else sys.stdout
+    try:
+        tty = stream.isatty()
+    except (AttributeError, ValueError):
+        tty = False
+    if tty or os.environ.get("COLUMNS"):
+        return terminal_columns()
+    return None
 
 
 def colour_enabled() -> bool | None:
@@ -53,9 +67,10 @@ def echo(text: str = "", err: bool = False) -> None:
 
 def warn(message: str) -> None:
     """Print ``warning: message`` on stderr, wrapped to the terminal, ``warning`` in yellow."""
+    columns = wrap_columns(err=True)
     lines = textwrap.wrap(
         f"warning: {message}",
-        width=terminal_columns(),
+        width=columns if columns is not None else 1 << 30,
         subsequent_indent="  ",
         break_long_words=False,
         break_on_hyphens=False,
@@ -73,14 +88,17 @@ def emit_json(obj: Any) -> None:
     click.echo(json.dumps(to_jsonable(obj), indent=2, sort_keys=False))
 
 
-def table_lines(rows: Iterable[tuple[str, Any]], columns: int) -> list[str]:
+def table_lines(rows: Iterable[tuple[str, Any]], columns: int | None) -> list[str]:
     """``label  value`` rows laid out in ``columns``: values wrapped at word boundaries.
 
     A value's continuation lines start under the value column; when the labels
     leave less than :data:`_MIN_VALUE_COLUMNS`, values go on their own lines below
-    their label, indented. No line is longer than ``columns`` unless one word is.
+    their label, indented. No line is longer than ``columns`` unless one word is;
+    ``columns`` ``None`` wraps nothing.
     """
     rows = list(rows)
+    if columns is None:
+        columns = 1 << 30
     width = max((len(label) for label, _ in rows), default=0)
     indent = 2 + width + 2
     beside = columns - indent >= _MIN_VALUE_COLUMNS
@@ -122,7 +140,7 @@ def emit_table(
         for label, value in rows
         if str(value).startswith(("PASSED", "FAILED", "UNSTABLE"))
     }
-    for line in table_lines(rows, terminal_columns()):
+    for line in table_lines(rows, wrap_columns(err)):
         prefix = next((p for p in verdicts if line.startswith(p)), None)
         echo(line if prefix is None else prefix + styled(line[len(prefix) :]), err=err)
 

@@ -164,15 +164,22 @@ def confirm_motion(bus: BusOptions, plan: Sequence[tuple[str, str]], what: str) 
         stdin is not a terminal (cannot ask) and ``--yes`` was not given, or the
         answer was no (exit 2: nothing was enabled).
     """
+    if bus.sim:
+        return
+    # A bus that is not there is a bus error (exit 3), asked or not.
+    from drivers.bus import resolve_bus_config
+
+    config = resolve_bus_config(bus.interface, bus.channel, bus.bitrate)
     ctx = click.get_current_context(silent=True)
-    if bus.sim or (ctx is not None and ctx.meta.get(_YES_KEY)):
+    if ctx is not None and ctx.meta.get(_YES_KEY):
         return
     if not sys.stdin.isatty():
         raise InputError(NOT_CONFIRMED)
     # Imported here: formatting pulls in the archive's JSON helpers.
     from tuner.cli.formatting import emit_table
 
-    emit_table(plan, f"{what} will move the axis on node {bus.node}:", err=True)
+    where = f"{config['interface']} {config.get('channel') or ''}".rstrip()
+    emit_table(plan, f"{what} will move the axis of node {bus.node} on {where}:", err=True)
     if not click.confirm("Go ahead?", default=False, err=True):
         raise InputError(f"{what} not confirmed: the axis did not move")
 

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from tuner.archive.reader import Run
-from tuner.report.data import figure_class, frf_from, number
+from tuner.report.data import figure_class, frf_from, model_frf, number
 from tuner.report.plots import Plot, _bode_axes, _event_index, _png, _time_axis
 
 _FIG_SIZE_IN = (8.0, 6.0)
@@ -27,9 +27,15 @@ def overlay_plots(runs: Sequence[Run]) -> list[Plot]:
     """
     figure = figure_class()
     plots: list[Plot] = []
-    for kind, key, title, what in (
-        ("identify", "frf", "Identified frequency responses", "speed per torque, (rad/s)/(N m)"),
-        ("verify", "open_loop", "Measured open loops", "loop gain with the compensator"),
+    for kind, key, name, title, what in (
+        (
+            "identify",
+            "frf",
+            "frf",
+            "Identified frequency responses",
+            "speed per torque, (rad/s)/(N m)",
+        ),
+        ("verify", "open_loop", "loop", "Measured open loops", "loop gain with the compensator"),
     ):
         curves = [(r, frf_from(r.results.get(kind, {}).get(key))) for r in runs]
         shown = [(r, f) for r, f in curves if f is not None]
@@ -40,7 +46,14 @@ def overlay_plots(runs: Sequence[Run]) -> list[Plot]:
         for i, (run, frf) in enumerate(shown):
             colour = f"C{i % 10}"
             mag_ax.plot(frf.freq_hz, frf.magnitude_db, "-", lw=1.0, color=colour, label=_label(run))
-            ph_ax.plot(frf.freq_hz, frf.phase_deg, "-", lw=1.0, color=colour)
+            # Each run's measured phase beside its own model: no 360 deg slips from noise.
+            result = run.results.get(kind, {})
+            model = (
+                model_frf(result, frf.freq_hz)
+                if kind == "identify"
+                else frf_from(result.get("model_open_loop"))
+            )
+            ph_ax.plot(frf.freq_hz, frf.phase_near(model), "-", lw=1.0, color=colour)
             res = number(run.results.get("identify", {}), "resonance_hz")
             if res is not None:
                 for ax in (mag_ax, ph_ax):
@@ -50,7 +63,7 @@ def overlay_plots(runs: Sequence[Run]) -> list[Plot]:
         mag_ax.legend(loc="lower left", fontsize=8)
         fig.suptitle(f"{title}: {len(shown)} runs overlaid")
         caption = f"{what}; one colour per run, dashed lines at each run's identified resonance."
-        plots.append(Plot(f"overlay-{key}", title, _png(fig), caption))
+        plots.append(Plot(name, title, _png(fig), caption))
     steps = [(r, r.captures.get("step")) for r in runs]
     shown_steps = [(r, c) for r, c in steps if c is not None and "speed_rad_s" in c.signals]
     if shown_steps:
@@ -71,7 +84,7 @@ def overlay_plots(runs: Sequence[Run]) -> list[Plot]:
         fig.suptitle(f"Speed steps: {len(shown_steps)} runs overlaid")
         plots.append(
             Plot(
-                "overlay-step",
+                "step",
                 "Speed steps",
                 _png(fig),
                 "Motor speed after the same reference step.",
