@@ -101,7 +101,7 @@ def test_scan_finds_the_three_drives_in_well_under_a_few_seconds(
 def test_tune_three_axes_one_after_another_then_params_round_trip(
     bus_url: str, cli: CliRunner, archive: Path, tmp_path: Path
 ) -> None:
-    tuned = cli("tune", *remote(bus_url, *NODES), "--duration", "2", "--json")
+    tuned = cli("tune", *remote(bus_url, *NODES), "--duration", "2", "--yes", "--json")
     assert tuned.code in (0, 1), tuned.err
     results = tuned.json()
     assert [r["node"] for r in results] == list(NODES)

@@ -88,7 +88,7 @@ def test_three_families_on_one_bus_without_profiles(
     try:
         before = {n: {g: probe.raw(n, f, g) for g in GAINS} for n, f in FAMILIES.items()}
 
-        tuned = cli("tune", *bus(bus_url, *FAMILIES), "--json")
+        tuned = cli("tune", *bus(bus_url, *FAMILIES), "--yes", "--json")
         assert tuned.code == 0, tuned.out + tuned.err
         results = {r["node"]: r for r in tuned.json()}
         assert sorted(results) == list(FAMILIES)
@@ -124,7 +124,9 @@ def test_three_families_on_one_bus_without_profiles(
         out = cli("params", "save", str(saved), *bus(bus_url, 2))
         assert out.code == 0, out.err
         wrong = cli("params", "load", str(saved), *bus(bus_url, 3))
-        assert wrong.code == 2 and "another drive" in wrong.err.lower() or wrong.code == 2, wrong.err
+        assert (wrong.code == 2 and "another drive" in wrong.err.lower()) or wrong.code == 2, (
+            wrong.err
+        )
 
         reverted = cli("apply", "--revert", *bus(bus_url, *FAMILIES))
         assert reverted.code == 0, reverted.err

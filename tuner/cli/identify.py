@@ -8,10 +8,11 @@ from pathlib import Path
 import click
 
 from tuner.cli.axes import for_each_axis, single_axis
-from tuner.cli.formatting import emit_json, emit_table, fmt
+from tuner.cli.formatting import emit_json, emit_table, fmt, motion_plan, warn
 from tuner.cli.options import (
     archive_option,
     bus_options,
+    confirm_motion,
     csv_options,
     identify_options,
     result_json_options,
@@ -58,7 +59,7 @@ def show_identify(r: IdentifyResult) -> None:
         rows.append(("experiment", r.experiment))
     emit_table(rows, "identify:")
     for w in r.warnings:
-        click.echo(f"warning: {w}", err=True)
+        warn(w)
 
 
 @click.command()
@@ -99,11 +100,12 @@ def identify(
         emit_json(result, as_json) if as_json else show_identify(result)
         return 0
 
+    confirm_motion(bus[0], motion_plan(identify_opts), "identify")
+
     def run_one(axis: BusOptions) -> tuple[int, IdentifyResult]:
-        with (
-            Progress(not as_json) as progress,
-            drive_run("identify", axis, archive, sys.argv) as (drive, run),
-        ):
-            return 0, run_identify(drive, run, identify_opts, progress)
+        with Progress(not as_json) as progress:
+            progress.stage("connect")
+            with drive_run("identify", axis, archive, sys.argv) as (drive, run):
+                return 0, run_identify(drive, run, identify_opts, progress)
 
     return for_each_axis(bus, as_json, run_one, show_identify, quiet_after=True)

@@ -5,7 +5,8 @@
   :class:`~tuner.commissioning.options.BusOptions`, one per ``--node`` id (``--node
   1,2,3`` names several axes; :mod:`tuner.cli.axes` runs a command on each). Values
   not given are left ``None`` so that python-can's own configuration (``~/.canrc``,
-  ``CAN_INTERFACE``, ``CAN_CHANNEL``) can fill them later.
+  ``CAN_INTERFACE``, ``CAN_CHANNEL``) can fill them later. ``--yes`` is kept in the
+  click context for :func:`confirm_motion` (commands that move the axis call it).
 * ``@identify_options()``: the excitation experiment and its safety windows as
   ``identify_opts`` (:class:`~tuner.commissioning.options.IdentifyOptions`);
   ``loop_options=True`` adds ``--loop-gain`` and ``--open-loop`` (``identify`` only).
@@ -26,7 +27,9 @@ The objects check their values (finite, in range) and raise
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+import os
+import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -45,6 +48,7 @@ from tuner.commissioning.options import (
     VerifyOptions,
     safety_limits,
 )
+from tuner.errors import InputError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -168,8 +172,69 @@ def bus_options(func: F) -> F:
             help="With --sim: the virtual drive emulates a shipped drive family "
             "(ingenia-everest, maxon-epos4, nanotec-c5e).",
         ),
+        click.option(
+            "--yes",
+            "-y",
+            "assume_yes",
+            is_flag=True,
+            help="Move the axis without asking first (needed when stdin is not a terminal).",
+        ),
     ]
-    return _group(func, options, _BUS_OPTION_NAMES, "bus", _bus_options_per_node)
+
+    def build(values: dict[str, Any]) -> list[BusOptions]:
+        click.get_current_context().meta[_YES_KEY] = bool(values.pop("assume_yes"))
+        return _bus_options_per_node(values)
+
+    return _group(func, options, (*_BUS_OPTION_NAMES, "assume_yes"), "bus", build)
+
+
+_YES_KEY = "servotune.assume_yes"
+#: The one line a motion command refuses with when it cannot ask and was not told --yes.
+NOT_CONFIRMED = (
+    "stdin is not a terminal, so servotune cannot ask before the axis moves: "
+    "pass --yes to move it without asking"
+)
+
+
+def confirm_motion(bus: BusOptions, plan: Sequence[tuple[str, str]], what: str) -> None:
+    """Show what is about to move on a real bus and ask; return only if it may go ahead.
+
+    Never asks with ``--sim`` (nothing real moves) or with ``--yes``. Called before
+    connecting, so a refusal leaves the drive untouched.
+
+    Parameters
+    ----------
+    bus : BusOptions
+        The bus the command runs on.
+    plan : sequence of (label, text)
+        What will happen (mode, speed, amplitude, duration, windows), in words.
+    what : str
+        The command, for the question (``identify``, ``verify``, ``tune``).
+
+    Raises
+    ------
+    InputError
+        stdin is not a terminal (cannot ask) and ``--yes`` was not given, or the
+        answer was no (exit 2: nothing was enabled).
+    """
+    if bus.sim:
+        return
+    # A bus that is not there is a bus error (exit 3), asked or not.
+    from drivers.bus import resolve_bus_config
+
+    config = resolve_bus_config(bus.interface, bus.channel, bus.bitrate)
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None and ctx.meta.get(_YES_KEY):
+        return
+    if not sys.stdin.isatty():
+        raise InputError(NOT_CONFIRMED)
+    # Imported here: formatting pulls in the archive's JSON helpers.
+    from tuner.cli.formatting import emit_table
+
+    where = f"{config['interface']} {config.get('channel') or ''}".rstrip()
+    emit_table(plan, f"{what} will move the axis of node {bus.node} on {where}:", err=True)
+    if not click.confirm("Go ahead?", default=False, err=True):
+        raise InputError(f"{what} not confirmed: the axis did not move")
 
 
 def _band(value: str | None) -> tuple[float, float] | None:
@@ -497,7 +562,6 @@ def complete_run_names(
     answers at once; the archive is ``--archive`` when it came before the argument,
     else ``SERVOTUNE_ARCHIVE`` or the default.
     """
-    import os
 
     from click.shell_completion import CompletionItem
 

@@ -11,10 +11,11 @@ import click
 
 from tuner.archive import RunWriter
 from tuner.cli.axes import for_each_axis, single_axis
-from tuner.cli.formatting import emit_table, fmt
+from tuner.cli.formatting import emit_table, fmt, motion_plan, warn
 from tuner.cli.options import (
     archive_option,
     bus_options,
+    confirm_motion,
     identify_options,
     result_json_options,
     verify_options,
@@ -81,18 +82,19 @@ def show_verify(r: VerifyResult) -> None:
     rows += [
         (
             "gain G",
-            f"{fmt(r.relative_gain, '.3g')} now (G = Kp / ((Jm + Jl) omega_p), "
-            "the paper's relative gain)",
+            f"{fmt(r.relative_gain, '.3g')} now (relative speed-loop gain "
+            "G = Kp / ((Jm + Jl) omega_p), the paper's)",
         ),
         (
             "max stable G",
             f"{fmt(r.max_stable_gain.compensated, '.3g')} compensated, "
-            f"{fmt(r.max_stable_gain.uncompensated, '.3g')} without (stability limit, "
-            "no margins)",
+            f"{fmt(r.max_stable_gain.uncompensated, '.3g')} without (the G at which the "
+            "loop becomes unstable: no margin left)",
         ),
         (
             "gain multiplier",
-            fmt(r.gain_multiplier, ".3g", "x present gains to the stability limit"),
+            fmt(r.gain_multiplier, ".3g", "")
+            + " (factor on the present Kp and Ki that reaches max stable G)",
         ),
         ("bandwidth", f"{fmt(r.bandwidth_hz, '.1f', 'Hz')} closed loop (-3 dB)"),
         (
@@ -124,7 +126,7 @@ def show_verify(r: VerifyResult) -> None:
             )
         )
     for w in r.warnings:
-        click.echo(f"warning: {w}", err=True)
+        warn(w)
     if r.passed:
         verdict = "PASSED" + (
             " (margins not measured taken from the model: --model-only)"
@@ -174,14 +176,14 @@ def verify(
     opts.check_window(identify_opts)
     if from_run is not None:
         single_axis(bus, "verify --from")
+    confirm_motion(bus[0], motion_plan(identify_opts, opts, identifies=False), "verify")
 
     def run_one(axis: BusOptions) -> tuple[int, VerifyResult]:
         ident = newest_identification(archive, axis.node, from_run)
-        with (
-            Progress(not as_json) as progress,
-            drive_run("verify", axis, archive, sys.argv) as (drive, run),
-        ):
-            result = run_verify(drive, run, ident, opts, identify_opts, progress)
-            return close_with_verdict(run, result.passed), result
+        with Progress(not as_json) as progress:
+            progress.stage("connect")
+            with drive_run("verify", axis, archive, sys.argv) as (drive, run):
+                result = run_verify(drive, run, ident, opts, identify_opts, progress)
+                return close_with_verdict(run, result.passed), result
 
     return for_each_axis(bus, as_json, run_one, show_verify, quiet_after=True)
