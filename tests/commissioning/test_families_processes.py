@@ -118,7 +118,11 @@ def test_three_families_on_one_bus_without_profiles(
 
         status = cli("status", *bus(bus_url, *FAMILIES), "--json", with_archive=False)
         assert status.code == 0, status.err
-        assert {s["node"]: s["identity"]["profile"] for s in status.json()} == FAMILIES
+        states = {s["node"]: s for s in status.json()}
+        assert {n: s["profile"] for n, s in states.items()} == FAMILIES
+        shown = states[1]["torque_filter"]
+        for stage, held in zip(stages, shown, strict=True):
+            assert held["type"] == stage["type"]
 
         saved = tmp_path / "epos4.toml"
         out = cli("params", "save", str(saved), *bus(bus_url, 2))

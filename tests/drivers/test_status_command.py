@@ -32,7 +32,7 @@ def test_status_generic_profile_says_it_has_no_compensator(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     assert run(["status", "--sim", "--profile", "generic-cia402"]) == 0
-    assert "has no compensator objects" in capsys.readouterr().out
+    assert "has no torque-reference filter" in capsys.readouterr().out
 
 
 def test_status_errors_exit_codes(

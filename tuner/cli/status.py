@@ -33,6 +33,26 @@ def _optional(drive: Drive, names: tuple[str, ...]) -> dict[str, float | None]:
     return out
 
 
+def _torque_filter(drive: Drive) -> list[dict[str, Any]]:
+    """A biquad drive's stages as it holds them (type by name), ``[]`` for other drives."""
+    spec = drive.profile.torque_filter
+    if spec is None or spec.kind != "biquad":
+        return []
+    stages = []
+    for stage in spec.stages:
+        values = _optional(drive, (stage.type, stage.frequency_hz, stage.q, stage.gain_db))
+        code = values[stage.type]
+        stages.append(
+            {
+                "type": None if code is None else stage.type_name(round(code)) or str(code),
+                "frequency_hz": values[stage.frequency_hz],
+                "q": values[stage.q],
+                "gain_db": values[stage.gain_db],
+            }
+        )
+    return stages
+
+
 def collect_status(drive: Drive) -> dict[str, Any]:
     """Everything ``status`` shows, as one JSON-ready dict."""
     error_code = int(drive.read_raw("error_code"))
@@ -56,6 +76,7 @@ def collect_status(drive: Drive) -> dict[str, Any]:
         },
         "settings": _optional(drive, _SETTINGS),
         "compensator": _optional(drive, COMPENSATOR_PARAMETERS),
+        "torque_filter": _torque_filter(drive),
         "error_code": error_code,
         "error": emcy_text(error_code) if error_code else None,
         "faults": [f.to_dict() for f in drive.faults],
@@ -127,8 +148,19 @@ def _print(status: dict[str, Any]) -> None:
         rows = [("type", "-" if kind is None else _COMPENSATORS.get(int(kind), str(kind)))]
         rows += [(k, fmt(v, ".6g", units.get(k, ""))) for k, v in comp.items()]
         emit_table(rows, title="compensator")
+    elif status["torque_filter"]:
+        rows = []
+        for i, st in enumerate(status["torque_filter"], start=1):
+            text = str(st["type"])
+            if st["type"] not in ("off", None):
+                text += (
+                    f" {fmt(st['frequency_hz'], '.6g', 'Hz')}, Q {fmt(st['q'], '.4g')}, "
+                    f"{fmt(st['gain_db'], '.4g', 'dB')}"
+                )
+            rows.append((f"biquad {i}", text))
+        emit_table(rows, title="torque-reference filter")
     else:
-        click.echo(f"compensator\n  (profile {status['profile']} has no compensator objects)")
+        click.echo(f"compensator\n  (profile {status['profile']} has no torque-reference filter)")
     faults = status["faults"]
     rows = [("error code", status["error"] or "none")]
     rows += [("EMCY", f["text"]) for f in faults]

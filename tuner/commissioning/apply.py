@@ -6,7 +6,6 @@ Every write is backed up into the run, read back, and restored on any failure.
 from __future__ import annotations
 
 import math
-import re
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -20,9 +19,11 @@ from tuner.archive.reader import is_complete
 from tuner.commissioning import analysis
 from tuner.commissioning.drive_state import (
     active_compensator,
+    biquad_ordered_writes,
     compensator_writes,
     drive_filters,
     integral_after_kp,
+    is_biquad_name,
     loop_structure,
     ordered_writes,
     present_gains,
@@ -74,41 +75,9 @@ def biquad_names(spec: BiquadFilterSpec) -> list[str]:
     return [biquad_parameter_name(i, f) for i in range(1, spec.n_stages + 1) for f in BIQUAD_FIELDS]
 
 
-_BIQUAD_NAME = re.compile(r"^(filter\d+)_(type|frequency_hz|q|gain_db)$")
-
-
-def _is_biquad_name(name: str) -> bool:
-    return _BIQUAD_NAME.match(name) is not None
-
-
 def filter_snapshot(drive: Drive, names: list[str]) -> dict[str, float]:
     """The values of those biquad parameters the drive's profile has."""
     return drive.read_many([n for n in names if drive.has(n)])
-
-
-def biquad_ordered_writes(
-    values: dict[str, float], present: dict[str, float]
-) -> list[tuple[str, float]]:
-    """Bus order for biquad stages: per stage, type off, frequency, Q, gain, type last.
-
-    Any parametric setting is a stable filter, but a half-written stage is a filter
-    nobody designed: the stage is off while its fields change. A stage that is off
-    now and stays off is not written.
-    """
-    out: list[tuple[str, float]] = []
-    stages = sorted({m.group(1) for n in values if (m := _BIQUAD_NAME.match(n))})
-    for stage in stages:
-        prefix = f"{stage}_"
-        tname = prefix + "type"
-        fields_ = [(n, float(v)) for n, v in values.items() if n.startswith(prefix) and n != tname]
-        final = values.get(tname)
-        now = present.get(tname)
-        if fields_ and now != 0.0:
-            out.append((tname, 0.0))
-        out += fields_
-        if final is not None and not (final == 0.0 and (now == 0.0 or fields_)):
-            out.append((tname, float(final)))
-    return out
 
 
 def drive_compensator(
@@ -270,7 +239,7 @@ def run_apply(
     run.write_parameters("backup", backup, durable=True)  # on disk before the drive changes
     # The bus order: stage off, coefficients, stage on last (see ordered_writes).
     order = integral_after_kp(
-        drive, ordered_writes({n: v for n, v in wanted.items() if not _is_biquad_name(n)}, backup)
+        drive, ordered_writes({n: v for n, v in wanted.items() if not is_biquad_name(n)}, backup)
     )
     order += biquad_ordered_writes(wanted, backup)
     writes = []
@@ -400,18 +369,18 @@ def run_revert(drive: Drive, run: RunWriter, apply_run: Any) -> RevertResult:
     names = ApplyResult.written_names_of(apply_result) or [
         n
         for n in backup
-        if n in COMPENSATOR_PARAMETERS or n in ("speed_kp", "speed_ki") or _is_biquad_name(n)
+        if n in COMPENSATOR_PARAMETERS or n in ("speed_kp", "speed_ki") or is_biquad_name(n)
     ]
     # A tune run's gain step changed the gains after the backup: restore them too.
     gain_names = RaiseGainResult.written_names_of(apply_run.results.get("raise_gain", {}))
     names += [n for n in gain_names if n not in names]
-    filter_names = [n for n in dict.fromkeys(names) if _is_biquad_name(n)]
+    filter_names = [n for n in dict.fromkeys(names) if is_biquad_name(n)]
     before = snapshot(drive)
     before.update(filter_snapshot(drive, filter_names))
     run.write_parameters("before", before, durable=True)
     # The same safe order as apply; a failure restores what was there before the revert.
     wanted = {n: backup[n] for n in dict.fromkeys(names) if n in backup}
-    pairs = ordered_writes({n: v for n, v in wanted.items() if not _is_biquad_name(n)}, before)
+    pairs = ordered_writes({n: v for n, v in wanted.items() if not is_biquad_name(n)}, before)
     pairs += biquad_ordered_writes(wanted, before)
     write_with_restore(drive, pairs, before)
     after = snapshot(drive)

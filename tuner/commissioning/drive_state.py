@@ -8,6 +8,7 @@ reads the virtual drive's plant.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Literal
 
@@ -245,6 +246,39 @@ def ordered_writes(
         out += coeffs
     if ctype is not None and not (switched_off and float(ctype) == off):
         out.append(("compensator_type", float(ctype)))
+    return out
+
+
+_BIQUAD_NAME = re.compile(r"^(filter\d+)_(type|frequency_hz|q|gain_db)$")
+
+
+def is_biquad_name(name: str) -> bool:
+    """True for a biquad stage field's logical name (``filter1_q``)."""
+    return _BIQUAD_NAME.match(name) is not None
+
+
+def biquad_ordered_writes(
+    values: dict[str, float], present: dict[str, float]
+) -> list[tuple[str, float]]:
+    """Bus order for biquad stages: per stage, type off, frequency, Q, gain, type last.
+
+    Any parametric setting is a stable filter, but a half-written stage is a filter
+    nobody designed: the stage is off while its fields change. A stage that is off
+    now and stays off is not written.
+    """
+    out: list[tuple[str, float]] = []
+    stages = sorted({m.group(1) for n in values if (m := _BIQUAD_NAME.match(n))})
+    for stage in stages:
+        prefix = f"{stage}_"
+        tname = prefix + "type"
+        fields_ = [(n, float(v)) for n, v in values.items() if n.startswith(prefix) and n != tname]
+        final = values.get(tname)
+        now = present.get(tname)
+        if fields_ and now != 0.0:
+            out.append((tname, 0.0))
+        out += fields_
+        if final is not None and not (final == 0.0 and (now == 0.0 or fields_)):
+            out.append((tname, float(final)))
     return out
 
 

@@ -38,7 +38,13 @@ from drivers.cia402 import Drive
 from drivers.errors import ProfileError
 from drivers.profile import STANDARD_PARAMETERS, Profile
 from tuner.archive import RunWriter
-from tuner.commissioning.drive_state import ordered_writes, write_with_restore
+from tuner.commissioning.drive_state import (
+    biquad_ordered_writes,
+    integral_after_kp,
+    is_biquad_name,
+    ordered_writes,
+    write_with_restore,
+)
 from tuner.commissioning.results import Record
 from tuner.errors import InputError
 
@@ -238,11 +244,10 @@ def check_family(params: ParamsFile, drive: Drive, where: str) -> None:
         if read_only:
             what.append(f"not tuning objects: {', '.join(read_only)}")
         raise InputError(f"{where}: {'; '.join(what)}: nothing written")
-    for name, value in params.parameters.items():
-        try:  # range and data type, before the first write
-            profile.parameter(name).to_raw(value, drive.rated_torque_nm)
-        except ProfileError as exc:
-            raise InputError(f"{where}: {exc}: nothing written") from None
+    try:  # range and data type in the drive's units, before the first write
+        drive.held_values(dict(params.parameters))
+    except ProfileError as exc:
+        raise InputError(f"{where}: {exc}: nothing written") from None
 
 
 def load_params(
@@ -273,8 +278,12 @@ def load_params(
     values = dict(params.parameters)
     backup = {name: float(v) for name, v in drive.read_many(tuning_names(drive.profile)).items()}
     run.write_parameters("backup", backup, durable=True)  # on disk before the drive changes
-    order = ordered_writes(values, backup)
-    write_with_restore(drive, values, backup)
+    # The safe order: gains (Kp before a derived integral), compensator off while its
+    # coefficients change, each biquad stage off while its fields change.
+    plain = {n: v for n, v in values.items() if not is_biquad_name(n)}
+    order = integral_after_kp(drive, ordered_writes(plain, backup))
+    order += biquad_ordered_writes(values, backup)
+    write_with_restore(drive, order, backup)
     if store:
         drive.store_parameters()
     after = {name: float(v) for name, v in drive.read_many(list(values)).items()}
