@@ -8,6 +8,9 @@ API
 duration_s=None)``
 ``step(amplitude, sample_period_s, duration_s, *, delay_s=0.0)``
 ``pulse(amplitude, sample_period_s, duration_s, width_s, *, delay_s=0.0)``
+``step_train(amplitude, sample_period_s, duration_s, *, hold_s=(0.1, 0.3), seed=1)``
+``doublet_train(amplitude, sample_period_s, duration_s, *, width_s=(..), rest_s=(..), seed=1)``
+``plan_segments(speed_rad_s, duration_s, settle_s, travel_rad)`` -> :class:`SegmentPlan`
 
 Each returns an :class:`Excitation` (frozen): ``samples`` (n,) in the amplitude's
 unit (N m for a torque offset), ``sample_period_s``, ``kind``, ``amplitude``,
@@ -369,3 +372,219 @@ def _pulse(
         # First spectral null of a rectangular pulse: 1/width.
         high = min(0.5 / period, 1.0 / (width * period))
     return Excitation(samples, period, kind, amplitude, (0.0, high), _crest(samples))
+
+
+def step_train(
+    amplitude: float,
+    sample_period_s: float,
+    duration_s: float,
+    *,
+    hold_s: tuple[float, float] = (0.1, 0.3),
+    seed: int = 1,
+) -> Excitation:
+    """Steps between ``+amplitude`` and ``-amplitude``, each level held a random time.
+
+    For a closed speed loop: every edge rings the resonance down while the loop
+    holds the speed, and the random hold times (unlike a square wave, whose
+    power sits on odd harmonics only) spread the power over the band, so the
+    same record gives a frequency response. The mean is about zero.
+
+    Parameters
+    ----------
+    amplitude : float
+        Step height from zero, N m (edges are ``2 * amplitude``).
+    sample_period_s : float
+        Sample period, s.
+    duration_s : float
+        Record length, s.
+    hold_s : (float, float)
+        Shortest and longest hold of a level, s; the shortest is at least two samples.
+    seed : int
+        Seed of the hold times.
+    """
+    amplitude, period = _check_common(amplitude, sample_period_s)
+    n = _n_samples(duration_s, period)
+    lo, hi = _holds(hold_s, period, n)
+    rng = np.random.default_rng(seed)
+    samples = np.empty(n)
+    k, level = 0, amplitude
+    while k < n:
+        length = int(rng.integers(lo, hi + 1))
+        samples[k : k + length] = level
+        k += length
+        level = -level
+    high = min(0.5 / period, 1.0 / (2.0 * period))
+    return Excitation(
+        samples, period, "step", amplitude, (1.0 / (hi * period), high), _crest(samples)
+    )
+
+
+def doublet_train(
+    amplitude: float,
+    sample_period_s: float,
+    duration_s: float,
+    *,
+    width_s: tuple[float, float] = (0.002, 0.02),
+    rest_s: tuple[float, float] = (0.1, 0.3),
+    seed: int = 1,
+) -> Excitation:
+    """Torque doublets (``+amplitude`` then ``-amplitude``, equal widths), each followed by a rest.
+
+    For torque mode (no speed loop): a doublet gives the axis no net speed, so
+    the speed stays between zero and ``amplitude * width / J`` however long the
+    record, and each rest at zero torque is a free ring-down of the resonance.
+    The widths vary at random so that the doublets' spectral nulls (at
+    multiples of ``1 / width``) do not line up.
+
+    Parameters
+    ----------
+    amplitude : float
+        Torque of each half, N m.
+    sample_period_s : float
+        Sample period, s.
+    duration_s : float
+        Record length, s.
+    width_s : (float, float)
+        Shortest and longest width of one half of a doublet, s.
+    rest_s : (float, float)
+        Shortest and longest rest after a doublet, s.
+    seed : int
+        Seed of the widths and rests.
+    """
+    amplitude, period = _check_common(amplitude, sample_period_s)
+    n = _n_samples(duration_s, period)
+    w_lo, w_hi = _holds(width_s, period, n, shortest=1)
+    r_lo, r_hi = _holds(rest_s, period, n)
+    rng = np.random.default_rng(seed)
+    samples = np.zeros(n)
+    k = 0
+    while k + 2 * w_lo <= n:
+        width = int(rng.integers(w_lo, w_hi + 1))
+        width = min(width, (n - k) // 2)
+        samples[k : k + width] = amplitude
+        samples[k + width : k + 2 * width] = -amplitude
+        k += 2 * width + int(rng.integers(r_lo, r_hi + 1))
+    high = min(0.5 / period, 1.0 / (w_lo * period))
+    return Excitation(samples, period, "step", amplitude, (0.0, high), _crest(samples))
+
+
+def _holds(
+    span_s: tuple[float, float], period: float, n: int, shortest: int = 2
+) -> tuple[int, int]:
+    lo_s, hi_s = float(span_s[0]), float(span_s[1])
+    if not (math.isfinite(lo_s) and math.isfinite(hi_s) and 0.0 < lo_s <= hi_s):
+        raise ExcitationError(f"hold times must satisfy 0 < shortest <= longest, got {span_s} s")
+    lo = max(shortest, round(lo_s / period))
+    hi = max(lo, round(hi_s / period))
+    return min(lo, n), min(hi, n)
+
+
+#: A planned segment leaves at least this fraction of the travel window unused, for
+#: the excitation's own motion and the stop.
+TRAVEL_MARGIN = 0.8
+#: Shortest excitation segment planned, s: shorter ones resolve too little of the band.
+MIN_SEGMENT_S = 1.0
+#: Most segments a plan splits an excitation into.
+MAX_SEGMENTS = 64
+
+
+@dataclass(frozen=True)
+class SegmentPlan:
+    """How a closed-loop excitation at constant speed fits into a travel window.
+
+    Segment ``i`` settles at ``speeds_rad_s[i]`` and is then excited for
+    ``segment_s``; the signs alternate, so the axis goes back and forth and no
+    segment crosses zero speed while it is analysed.
+
+    Attributes
+    ----------
+    speeds_rad_s : tuple of float
+        Speed held in each segment, rad/s.
+    segment_s : float
+        Excitation length of each segment, s.
+    settle_s : float
+        Settling time before each segment's excitation, s.
+    excursion_rad : float
+        Largest distance from the start the speeds alone take the axis, rad.
+    """
+
+    speeds_rad_s: tuple[float, ...]
+    segment_s: float
+    settle_s: float
+    excursion_rad: float
+
+    @property
+    def segments(self) -> int:
+        """Number of segments."""
+        return len(self.speeds_rad_s)
+
+
+def _excursion(speed: float, segment_s: float, settle_s: float, count: int) -> float:
+    """Largest distance from the start over ``count`` alternating segments, rad.
+
+    Each segment ramps to its speed over the first half of ``settle_s`` (from
+    zero for the first, from the opposite speed for the others), holds it for
+    the rest of the settling and the excitation.
+    """
+    pos, worst = 0.0, 0.0
+    v = abs(speed)
+    for i in range(count):
+        sign = 1.0 if i % 2 == 0 else -1.0
+        ramp = 0.25 * settle_s * v if i == 0 else 0.0  # a symmetric reversal nets zero
+        pos += sign * (ramp + v * (0.5 * settle_s + segment_s))
+        worst = max(worst, abs(pos))
+    return worst
+
+
+def plan_segments(
+    speed_rad_s: float, duration_s: float, settle_s: float, travel_rad: float | None
+) -> SegmentPlan:
+    """Split an excitation at constant speed so that the axis stays in the travel window.
+
+    Parameters
+    ----------
+    speed_rad_s : float
+        Speed held during the excitation, rad/s (not zero).
+    duration_s : float
+        Total excitation length asked for, s.
+    settle_s : float
+        Settling time before each segment, s.
+    travel_rad : float or None
+        Travel window, rad (``None``: no limit, one segment).
+
+    Returns
+    -------
+    SegmentPlan
+        One segment when it fits, else the fewest alternating segments that fit
+        inside :data:`TRAVEL_MARGIN` of the window.
+
+    Raises
+    ------
+    ExcitationError
+        Not even segments of :data:`MIN_SEGMENT_S` (or :data:`MAX_SEGMENTS` of
+        them) fit; the message says what would.
+    """
+    v = float(speed_rad_s)
+    if not (math.isfinite(v) and v != 0.0):
+        raise ExcitationError(f"the held speed must be finite and not zero, got {v!r} rad/s")
+    if travel_rad is None or _excursion(v, duration_s, settle_s, 1) <= TRAVEL_MARGIN * travel_rad:
+        excursion = _excursion(v, duration_s, settle_s, 1)
+        return SegmentPlan((v,), float(duration_s), float(settle_s), excursion)
+    allowed = TRAVEL_MARGIN * travel_rad
+    for count in range(2, MAX_SEGMENTS + 1):
+        segment_s = duration_s / count
+        if segment_s < MIN_SEGMENT_S:
+            break
+        excursion = _excursion(v, segment_s, settle_s, count)
+        if excursion <= allowed:
+            speeds = tuple(v if i % 2 == 0 else -v for i in range(count))
+            return SegmentPlan(speeds, segment_s, float(settle_s), excursion)
+    # The shortest segments allowed: the speed at which they would fit.
+    count = max(2, min(MAX_SEGMENTS, math.ceil(duration_s / MIN_SEGMENT_S)))
+    fits_rad_s = allowed / _excursion(1.0, duration_s / count, settle_s, count)
+    raise ExcitationError(
+        f"the experiment cannot stay inside the travel window of +-{travel_rad:g} rad: "
+        f"at {abs(v):g} rad/s even {MIN_SEGMENT_S:g} s segments in alternating direction "
+        f"move the axis {_excursion(v, MIN_SEGMENT_S, settle_s, 2):.3g} rad; give a lower "
+        f"--speed (at most {fits_rad_s:.2g} rad/s) or a larger --max-travel"
+    )

@@ -223,6 +223,8 @@ class Experiment:
         self._faults: list[Fault] = []
         self._sync_running = False
         self._subscribed: list[tuple[int, Callable[..., None]]] = []
+        #: Where the travel window is measured from (``"pos"``, rad), see ``run``.
+        self._travel_start: dict[str, float] = {}
 
     # -- set-up -----------------------------------------------------------------------------
 
@@ -384,6 +386,7 @@ class Experiment:
         progress: Callable[[int, int], None] | None = None,
         on_block: BlockCallback | None = None,
         block_cycles: int = BLOCK_CYCLES,
+        continue_travel: bool = False,
     ) -> Capture:
         """Run one setpoint sequence, one sample per SYNC cycle.
 
@@ -413,6 +416,10 @@ class Experiment:
             last block are handed over first.
         block_cycles : int
             Cycles per block (default :data:`BLOCK_CYCLES`).
+        continue_travel : bool
+            Measure the travel window from where the previous run of this
+            experiment started, not from where this one starts: a sequence of
+            runs (segments going back and forth) stays inside one window.
 
         Returns
         -------
@@ -460,6 +467,8 @@ class Experiment:
         rows: list[list[float] | None] = [None] * n
         lost = np.zeros(n, dtype=bool)
         blocks = _Blocks(self, rows, lost, setpoints, on_block, block_cycles)
+        if not continue_travel:
+            self._travel_start = {}
         self._faults.clear()
         self.drive.add_fault_listener(self._on_fault)
         try:
@@ -624,7 +633,7 @@ class Experiment:
 
         self._subscribe(on_tpdo)
         names = self._tx_names()
-        start: dict[str, float] = {}
+        start = self._travel_start
         sync = self.drive.network.sync
         step = max(1, n // 100)
         for k in range(n):
@@ -682,7 +691,7 @@ class Experiment:
             self._subscribed.append((SYNC_COB_ID, slots.on_sync))
         tx_cobs = {p.cob_id for p in self._tx}
         names = self._tx_names()
-        start: dict[str, float] = {}
+        start = self._travel_start
         step = max(1, n // 100)
         k = -1
         if not self._sync_running:

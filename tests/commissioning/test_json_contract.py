@@ -58,6 +58,7 @@ EXPECTED_KEYS: dict[str, list[str]] = {
         "lost_cycles",
         "excitation",
         "gains",
+        "experiment",
     ],
     "identify.modes[]": ["hz", "damping", "prominence_db", "damping_resolved"],
     "identify.model": ["jm", "jl", "ks", "kv"],
@@ -66,6 +67,8 @@ EXPECTED_KEYS: dict[str, list[str]] = {
     "identify.ringdown": ["hz", "hz_ci", "damping", "damping_ci", "deviation"],
     "identify.excitation": ["kind", "amplitude_nm", "duration_s"],
     "identify.gains": ["kp", "ki"],
+    # Added with the safe start (issue 10): the loop gain the experiment ran at and why.
+    "identify.experiment": ["loop_gain", "limit", "reason", "attempts", "segments"],
     "apply": [
         "node",
         "run",

@@ -45,6 +45,19 @@ def show_identify(r: IdentifyResult) -> None:
         ),
         ("lost cycles", f"{r.lost_cycles} SYNC periods" if r.lost_cycles is not None else "-"),
     ]
+    if r.experiment is not None:
+        gain = r.experiment.loop_gain
+        rows.append(
+            (
+                "loop gain",
+                ("open loop" if gain is None else f"{gain:.3g} x the present gains")
+                + f" ({r.experiment.reason})",
+            )
+        )
+        if r.experiment.segments > 1:
+            rows.append(
+                ("segments", f"{r.experiment.segments} in alternating direction (travel window)")
+            )
     if r.ringdown is not None:
         rows.append(
             (

@@ -141,6 +141,7 @@ _IDENTIFY_NAMES = (
     "max_torque",
     "max_speed",
     "max_travel",
+    "sync_period",
 )
 
 
@@ -154,6 +155,7 @@ def _identify_opts(values: dict[str, Any]) -> IdentifyOptions:
         loop_gain=values.get("loop_gain"),
         open_loop=bool(values.get("open_loop", False)),
         limits=safety_limits(values["max_torque"], values["max_speed"], values["max_travel"]),
+        sync_period_s=values["sync_period"],
     )
 
 
@@ -215,6 +217,13 @@ def identify_options(*, loop_options: bool = False) -> Callable[[F], F]:
             show_default=True,
             metavar="RAD",
             help="Travel window from the start position.",
+        ),
+        click.option(
+            "--sync-period",
+            type=_POSITIVE,
+            metavar="S",
+            help="SYNC (capture) period of the experiment, s; a multiple of the drive's "
+            "control period [as the drive has it].",
         ),
     ]
     names: tuple[str, ...] = _IDENTIFY_NAMES

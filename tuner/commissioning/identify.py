@@ -18,9 +18,14 @@ profile and read-only objects.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import replace
+import contextlib
+import itertools
+import math
+import re
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +33,8 @@ from drivers.capture import Capture
 from drivers.cia402 import Drive
 from drivers.errors import DriveFaultError, RunawayError
 from identification import excitation as exc_mod
-from identification.errors import IdentificationError
+from identification.errors import IdentificationError, NyquistLimitError
+from identification.identify import NYQUIST_FRACTION
 from identification.resonance import fit_ringdown
 from tuner.archive import RunWriter
 from tuner.archive.reader import newest_run, read_run, resolve_run
@@ -41,9 +47,17 @@ from tuner.commissioning.drive_state import (
     snapshot,
 )
 from tuner.commissioning.options import CsvOptions, IdentifyOptions
-from tuner.commissioning.results import Excitation, Gains, IdentifyResult, Ringdown
-from tuner.design.loop import SpeedGains
-from tuner.errors import InputError
+from tuner.commissioning.results import (
+    Attempt,
+    Excitation,
+    ExperimentLoop,
+    Gains,
+    IdentifyResult,
+    Ringdown,
+)
+from tuner.design.loop import Compensator, LoopStructure, SpeedGains
+from tuner.design.margins import max_stable_gain_multiplier
+from tuner.errors import InputError, TuningError
 
 #: Progress callback: (label, samples done, samples total).
 Progress = Callable[[str, int, int], None]
@@ -67,7 +81,12 @@ def ramp_hold(
 def make_excitation(
     opts: IdentifyOptions, sample_period_s: float, amplitude_nm: float
 ) -> np.ndarray:
-    """Samples of the requested excitation, N m, one per SYNC period."""
+    """Samples of the requested excitation, N m, one per SYNC period.
+
+    A step is a train of steps (closed loop: between +-amplitude, random holds)
+    or of doublets (open loop: no net speed, so the axis stays in the windows),
+    whose edges ring the resonance down.
+    """
     nyquist_hz = 0.5 / sample_period_s
     band = opts.band_hz or (5.0, 0.9 * nyquist_hz)
     if opts.excitation == "prbs":
@@ -80,8 +99,10 @@ def make_excitation(
         sig = exc_mod.multisine(
             amplitude_nm, sample_period_s, duration_s=opts.duration_s, band_hz=band
         )
+    elif opts.excitation == "step" and opts.open_loop:
+        sig = exc_mod.doublet_train(amplitude_nm, sample_period_s, opts.duration_s, seed=opts.seed)
     elif opts.excitation == "step":
-        sig = exc_mod.step(amplitude_nm, sample_period_s, opts.duration_s)
+        sig = exc_mod.step_train(amplitude_nm, sample_period_s, opts.duration_s, seed=opts.seed)
     else:
         raise InputError(f"unknown excitation {opts.excitation!r}")
     return np.asarray(sig.samples, dtype=float)
@@ -101,103 +122,407 @@ def progress_callback(progress: Progress | None, label: str) -> Callable[[int, i
 def run_identify(
     drive: Drive, run: RunWriter, opts: IdentifyOptions, progress: Progress | None = None
 ) -> IdentifyResult:
-    """Excite the axis, capture, and identify the resonance and the two-mass model."""
+    """Excite the axis, capture, and identify the resonance and the two-mass model.
+
+    Planned before the axis moves (:func:`plan_experiment`: band against the
+    capture rate, amplitude against the torque clamp, speed x duration against
+    the travel window); closed loop without ``--loop-gain``, a short probe at
+    reduced gains first chooses the experiment's loop gain
+    (:func:`choose_loop_gain`), and an excitation that trips a window or grows
+    is retried at lower gains (:data:`MAX_ATTEMPTS` in all).
+    """
+    loop = loop_structure(drive)
+    with sync_period(drive, opts.sync_period_s, loop.control_period_s):
+        return _run_identify(drive, run, opts, loop, progress)
+
+
+def sync_period(
+    drive: Drive, period_s: float | None, control_period_s: float
+) -> contextlib.AbstractContextManager[None]:
+    """Set the drive's SYNC period (0x1006) to ``period_s`` for a block, then restore it.
+
+    ``None`` leaves the period alone. The period must be a whole multiple of the
+    drive's control period, s (:class:`InputError` otherwise, before any write).
+    """
+    if period_s is None:
+        return contextlib.nullcontext()
+    ratio = period_s / control_period_s
+    if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+        raise InputError(
+            f"--sync-period {period_s:g} s is not a multiple of the drive's control period "
+            f"({control_period_s * 1e6:g} us)"
+        )
+    return _sync_period(drive, period_s)
+
+
+@contextlib.contextmanager
+def _sync_period(drive: Drive, period_s: float) -> Iterator[None]:
+    before_s = drive.sample_period_s
+    drive.write("cycle_period_s", period_s)
+    try:
+        yield
+    finally:
+        drive.write("cycle_period_s", before_s)
+
+
+def suggested_sync_period(
+    frequency_hz: float, control_period_s: float, fraction: float = NYQUIST_FRACTION
+) -> float | None:
+    """Longest SYNC period, s, that resolves ``frequency_hz`` with a quarter to spare.
+
+    A multiple of the control period with ``1.25 * frequency_hz`` at most
+    ``fraction`` of the sample rate; ``None`` when not even one control period does.
+    """
+    longest_s = fraction / (1.25 * frequency_hz)
+    n = math.floor(longest_s / control_period_s + 1e-9)
+    return n * control_period_s if n >= 1 else None
+
+
+def _sync_advice(frequency_hz: float, control_period_s: float) -> str:
+    """What to give so that a capture resolves ``frequency_hz``."""
+    period_s = suggested_sync_period(frequency_hz, control_period_s)
+    if period_s is None:
+        return (
+            f"the drive's control period of {control_period_s * 1e6:g} us cannot resolve "
+            f"{frequency_hz:.4g} Hz"
+        )
+    return f"give --sync-period {period_s:.6g} (or shorter)"
+
+
+@dataclass(frozen=True)
+class ExperimentPlan:
+    """What the excitation will do, decided before the drive is enabled.
+
+    Attributes
+    ----------
+    amplitude_nm : float
+        Excitation amplitude, N m.
+    clamp_nm : float
+        The experiment's torque clamp, N m.
+    signal : ndarray
+        The whole excitation, N m, one sample per SYNC period.
+    segments : SegmentPlan or None
+        Closed loop: the constant-speed segments (alternating direction when one
+        does not fit the travel window); ``None`` open loop.
+    settle_samples : int
+        Settling samples before each segment.
+    """
+
+    amplitude_nm: float
+    clamp_nm: float
+    signal: np.ndarray
+    segments: exc_mod.SegmentPlan | None
+    settle_samples: int
+
+    def parts(self) -> list[np.ndarray]:
+        """The excitation split into the segments' parts, N m."""
+        count = 1 if self.segments is None else self.segments.segments
+        return [np.asarray(p) for p in np.array_split(self.signal, count)]
+
+
+#: Settling time before each excitation segment, s.
+SETTLE_S = 0.3
+
+
+def plan_experiment(drive: Drive, opts: IdentifyOptions) -> ExperimentPlan:
+    """Check the experiment against the windows and the capture rate before the axis moves.
+
+    Raises :class:`InputError` (exit 2, nothing enabled) for an amplitude above
+    the torque clamp, a band the capture rate cannot resolve (naming the
+    ``--sync-period`` that would), or a closed-loop run that cannot be split
+    into segments inside the travel window.
+    """
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
     amplitude = opts.amplitude_nm if opts.amplitude_nm is not None else 0.05 * rated
-    limit = opts.limits.torque_clamp_nm(rated)
+    clamp = opts.limits.torque_clamp_nm(rated)
     if amplitude <= 0.0:
         raise InputError(f"--amplitude must be positive, got {amplitude:g} N m")
-    if amplitude > limit:
+    if amplitude > clamp:
         raise InputError(
             f"--amplitude {amplitude:g} N m exceeds the torque limit of the experiment "
-            f"({limit:g} N m)"
+            f"({clamp:g} N m)"
         )
+    top_hz = NYQUIST_FRACTION / period
+    if opts.band_hz is not None and opts.band_hz[1] > top_hz:
+        control_s = loop_structure(drive).control_period_s
+        raise InputError(
+            f"--band up to {opts.band_hz[1]:g} Hz is above what a capture every "
+            f"{period * 1e3:g} ms resolves ({top_hz:g} Hz, {NYQUIST_FRACTION:g} of the sample "
+            f"rate): {_sync_advice(opts.band_hz[1], control_s)}"
+        )
+    try:
+        signal = make_excitation(opts, period, amplitude)
+    except IdentificationError as exc:
+        raise InputError(f"the excitation cannot be made: {exc}") from None
+    n_settle = round(SETTLE_S / period)
+    segments = None
+    if not opts.open_loop:
+        try:
+            segments = exc_mod.plan_segments(
+                opts.speed_rad_s, opts.duration_s, n_settle * period, opts.limits.travel_rad
+            )
+        except IdentificationError as exc:
+            raise InputError(f"{exc} (or a shorter --duration)") from None
+    return ExperimentPlan(amplitude, clamp, signal, segments, n_settle)
+
+
+#: Loop gain of the safe start's probe, multiplier on the present gains.
+PROBE_GAIN = 0.1
+#: Length of the probe's excitation, s.
+PROBE_S = 1.0
+#: Gain margin the experiment's loop keeps from the limit the probe measured (6 dB).
+TARGET_MARGIN = 2.0
+#: Excitations tried (the first at the chosen gain, each next one lower).
+MAX_ATTEMPTS = 3
+#: Each retry divides the loop gain by this.
+RETRY_DIVISOR = 3.0
+
+
+@dataclass(frozen=True)
+class LoopGainChoice:
+    """The safe start's decision: the loop gain (multiplier) and why."""
+
+    factor: float
+    limit: float | None
+    reason: str
+
+
+def choose_loop_gain(
+    drive: Drive,
+    run: RunWriter,
+    opts: IdentifyOptions,
+    plan: ExperimentPlan,
+    gains: SpeedGains,
+    loop: LoopStructure,
+    active: Compensator,
+    feedback: str,
+) -> LoopGainChoice:
+    """Learn how far the present speed loop is from instability, choose the experiment's gain.
+
+    A :data:`PROBE_S` PRBS at :data:`PROBE_GAIN` times the present gains
+    (recorded as capture ``probe``) measures the open loop; scaled to the
+    present gains it gives the stability limit ``k`` (the multiplier at which
+    the gain margin is 0 dB). The experiment runs at ``min(1, k /
+    TARGET_MARGIN)``: at most the present gains, with 6 dB to spare. A probe
+    that trips is repeated at a tenth of its gain; a probe that shows no phase
+    crossover keeps the present gains (the retries still guard them).
+    """
+    period = drive.sample_period_s
+    probe_gain = PROBE_GAIN
+    amplitude = 0.5 * plan.amplitude_nm
+    signal = exc_mod.prbs(amplitude, period, duration_s=PROBE_S, seed=opts.seed + 1).samples
+    n_settle = plan.settle_samples
+    injected = np.concatenate([np.zeros(n_settle), signal])
+    speed = plan.segments.speeds_rad_s[0] if plan.segments is not None else opts.speed_rad_s
+    for attempt in range(2):
+        probe = gains.scaled(probe_gain)
+        drive.write_many({"speed_kp": probe.kp, "speed_ki": probe.ki})
+        try:
+            with drive.experiment("velocity", opts.limits) as ex:
+                target = ramp_hold(n_settle, injected.size, speed, ex.present_speed_rad_s())
+                capture = ex.run(target_velocity_rad_s=target, torque_offset_nm=injected)
+        except (RunawayError, DriveFaultError) as exc:
+            if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+                raise
+            if attempt == 0:
+                probe_gain /= 10.0
+                continue
+            return LoopGainChoice(
+                probe_gain / 10.0,
+                None,
+                f"even the probe at {probe_gain:.3g} x the present gains was stopped "
+                f"({' '.join(str(exc).split())})",
+            )
+        finally:
+            drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+        run.write_capture(
+            f"probe-{attempt + 1}" if attempt else "probe",
+            capture_arrays(capture),
+            period,
+            meta={"loop_gain": probe_gain, "settle_samples": n_settle},
+        )
+        break
+    limits: list[float] = []
+    try:
+        measured = analysis.measured_open_loop(capture, skip=n_settle)
+        gm_db = float(measured.margins.gain_margin_db)
+        if math.isfinite(gm_db):
+            limits.append(probe_gain * 10.0 ** (gm_db / 20.0))
+    except (TuningError, IdentificationError, ValueError):
+        pass
+    model_limit = _model_limit(capture, n_settle, probe, gains, loop, active, feedback)
+    if model_limit is not None:
+        limits.append(model_limit)
+    if not limits:
+        return LoopGainChoice(
+            1.0,
+            None,
+            f"the probe at {probe_gain:.3g} x the present gains showed no phase crossover "
+            "and gave no model: present gains",
+        )
+    # The smaller one: a measured FRF coarser than a sharp peak overrates the margin.
+    limit = min(limits)
+    factor = min(1.0, limit / TARGET_MARGIN)
+    if factor >= 1.0:
+        reason = (
+            f"the probe puts the stability limit at {limit:.3g} x the present gains: "
+            "present gains kept"
+        )
+    else:
+        reason = (
+            f"the probe puts the stability limit at {limit:.3g} x the present gains: "
+            f"run at {factor:.3g} x to keep 6 dB of gain margin"
+        )
+    return LoopGainChoice(factor, limit, reason)
+
+
+def _model_limit(
+    capture: Capture,
+    skip: int,
+    probe: SpeedGains,
+    gains: SpeedGains,
+    loop: LoopStructure,
+    active: Compensator,
+    feedback: str,
+) -> float | None:
+    """Stability limit, multiplier on ``gains``, of the two-mass model fitted to the probe."""
+    try:
+        found = analysis.identify_records(
+            [capture],
+            skip=skip,
+            feedback=feedback,
+            gains=probe,
+            loop=loop,
+            compensator=active,
+        )
+        model = found.model.params()
+        structure = replace(loop, feedback="load" if feedback == "load" else "motor")
+        k = max_stable_gain_multiplier(model, structure, gains, active)
+    except (TuningError, IdentificationError, ValueError, ArithmeticError):
+        return None
+    return k if math.isfinite(k) and k > 0.0 else None
+
+
+def _run_identify(
+    drive: Drive,
+    run: RunWriter,
+    opts: IdentifyOptions,
+    loop: LoopStructure,
+    progress: Progress | None,
+) -> IdentifyResult:
+    rated = drive.rated_torque_nm
+    plan = plan_experiment(drive, opts)
+    amplitude, limit = plan.amplitude_nm, plan.clamp_nm
     feedback = feedback_side(drive)
-    loop = loop_structure(drive)
     # Identified with the drive as it runs: an active compensator is part of the loop model.
     active = active_compensator(drive, loop)
-    signal = make_excitation(opts, period, amplitude)
-    gains = present_gains(drive) if not opts.open_loop else None
+    present = present_gains(drive) if not opts.open_loop else None
     run.write_parameters("before", snapshot(drive))
-
-    restore: dict[str, float] = {}
-    if opts.loop_gain is not None and gains is not None:
-        if not 0.0 < opts.loop_gain <= 1.0:
-            raise InputError(f"--loop-gain must be in (0, 1], got {opts.loop_gain:g}")
-        restore = {"speed_kp": gains.kp, "speed_ki": gains.ki}
-        gains = gains.scaled(opts.loop_gain)
-        drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
-    n_settle = round(0.3 / period)
-    meta = analysis.loop_meta(
-        excitation=opts.excitation,
-        amplitude_nm=amplitude,
-        open_loop=opts.open_loop,
-        settle_samples=n_settle,
-        feedback=feedback,
-        gains=gains,
-        loop=loop,
-        compensator=active,
-    )
-    try:
-        injected = np.concatenate([np.zeros(n_settle), signal])
-        # Streamed into the run file as it arrives: a killed run keeps what was measured.
-        with (
-            drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
-            run.capture_sink("identify", period, meta=meta) as sink,
-        ):
-            if opts.open_loop:
-                capture = ex.run(
-                    target_torque_nm=injected,
-                    progress=progress_callback(progress, "identify"),
-                    on_block=sink,
-                )
-            else:
-                target = ramp_hold(
-                    n_settle, injected.size, opts.speed_rad_s, ex.present_speed_rad_s()
-                )
-                capture = ex.run(
-                    target_velocity_rad_s=target,
-                    torque_offset_nm=injected,
-                    progress=progress_callback(progress, "identify"),
-                    on_block=sink,
-                )
-    except (RunawayError, DriveFaultError) as exc:
-        if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
-            raise
-        raise InputError(
-            f"identify refused the capture: the experiment was stopped "
-            f"({' '.join(str(exc).split())}); {_what_to_do(opts, gains)}"
-        ) from exc
-    finally:
-        if restore:
-            drive.write_many(restore)
-    problem = analysis.capture_problem(
-        capture,
-        skip=n_settle,
-        clamp_nm=limit,
-        open_loop=opts.open_loop,
-        stationary=opts.excitation in ("prbs", "multisine"),
-    )
-    if problem is not None:
-        saturated = problem.startswith("the torque demand was at the clamp")
-        raise InputError(
-            f"identify refused the capture: {problem}; {_what_to_do(opts, gains, saturated)}"
+    forced = opts.open_loop or opts.loop_gain is not None
+    if present is None:
+        choice = LoopGainChoice(1.0, None, "open loop (--open-loop): no speed loop ran")
+    elif opts.loop_gain is not None:
+        choice = LoopGainChoice(opts.loop_gain, None, f"--loop-gain {opts.loop_gain:g} given")
+    else:
+        choice = choose_loop_gain(drive, run, opts, plan, present, loop, active, feedback)
+    n_settle = plan.settle_samples
+    attempts: list[Attempt] = []
+    factor = choice.factor
+    captures: list[Capture] = []
+    gains: SpeedGains | None = None
+    for number in range(1, MAX_ATTEMPTS + 1):
+        gains = present.scaled(factor) if present is not None else None
+        name = "identify" if number == 1 else f"identify-{number}"
+        meta = analysis.loop_meta(
+            excitation=opts.excitation,
+            amplitude_nm=amplitude,
+            open_loop=opts.open_loop,
+            settle_samples=n_settle,
+            feedback=feedback,
+            gains=gains,
+            loop=loop,
+            compensator=active,
         )
-    found = analysis.identify_records(
-        [capture],
-        skip=n_settle,
-        feedback=feedback,
-        band_hz=opts.band_hz,
-        open_loop=opts.open_loop,
-        excitation=opts.excitation,
-        gains=gains,
-        loop=loop,
-        compensator=active,
+        try:
+            captures = _excite(drive, run, opts, plan, gains, present, name, meta, progress)
+        except (RunawayError, DriveFaultError) as exc:
+            if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+                raise
+            stopped = " ".join(str(exc).split())
+            attempts.append(Attempt(None if gains is None else factor, f"stopped: {stopped}"))
+            if forced or gains is None:
+                _record_attempts(run, choice, attempts, plan)
+                raise InputError(
+                    f"identify refused the capture: the experiment was stopped "
+                    f"({stopped}); {_what_to_do(opts, gains)}"
+                ) from exc
+            factor /= RETRY_DIVISOR
+            continue
+        problem = _problem(captures, n_settle, limit, opts)
+        if problem is None:
+            attempts.append(Attempt(None if gains is None else factor, "ok"))
+            break
+        attempts.append(Attempt(None if gains is None else factor, problem))
+        saturated = problem.startswith("the torque demand was at the clamp")
+        if forced or gains is None or saturated:
+            _record_attempts(run, choice, attempts, plan)
+            raise InputError(
+                f"identify refused the capture: {problem}; {_what_to_do(opts, gains, saturated)}"
+            )
+        factor /= RETRY_DIVISOR
+    else:
+        _record_attempts(run, choice, attempts, plan)
+        tried = ", ".join(f"{a.loop_gain:.3g}" for a in attempts if a.loop_gain is not None)
+        raise InputError(
+            f"identify gave up after {len(attempts)} attempts at {tried} x the present "
+            f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): give "
+            "--open-loop, or a lower --loop-gain, or lower the drive's speed-loop gains"
+        )
+    if len(attempts) > 1:
+        reason = (
+            f"{choice.reason}; the experiment was stopped or grew at "
+            + ", ".join(f"{a.loop_gain:.3g}" for a in attempts[:-1] if a.loop_gain is not None)
+            + f" x, so it ran at {factor:.3g} x"
+        )
+    else:
+        reason = choice.reason
+    experiment = ExperimentLoop(
+        loop_gain=None if present is None else factor,
+        limit=choice.limit,
+        reason=reason,
+        attempts=tuple(attempts),
+        segments=1 if plan.segments is None else plan.segments.segments,
     )
+    run.write_result("safe_start", experiment.as_dict())
+    records = [_centred(c, n_settle) for c in captures]
+    step = opts.excitation == "step"
+    try:
+        found = analysis.identify_records(
+            records,
+            skip=n_settle,
+            feedback=feedback,
+            band_hz=opts.band_hz,
+            open_loop=opts.open_loop,
+            excitation=None if step else opts.excitation,
+            gains=gains,
+            loop=loop,
+            compensator=active,
+        )
+    except NyquistLimitError as exc:
+        frequency_hz = _frequency_in(str(exc))
+        advice = (
+            _sync_advice(frequency_hz, loop.control_period_s)
+            if frequency_hz is not None
+            else "give a shorter --sync-period"
+        )
+        raise NyquistLimitError(f"{str(exc).split(';')[0]}; {advice}") from None
     warnings = list(found.warnings)
     ringdown, has_ringdown = found.ringdown, found.has_ringdown
-    if not opts.open_loop and opts.excitation != "step":
+    if step:
+        ringdown = step_ringdown(records, n_settle, found.resonance_hz, warnings)
+        has_ringdown = True
+    elif not opts.open_loop:
         pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
         ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
         has_ringdown = True
@@ -208,15 +533,227 @@ def run_identify(
         has_ringdown=has_ringdown,
         node=drive.node_id,
         run=run.name,
-        lost_cycles=int(capture.lost_count),
+        lost_cycles=int(sum(int(c.lost_count) for c in captures)),
         excitation=Excitation(
             kind=opts.excitation, amplitude_nm=amplitude, duration_s=opts.duration_s
         ),
         gains=Gains.of(gains) if gains is not None else None,
+        experiment=experiment,
     )
     run.write_result("identify", result.as_dict())
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+def _record_attempts(
+    run: RunWriter, choice: LoopGainChoice, attempts: list[Attempt], plan: ExperimentPlan
+) -> None:
+    """Keep the safe start's decision and every attempt in the run file of a failed run."""
+    run.write_result(
+        "safe_start",
+        ExperimentLoop(
+            loop_gain=attempts[-1].loop_gain if attempts else None,
+            limit=choice.limit,
+            reason=choice.reason,
+            attempts=tuple(attempts),
+            segments=1 if plan.segments is None else plan.segments.segments,
+        ).as_dict(),
+    )
+
+
+def _frequency_in(text: str) -> float | None:
+    """The first frequency ``<number> Hz`` in a message, Hz."""
+    match = re.search(r"([0-9][0-9.e+-]*)\s*Hz", text)
+    try:
+        return float(match.group(1)) if match else None
+    except ValueError:
+        return None
+
+
+def _excite(
+    drive: Drive,
+    run: RunWriter,
+    opts: IdentifyOptions,
+    plan: ExperimentPlan,
+    gains: SpeedGains | None,
+    present: SpeedGains | None,
+    name: str,
+    meta: dict[str, object],
+    progress: Progress | None,
+) -> list[Capture]:
+    """Run the planned excitation once, streamed into capture ``name``; one capture per segment.
+
+    The segments run in one experiment (the drive stays enabled, the travel
+    window is measured from where the first started); the capture in the run
+    file holds them one after the other, with ``segment_samples`` in its meta.
+    """
+    period = drive.sample_period_s
+    n_settle = plan.settle_samples
+    parts = plan.parts()
+    lengths = [n_settle + p.size for p in parts]
+    meta = {**meta, "segment_samples": lengths}
+    total = sum(lengths)
+    captures: list[Capture] = []
+    if gains is not None and present is not None and gains != present:
+        drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+    try:
+        with (
+            drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
+            run.capture_sink(name, period, meta=meta) as sink,
+        ):
+            done = 0
+            for i, part in enumerate(parts):
+                offset = done
+
+                def on_block(block: dict[str, Any], offset: int = offset) -> None:
+                    # One capture in the file: the segments' times follow on.
+                    sink({**block, "t_s": block["t_s"] + offset * period})
+
+                def tick(k: int, n: int, offset: int = offset) -> None:
+                    if progress is not None:
+                        progress("identify", offset + k, total)
+
+                injected = np.concatenate([np.zeros(n_settle), part])
+                if opts.open_loop:
+                    cap = ex.run(
+                        target_torque_nm=injected,
+                        progress=tick,
+                        on_block=on_block,
+                        continue_travel=i > 0,
+                    )
+                else:
+                    assert plan.segments is not None
+                    target = ramp_hold(
+                        n_settle,
+                        injected.size,
+                        plan.segments.speeds_rad_s[i],
+                        ex.present_speed_rad_s(),
+                    )
+                    cap = ex.run(
+                        target_velocity_rad_s=target,
+                        torque_offset_nm=injected,
+                        progress=tick,
+                        on_block=on_block,
+                        continue_travel=i > 0,
+                    )
+                captures.append(cap)
+                done += injected.size
+    finally:
+        if gains is not None and present is not None and gains != present:
+            drive.write_many({"speed_kp": present.kp, "speed_ki": present.ki})
+    return captures
+
+
+def _problem(
+    captures: list[Capture], n_settle: int, clamp_nm: float, opts: IdentifyOptions
+) -> str | None:
+    """The first segment's problem (:func:`analysis.capture_problem`), or ``None``."""
+    for cap in captures:
+        problem = analysis.capture_problem(
+            cap,
+            skip=n_settle,
+            clamp_nm=clamp_nm,
+            open_loop=opts.open_loop,
+            stationary=opts.excitation in ("prbs", "multisine"),
+        )
+        if problem is not None:
+            return problem
+    return None
+
+
+def _centred(capture: Capture, skip: int) -> Capture:
+    """The capture with its speed and torque demand less their means after ``skip``.
+
+    Segments held at opposite speeds are joined for the analysis: without this
+    each join would be a jump of twice the speed, broadband power nobody injected.
+    """
+    data = capture.to_dict()
+    for key in ("speed_rad_s", "torque_demand_nm", "load_speed_rad_s", "target_velocity_rad_s"):
+        values = data.get(key)
+        if isinstance(values, np.ndarray) and values.size > skip:
+            tail = values[skip:]
+            ok = np.isfinite(tail)
+            if ok.any():
+                data[key] = values - float(np.mean(tail[ok]))
+    return Capture.from_dict(data)
+
+
+def split_segments(capture: Capture, meta: dict[str, Any]) -> list[Capture]:
+    """An identification capture as the segments it was run in (``segment_samples`` meta)."""
+    lengths = meta.get("segment_samples")
+    if not isinstance(lengths, list) or len(lengths) < 2 or sum(lengths) != capture.t_s.size:
+        return [capture]
+    data = capture.to_dict()
+    out: list[Capture] = []
+    start = 0
+    for length in lengths:
+        part = {
+            k: (v[start : start + int(length)] if isinstance(v, np.ndarray) else v)
+            for k, v in data.items()
+        }
+        out.append(Capture.from_dict(part))
+        start += int(length)
+    return out
+
+
+#: Shortest stretch after a step edge the ring-down fit takes, s.
+STEP_RINGDOWN_MIN_S = 0.05
+
+
+def step_ringdown(
+    records: list[Capture], skip: int, f_hz: float, warnings: list[str]
+) -> Ringdown | None:
+    """Ring-down of the resonance after the edges of a step excitation.
+
+    Every edge (a jump of the injected torque) is followed by a hold at constant
+    torque; the speed over each hold is fitted (:func:`fit_ringdown`, band
+    0.7 .. 1.3 of the identified resonance) and the median fit reported. With
+    the speed loop closed the ring-down shows the loop's poles, near but not on
+    the plant's resonance.
+    """
+    fits = []
+    for rec in records:
+        period = rec.sample_period_s
+        injected = rec.target_torque_nm if rec.mode == "torque" else rec.torque_offset_nm
+        inj = np.nan_to_num(np.asarray(injected, dtype=float))
+        y = _fill_nan(np.asarray(rec.speed_rad_s, dtype=float))
+        edges = [k for k in np.flatnonzero(np.diff(inj) != 0.0) + 1 if k > skip]
+        bounds = [*edges, inj.size]
+        band = (0.7 * f_hz, min(1.3 * f_hz, 0.45 / period))
+        for start, stop in itertools.pairwise(bounds):
+            if (stop - start) * period < max(STEP_RINGDOWN_MIN_S, 3.0 / f_hz):
+                continue
+            try:
+                fits.append(fit_ringdown(y[start:stop], period, band_hz=band))
+            except IdentificationError:
+                continue
+    if not fits:
+        warnings.append("no ring-down after the steps could be fitted")
+        return None
+    fits.sort(key=lambda r: r.frequency_hz)
+    ring = fits[len(fits) // 2]
+    deviation = ring.frequency_hz / f_hz - 1.0
+    if abs(deviation) > RINGDOWN_TOLERANCE:
+        warnings.append(
+            f"the ring-down after the steps rings at {ring.frequency_hz:.1f} Hz, "
+            f"{deviation:+.1%} from the {f_hz:.1f} Hz of the frequency response"
+        )
+    return Ringdown(
+        hz=ring.frequency_hz,
+        hz_ci=ring.frequency_ci_hz,
+        damping=ring.zeta,
+        damping_ci=ring.zeta_ci,
+        deviation=deviation,
+    )
+
+
+def _fill_nan(x: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(x)
+    if ok.all() or not ok.any():
+        return np.nan_to_num(x)
+    idx = np.where(ok, np.arange(x.size), 0)
+    np.maximum.accumulate(idx, out=idx)
+    return np.nan_to_num(x[idx])
 
 
 #: CiA 402 error codes of a drive that stopped an unstable or saturated loop:
@@ -274,7 +811,7 @@ def identify_offline(
         raise InputError("give --from-run or --from-csv, not both")
     if from_run:
         source = read_run(resolve_run(archive, from_run))
-        cap = source.captures.get("identify")
+        cap = source.captures.get(_analysed_capture(source.results.get("safe_start")))
         if cap is None:
             raise InputError(f"run {source.name} holds no identification capture")
         capture = Capture.from_dict(
@@ -285,8 +822,8 @@ def identify_offline(
             }
         )
         node = source.node if source.node is not None else node
-        records = [capture]
         recorded = analysis.loop_from_meta(cap.meta)
+        records = [_centred(c, recorded["skip"]) for c in split_segments(capture, cap.meta)]
     else:
         csv = csv or CsvOptions()
         records = [analysis.capture_from_csv(path, **csv.columns()) for path in from_csv]
@@ -302,6 +839,13 @@ def identify_offline(
         )
         run.write_result("identify", result.as_dict())
     return result
+
+
+def _analysed_capture(safe_start: Any) -> str:
+    """Name of the capture a live identification analysed: its last attempt's."""
+    attempts = safe_start.get("attempts") if isinstance(safe_start, dict) else None
+    count = len(attempts) if isinstance(attempts, list) else 1
+    return "identify" if count <= 1 else f"identify-{count}"
 
 
 def newest_identification(archive: Path, node: int, source: str | None) -> IdentifyResult:

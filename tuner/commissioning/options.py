@@ -160,6 +160,10 @@ class IdentifyOptions:
         Torque clamp, speed and travel windows.
     seed : int
         Seed of the PRBS.
+    sync_period_s : float or None
+        SYNC (capture) period of the experiment, s (the drive's 0x1006 is set to
+        it and restored afterwards; ``None``: as the drive has it). The band's
+        upper edge follows it.
     """
 
     excitation: ExcitationKind = "prbs"
@@ -171,8 +175,11 @@ class IdentifyOptions:
     open_loop: bool = False
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     seed: int = 1
+    sync_period_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.sync_period_s is not None:
+            check_range("--sync-period", self.sync_period_s, 1e-5, 0.1, " s")
         if self.excitation not in EXCITATIONS:
             raise InputError(f"--excitation must be one of {', '.join(EXCITATIONS)}")
         if self.amplitude_nm is not None:

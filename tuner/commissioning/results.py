@@ -149,6 +149,36 @@ class Excitation(Record):
     duration_s: float
 
 
+@dataclass(frozen=True)
+class Attempt(Record):
+    """One excitation attempt of a live identification.
+
+    ``loop_gain`` is the multiplier on the present speed-loop gains it ran at
+    (``None``: open loop), ``outcome`` ``"ok"`` or what stopped or spoiled it.
+    """
+
+    loop_gain: float | None
+    outcome: str
+
+
+@dataclass(frozen=True)
+class ExperimentLoop(Record):
+    """The loop gain an experiment ran at and why (the safe start's decision).
+
+    ``loop_gain``: multiplier on the present speed-loop gains (``None``: open
+    loop); ``limit``: the stability limit the probe measured, as the same kind
+    of multiplier (``None`` where not measured); ``reason``: one sentence;
+    ``attempts``: every excitation tried, in order; ``segments``: how many
+    constant-speed segments the excitation was split into (travel window).
+    """
+
+    loop_gain: float | None
+    limit: float | None
+    reason: str
+    attempts: tuple[Attempt, ...] = ()
+    segments: int = 1
+
+
 @dataclass(frozen=True, kw_only=True)
 class IdentifyResult(Record):
     """Resonance, modes and two-mass model found by ``identify``.
@@ -189,6 +219,7 @@ class IdentifyResult(Record):
     excitation: Excitation | None = field(default=None, metadata=_OMIT)
     gains: Gains | None = field(default=None, metadata=_OMIT)
     source: str | list[str] | None = field(default=None, metadata=_OMIT)
+    experiment: ExperimentLoop | None = field(default=None, metadata=_OMIT)
     has_ringdown: bool = field(default=False, metadata=_INTERNAL)
 
     def as_dict(self) -> dict[str, Any]:
@@ -265,7 +296,30 @@ class IdentifyResult(Record):
             ),
             gains=Gains(kp=float(gains["kp"]), ki=float(gains["ki"])) if gains else None,
             source=data.get("source"),
+            experiment=_experiment_loop(data.get("experiment")),
         )
+
+
+def _experiment_loop(data: Any) -> ExperimentLoop | None:
+    """An :class:`ExperimentLoop` read back (``None`` for older runs or bad data)."""
+    if not isinstance(data, Mapping):
+        return None
+    try:
+        return ExperimentLoop(
+            loop_gain=None if data.get("loop_gain") is None else float(data["loop_gain"]),
+            limit=None if data.get("limit") is None else float(data["limit"]),
+            reason=str(data.get("reason", "")),
+            attempts=tuple(
+                Attempt(
+                    loop_gain=None if a.get("loop_gain") is None else float(a["loop_gain"]),
+                    outcome=str(a.get("outcome", "")),
+                )
+                for a in data.get("attempts", [])
+            ),
+            segments=int(data.get("segments", 1)),
+        )
+    except (TypeError, ValueError, AttributeError):
+        return None
 
 
 @dataclass(frozen=True)
