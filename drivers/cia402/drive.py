@@ -668,6 +668,7 @@ class Drive:
         max_lost_fraction: float = 0.01,
         lockstep: bool | None = None,
         reset_fault: bool = False,
+        moving: bool = False,
     ) -> Iterator[Experiment]:
         """Enable the drive for an experiment; the only way to move the axis.
 
@@ -683,6 +684,9 @@ class Drive:
             Override the drive link's timing (default: :attr:`lockstep`).
         reset_fault : bool
             Clear a pending fault before enabling.
+        moving : bool
+            The axis may be turning: skip the at-rest check (only to brake it,
+            :func:`drivers.cia402.experiment.brake_to_rest`).
 
         Yields
         ------
@@ -708,7 +712,8 @@ class Drive:
         try:
             exp.prepare()
             self.check_single_master()
-            self.check_at_rest(exp.limits)
+            if not moving:
+                self.check_at_rest(exp.limits)
             self.enable(mode)
             yield exp
         except BaseException as exc:

@@ -911,6 +911,54 @@ class Experiment:
                 return
 
 
+#: Length of one braking step of :func:`brake_to_rest`, s.
+BRAKE_STEP_S = 0.02
+#: Longest :func:`brake_to_rest` brakes before giving up, s.
+BRAKE_MAX_S = 5.0
+
+
+def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float:
+    """Bring a coasting axis to rest with torque against its speed; return the final speed.
+
+    After a quick stop at gains the loop could not hold (the quick stop brakes
+    with the speed loop), the axis may coast: the next experiment would refuse
+    to enable. In cyclic synchronous torque, steps of :data:`BRAKE_STEP_S`
+    apply at most ``torque_nm`` (N m) against the measured speed; the torque of
+    each next step follows from the speed change of the last (the inertia
+    measured on the way), so the axis stops without reversing. Inside the
+    usual windows, ending in quick stop and disable like any experiment.
+
+    Returns
+    -------
+    float
+        The measured speed at the end, rad/s (at most half the at-rest speed
+        when it succeeded).
+    """
+    window = limits.speed_rad_s
+    rest = max(REST_SPEED_RAD_S, 0.05 * window)
+    speed = float(drive.read(drive.profile.signals["speed"]))
+    if abs(speed) <= rest:
+        return speed
+    with drive.experiment("torque", limits, moving=True) as ex:
+        period = ex.sample_period_s
+        n = max(1, round(BRAKE_STEP_S / period))
+        limit = min(torque_nm, ex.torque_limit_nm)
+        inertia: float | None = None
+        for _ in range(max(1, round(BRAKE_MAX_S / BRAKE_STEP_S))):
+            speed = ex.present_speed_rad_s()
+            if abs(speed) <= 0.5 * rest:
+                break
+            torque = limit
+            if inertia is not None:
+                torque = min(limit, inertia * abs(speed) / (n * period))
+            cap = ex.run(target_torque_nm=np.full(n, -math.copysign(torque, speed)))
+            change = abs(speed - float(cap.speed_rad_s[-1]))
+            if change > 0.0:
+                inertia = torque * n * period / change
+        speed = ex.present_speed_rad_s()
+    return float(speed)
+
+
 class _Blocks:
     """Hands the finished cycles of a run to its ``on_block`` callback, block by block."""
 

@@ -31,7 +31,8 @@ import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
-from drivers.errors import DriveFaultError, RunawayError
+from drivers.cia402.experiment import brake_to_rest
+from drivers.errors import DriveError, DriveFaultError, RunawayError
 from identification import excitation as exc_mod
 from identification.errors import IdentificationError, NyquistLimitError
 from identification.identify import NYQUIST_FRACTION
@@ -315,18 +316,30 @@ def choose_loop_gain(
     n_settle = plan.settle_samples
     injected = np.concatenate([np.zeros(n_settle), signal])
     speed = plan.segments.speeds_rad_s[0] if plan.segments is not None else opts.speed_rad_s
+    first = ""  # what the first probe did, when it was repeated
     for attempt in range(2):
         probe = gains.scaled(probe_gain)
         drive.write_many({"speed_kp": probe.kp, "speed_ki": probe.ki})
         try:
-            with drive.experiment("velocity", opts.limits) as ex:
+            with (
+                drive.experiment("velocity", opts.limits) as ex,
+                _brake_at(drive, gains.scaled(probe_gain / RETRY_DIVISOR)),
+            ):
                 target = ramp_hold(n_settle, injected.size, speed, ex.present_speed_rad_s())
                 capture = ex.run(target_velocity_rad_s=target, torque_offset_nm=injected)
+                problem = analysis.capture_problem(
+                    capture, skip=n_settle, clamp_nm=plan.clamp_nm, open_loop=False, stationary=True
+                )
+                if problem is not None:
+                    raise RunawayError(problem)  # still enabled: brake at lower gains
         except (RunawayError, DriveFaultError) as exc:
             if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
                 raise
             if attempt == 0:
+                first = f"the probe at {probe_gain:.3g} x the present gains was stopped or grew; "
                 probe_gain /= 10.0
+                # The quick stop and the brake work with the loop at the gains written now.
+                _brake(drive, opts, plan, gains.scaled(probe_gain / 10.0))
                 continue
             return LoopGainChoice(
                 probe_gain / 10.0,
@@ -334,8 +347,6 @@ def choose_loop_gain(
                 f"even the probe at {probe_gain:.3g} x the present gains was stopped "
                 f"({' '.join(str(exc).split())})",
             )
-        finally:
-            drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
         run.write_capture(
             f"probe-{attempt + 1}" if attempt else "probe",
             capture_arrays(capture),
@@ -374,7 +385,7 @@ def choose_loop_gain(
             f"the probe puts the stability limit at {limit:.3g} x the present gains: "
             f"run at {factor:.3g} x to keep 6 dB of gain margin"
         )
-    return LoopGainChoice(factor, limit, reason)
+    return LoopGainChoice(factor, limit, first + reason)
 
 
 def _model_limit(
@@ -420,112 +431,123 @@ def _run_identify(
     present = present_gains(drive) if not opts.open_loop else None
     run.write_parameters("before", snapshot(drive))
     forced = opts.open_loop or opts.loop_gain is not None
-    if present is None:
-        choice = LoopGainChoice(1.0, None, "open loop (--open-loop): no speed loop ran")
-    elif opts.loop_gain is not None:
-        choice = LoopGainChoice(opts.loop_gain, None, f"--loop-gain {opts.loop_gain:g} given")
-    else:
-        choice = choose_loop_gain(drive, run, opts, plan, present, loop, active, feedback)
-    n_settle = plan.settle_samples
-    attempts: list[Attempt] = []
-    factor = choice.factor
-    captures: list[Capture] = []
-    gains: SpeedGains | None = None
-    for number in range(1, MAX_ATTEMPTS + 1):
-        gains = present.scaled(factor) if present is not None else None
-        name = "identify" if number == 1 else f"identify-{number}"
-        meta = analysis.loop_meta(
-            excitation=opts.excitation,
-            amplitude_nm=amplitude,
-            open_loop=opts.open_loop,
-            settle_samples=n_settle,
-            feedback=feedback,
-            gains=gains,
-            loop=loop,
-            compensator=active,
-        )
-        try:
-            captures = _excite(drive, run, opts, plan, gains, present, name, meta, progress)
-        except (RunawayError, DriveFaultError) as exc:
-            if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
-                raise
-            stopped = " ".join(str(exc).split())
-            attempts.append(Attempt(None if gains is None else factor, f"stopped: {stopped}"))
+    # Until the end the drive holds the gains of the experiment last run (every
+    # quick stop brakes with them: the present ones may not be stable); then restored.
+    try:
+        if present is None:
+            choice = LoopGainChoice(1.0, None, "open loop (--open-loop): no speed loop ran")
+        elif opts.loop_gain is not None:
+            choice = LoopGainChoice(opts.loop_gain, None, f"--loop-gain {opts.loop_gain:g} given")
+        else:
+            choice = choose_loop_gain(drive, run, opts, plan, present, loop, active, feedback)
+        n_settle = plan.settle_samples
+        attempts: list[Attempt] = []
+        factor = choice.factor
+        captures: list[Capture] = []
+        gains: SpeedGains | None = None
+        for number in range(1, MAX_ATTEMPTS + 1):
+            gains = present.scaled(factor) if present is not None else None
+            if number > 1:
+                _brake(drive, opts, plan, None if gains is None else gains.scaled(0.1))
+            name = "identify" if number == 1 else f"identify-{number}"
+            meta = analysis.loop_meta(
+                excitation=opts.excitation,
+                amplitude_nm=amplitude,
+                open_loop=opts.open_loop,
+                settle_samples=n_settle,
+                feedback=feedback,
+                gains=gains,
+                loop=loop,
+                compensator=active,
+            )
+            try:
+                captures, problem = _excite(
+                    drive, run, opts, plan, gains, present, name, meta, progress
+                )
+            except (RunawayError, DriveFaultError) as exc:
+                if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+                    raise
+                stopped = " ".join(str(exc).split())
+                attempts.append(Attempt(None if gains is None else factor, f"stopped: {stopped}"))
+                if forced or gains is None:
+                    _record_attempts(run, choice, attempts, plan)
+                    raise InputError(
+                        f"identify refused the capture: the experiment was stopped "
+                        f"({stopped}); {_what_to_do(opts, gains)}"
+                    ) from exc
+                factor /= RETRY_DIVISOR
+                continue
+            if problem is None:
+                attempts.append(Attempt(None if gains is None else factor, "ok"))
+                break
+            attempts.append(Attempt(None if gains is None else factor, problem))
+            saturated = problem.startswith("the torque demand was at the clamp")
+            # Unforced, a saturated loop is retried too: the loop's own oscillation saturates.
             if forced or gains is None:
                 _record_attempts(run, choice, attempts, plan)
                 raise InputError(
-                    f"identify refused the capture: the experiment was stopped "
-                    f"({stopped}); {_what_to_do(opts, gains)}"
-                ) from exc
+                    f"identify refused the capture: {problem}; "
+                    f"{_what_to_do(opts, gains, saturated)}"
+                )
             factor /= RETRY_DIVISOR
-            continue
-        problem = _problem(captures, n_settle, limit, opts)
-        if problem is None:
-            attempts.append(Attempt(None if gains is None else factor, "ok"))
-            break
-        attempts.append(Attempt(None if gains is None else factor, problem))
-        saturated = problem.startswith("the torque demand was at the clamp")
-        if forced or gains is None or saturated:
+        else:
             _record_attempts(run, choice, attempts, plan)
+            tried = ", ".join(f"{a.loop_gain:.3g}" for a in attempts if a.loop_gain is not None)
             raise InputError(
-                f"identify refused the capture: {problem}; {_what_to_do(opts, gains, saturated)}"
+                f"identify gave up after {len(attempts)} attempts at {tried} x the present "
+                f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): give "
+                "--open-loop, or a lower --loop-gain, or lower the drive's speed-loop gains"
             )
-        factor /= RETRY_DIVISOR
-    else:
-        _record_attempts(run, choice, attempts, plan)
-        tried = ", ".join(f"{a.loop_gain:.3g}" for a in attempts if a.loop_gain is not None)
-        raise InputError(
-            f"identify gave up after {len(attempts)} attempts at {tried} x the present "
-            f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): give "
-            "--open-loop, or a lower --loop-gain, or lower the drive's speed-loop gains"
+        if len(attempts) > 1:
+            reason = (
+                f"{choice.reason}; the experiment was stopped or grew at "
+                + ", ".join(f"{a.loop_gain:.3g}" for a in attempts[:-1] if a.loop_gain is not None)
+                + f" x, so it ran at {factor:.3g} x"
+            )
+        else:
+            reason = choice.reason
+        experiment = ExperimentLoop(
+            loop_gain=None if present is None else factor,
+            limit=choice.limit,
+            reason=reason,
+            attempts=tuple(attempts),
+            segments=1 if plan.segments is None else plan.segments.segments,
         )
-    if len(attempts) > 1:
-        reason = (
-            f"{choice.reason}; the experiment was stopped or grew at "
-            + ", ".join(f"{a.loop_gain:.3g}" for a in attempts[:-1] if a.loop_gain is not None)
-            + f" x, so it ran at {factor:.3g} x"
-        )
-    else:
-        reason = choice.reason
-    experiment = ExperimentLoop(
-        loop_gain=None if present is None else factor,
-        limit=choice.limit,
-        reason=reason,
-        attempts=tuple(attempts),
-        segments=1 if plan.segments is None else plan.segments.segments,
-    )
-    run.write_result("safe_start", experiment.as_dict())
-    records = [_centred(c, n_settle) for c in captures]
-    step = opts.excitation == "step"
-    try:
-        found = analysis.identify_records(
-            records,
-            skip=n_settle,
-            feedback=feedback,
-            band_hz=opts.band_hz,
-            open_loop=opts.open_loop,
-            excitation=None if step else opts.excitation,
-            gains=gains,
-            loop=loop,
-            compensator=active,
-        )
-    except NyquistLimitError as exc:
-        frequency_hz = _frequency_in(str(exc))
-        advice = (
-            _sync_advice(frequency_hz, loop.control_period_s)
-            if frequency_hz is not None
-            else "give a shorter --sync-period"
-        )
-        raise NyquistLimitError(f"{str(exc).split(';')[0]}; {advice}") from None
-    warnings = list(found.warnings)
-    ringdown, has_ringdown = found.ringdown, found.has_ringdown
-    if step:
-        ringdown = step_ringdown(records, n_settle, found.resonance_hz, warnings)
-        has_ringdown = True
-    elif not opts.open_loop:
-        pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
-        ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
-        has_ringdown = True
+        run.write_result("safe_start", experiment.as_dict())
+        records = [_centred(c, n_settle) for c in captures]
+        step = opts.excitation == "step"
+        try:
+            found = analysis.identify_records(
+                records,
+                skip=n_settle,
+                feedback=feedback,
+                band_hz=opts.band_hz,
+                open_loop=opts.open_loop,
+                excitation=None if step else opts.excitation,
+                gains=gains,
+                loop=loop,
+                compensator=active,
+            )
+        except NyquistLimitError as exc:
+            frequency_hz = _frequency_in(str(exc))
+            advice = (
+                _sync_advice(frequency_hz, loop.control_period_s)
+                if frequency_hz is not None
+                else "give a shorter --sync-period"
+            )
+            raise NyquistLimitError(f"{str(exc).split(';')[0]}; {advice}") from None
+        warnings = list(found.warnings)
+        ringdown, has_ringdown = found.ringdown, found.has_ringdown
+        if step:
+            ringdown = step_ringdown(records, n_settle, found.resonance_hz, warnings)
+            has_ringdown = True
+        elif not opts.open_loop:
+            pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+            ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
+            has_ringdown = True
+    finally:
+        if present is not None:
+            drive.write_many({"speed_kp": present.kp, "speed_ki": present.ki})
     result = replace(
         found,
         warnings=tuple(warnings),
@@ -580,8 +602,10 @@ def _excite(
     name: str,
     meta: dict[str, object],
     progress: Progress | None,
-) -> list[Capture]:
+) -> tuple[list[Capture], str | None]:
     """Run the planned excitation once, streamed into capture ``name``; one capture per segment.
+
+    Returns the captures and what makes them unfit (:func:`_problem`, ``None``: fit).
 
     The segments run in one experiment (the drive stays enabled, the travel
     window is measured from where the first started); the capture in the run
@@ -594,54 +618,86 @@ def _excite(
     meta = {**meta, "segment_samples": lengths}
     total = sum(lengths)
     captures: list[Capture] = []
-    if gains is not None and present is not None and gains != present:
+    if gains is not None:
         drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+    brake = gains.scaled(1.0 / RETRY_DIVISOR) if gains is not None else None
+    with (
+        drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
+        run.capture_sink(name, period, meta=meta) as sink,
+        _brake_at(drive, brake),
+    ):
+        done = 0
+        for i, part in enumerate(parts):
+            offset = done
+
+            def on_block(block: dict[str, Any], offset: int = offset) -> None:
+                # One capture in the file: the segments' times follow on.
+                sink({**block, "t_s": block["t_s"] + offset * period})
+
+            def tick(k: int, n: int, offset: int = offset) -> None:
+                if progress is not None:
+                    progress("identify", offset + k, total)
+
+            injected = np.concatenate([np.zeros(n_settle), part])
+            if opts.open_loop:
+                cap = ex.run(
+                    target_torque_nm=injected,
+                    progress=tick,
+                    on_block=on_block,
+                    continue_travel=i > 0,
+                )
+            else:
+                assert plan.segments is not None
+                target = ramp_hold(
+                    n_settle,
+                    injected.size,
+                    plan.segments.speeds_rad_s[i],
+                    ex.present_speed_rad_s(),
+                )
+                cap = ex.run(
+                    target_velocity_rad_s=target,
+                    torque_offset_nm=injected,
+                    progress=tick,
+                    on_block=on_block,
+                    continue_travel=i > 0,
+                )
+            captures.append(cap)
+            done += injected.size
+        problem = _problem(captures, n_settle, plan.clamp_nm, opts)
+        if problem is not None and brake is not None:
+            # The loop grew: the quick stop on the way out must brake at lower gains.
+            with contextlib.suppress(DriveError):
+                drive.write_many({"speed_kp": brake.kp, "speed_ki": brake.ki})
+    return captures, problem
+
+
+def _brake(
+    drive: Drive, opts: IdentifyOptions, plan: ExperimentPlan, gains: SpeedGains | None
+) -> None:
+    """Bring a coasting axis to rest before the next attempt (:func:`brake_to_rest`).
+
+    Its quick stop on the way out brakes with the speed loop: ``gains`` (well
+    below any that ran away) are written first, so that the loop holds.
+    """
+    if gains is not None:
+        drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+    brake_to_rest(drive, opts.limits, 0.5 * plan.clamp_nm)
+
+
+@contextlib.contextmanager
+def _brake_at(drive: Drive, gains: SpeedGains | None) -> Iterator[None]:
+    """On a tripped window, set the speed loop to ``gains`` before the quick stop brakes.
+
+    The quick stop brakes with the speed loop: at the gains that just ran away
+    it would not bring the axis to rest, and the next attempt needs it at rest.
+    """
     try:
-        with (
-            drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
-            run.capture_sink(name, period, meta=meta) as sink,
-        ):
-            done = 0
-            for i, part in enumerate(parts):
-                offset = done
-
-                def on_block(block: dict[str, Any], offset: int = offset) -> None:
-                    # One capture in the file: the segments' times follow on.
-                    sink({**block, "t_s": block["t_s"] + offset * period})
-
-                def tick(k: int, n: int, offset: int = offset) -> None:
-                    if progress is not None:
-                        progress("identify", offset + k, total)
-
-                injected = np.concatenate([np.zeros(n_settle), part])
-                if opts.open_loop:
-                    cap = ex.run(
-                        target_torque_nm=injected,
-                        progress=tick,
-                        on_block=on_block,
-                        continue_travel=i > 0,
-                    )
-                else:
-                    assert plan.segments is not None
-                    target = ramp_hold(
-                        n_settle,
-                        injected.size,
-                        plan.segments.speeds_rad_s[i],
-                        ex.present_speed_rad_s(),
-                    )
-                    cap = ex.run(
-                        target_velocity_rad_s=target,
-                        torque_offset_nm=injected,
-                        progress=tick,
-                        on_block=on_block,
-                        continue_travel=i > 0,
-                    )
-                captures.append(cap)
-                done += injected.size
-    finally:
-        if gains is not None and present is not None and gains != present:
-            drive.write_many({"speed_kp": present.kp, "speed_ki": present.ki})
-    return captures
+        yield
+    except RunawayError:
+        if gains is not None:
+            with contextlib.suppress(DriveError):
+                drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+        raise
 
 
 def _problem(
