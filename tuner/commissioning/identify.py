@@ -79,14 +79,18 @@ def ramp_hold(
     return target
 
 
+#: Rests between the doublets of a closed-loop step excitation, s.
+STEP_REST_CLOSED_S = (0.02, 0.08)
+
+
 def make_excitation(
     opts: IdentifyOptions, sample_period_s: float, amplitude_nm: float
 ) -> np.ndarray:
     """Samples of the requested excitation, N m, one per SYNC period.
 
-    A step is a train of steps (closed loop: between +-amplitude, random holds)
-    or of doublets (open loop: no net speed, so the axis stays in the windows),
-    whose edges ring the resonance down.
+    A step is a train of doublets (a step up, a step down and back: no net
+    speed, so an open-loop axis stays in the windows), each followed by a rest
+    in which the resonance rings down.
     """
     nyquist_hz = 0.5 / sample_period_s
     band = opts.band_hz or (5.0, 0.9 * nyquist_hz)
@@ -100,10 +104,12 @@ def make_excitation(
         sig = exc_mod.multisine(
             amplitude_nm, sample_period_s, duration_s=opts.duration_s, band_hz=band
         )
-    elif opts.excitation == "step" and opts.open_loop:
-        sig = exc_mod.doublet_train(amplitude_nm, sample_period_s, opts.duration_s, seed=opts.seed)
     elif opts.excitation == "step":
-        sig = exc_mod.step_train(amplitude_nm, sample_period_s, opts.duration_s, seed=opts.seed)
+        # Closed loop the speed loop holds the axis: shorter rests, more power.
+        rest_s = (0.1, 0.3) if opts.open_loop else STEP_REST_CLOSED_S
+        sig = exc_mod.doublet_train(
+            amplitude_nm, sample_period_s, opts.duration_s, rest_s=rest_s, seed=opts.seed
+        )
     else:
         raise InputError(f"unknown excitation {opts.excitation!r}")
     return np.asarray(sig.samples, dtype=float)
@@ -321,12 +327,20 @@ def choose_loop_gain(
         probe = gains.scaled(probe_gain)
         drive.write_many({"speed_kp": probe.kp, "speed_ki": probe.ki})
         try:
+            # Streamed: a probe that trips is evidence too.
             with (
                 drive.experiment("velocity", opts.limits) as ex,
+                run.capture_sink(
+                    f"probe_{attempt + 1}" if attempt else "probe",
+                    period,
+                    meta={"loop_gain": probe_gain, "settle_samples": n_settle},
+                ) as sink,
                 _brake_at(drive, gains.scaled(probe_gain / RETRY_DIVISOR)),
             ):
                 target = ramp_hold(n_settle, injected.size, speed, ex.present_speed_rad_s())
-                capture = ex.run(target_velocity_rad_s=target, torque_offset_nm=injected)
+                capture = ex.run(
+                    target_velocity_rad_s=target, torque_offset_nm=injected, on_block=sink
+                )
                 problem = analysis.capture_problem(
                     capture, skip=n_settle, clamp_nm=plan.clamp_nm, open_loop=False, stationary=True
                 )
@@ -347,12 +361,6 @@ def choose_loop_gain(
                 f"even the probe at {probe_gain:.3g} x the present gains was stopped "
                 f"({' '.join(str(exc).split())})",
             )
-        run.write_capture(
-            f"probe-{attempt + 1}" if attempt else "probe",
-            capture_arrays(capture),
-            period,
-            meta={"loop_gain": probe_gain, "settle_samples": n_settle},
-        )
         break
     limits: list[float] = []
     try:
@@ -449,7 +457,7 @@ def _run_identify(
             gains = present.scaled(factor) if present is not None else None
             if number > 1:
                 _brake(drive, opts, plan, None if gains is None else gains.scaled(0.1))
-            name = "identify" if number == 1 else f"identify-{number}"
+            name = "identify" if number == 1 else f"identify_{number}"
             meta = analysis.loop_meta(
                 excitation=opts.excitation,
                 amplitude_nm=amplitude,
@@ -538,8 +546,22 @@ def _run_identify(
             raise NyquistLimitError(f"{str(exc).split(';')[0]}; {advice}") from None
         warnings = list(found.warnings)
         ringdown, has_ringdown = found.ringdown, found.has_ringdown
-        if step:
+        if step and opts.open_loop:
             ringdown = step_ringdown(records, n_settle, found.resonance_hz, warnings)
+            has_ringdown = True
+        elif step:
+            # Closed loop the steps ring at the loop's poles, not at the plant's resonance:
+            # said, and the plant's own ring-down measured after a torque pulse as always.
+            closed: list[str] = []
+            ring = step_ringdown(records, n_settle, found.resonance_hz, closed)
+            if ring is not None:
+                warnings.append(
+                    f"the speed loop's ring-down after the steps: {ring.hz:.1f} Hz, damping "
+                    f"ratio {ring.damping:.3g} (the closed loop's poles, {ring.deviation:+.1%} "
+                    "from the plant's resonance)"
+                )
+            pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+            ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
             has_ringdown = True
         elif not opts.open_loop:
             pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
@@ -780,14 +802,19 @@ def step_ringdown(
             if (stop - start) * period < max(STEP_RINGDOWN_MIN_S, 3.0 / f_hz):
                 continue
             try:
-                fits.append(fit_ringdown(y[start:stop], period, band_hz=band))
+                ring = fit_ringdown(y[start:stop], period, band_hz=band)
             except IdentificationError:
                 continue
+            lo, hi = ring.frequency_ci_hz
+            # A fit pinned to the band's edge, or with a wide interval, found no ring.
+            inside = 1.02 * band[0] < ring.frequency_hz < 0.98 * band[1]
+            if inside and math.isfinite(hi - lo) and hi - lo < 0.05 * ring.frequency_hz:
+                fits.append(ring)
     if not fits:
         warnings.append("no ring-down after the steps could be fitted")
         return None
     fits.sort(key=lambda r: r.frequency_hz)
-    ring = fits[len(fits) // 2]
+    ring = fits[len(fits) // 2]  # the median: robust to a few rests that rang badly
     deviation = ring.frequency_hz / f_hz - 1.0
     if abs(deviation) > RINGDOWN_TOLERANCE:
         warnings.append(
@@ -901,7 +928,7 @@ def _analysed_capture(safe_start: Any) -> str:
     """Name of the capture a live identification analysed: its last attempt's."""
     attempts = safe_start.get("attempts") if isinstance(safe_start, dict) else None
     count = len(attempts) if isinstance(attempts, list) else 1
-    return "identify" if count <= 1 else f"identify-{count}"
+    return "identify" if count <= 1 else f"identify_{count}"
 
 
 def newest_identification(archive: Path, node: int, source: str | None) -> IdentifyResult:

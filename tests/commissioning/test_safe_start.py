@@ -1,0 +1,190 @@
+"""Issue 10 (experiment side): a safe start that adapts, planning, --sync-period, steps.
+
+Plants written here, each a failure the issue lists: the paper's bench with the
+sensor on the load at the EDS default gains (14 x its stability limit), a
+440 Hz resonance captured at 1 kHz, 30 s of excitation at the default speed
+(62.8 rad of travel at most), and the step excitation closed and open loop.
+The stability limit a test compares with is computed here, independently of
+the tool, from the plant file's own numbers (tuner.design's discrete loop).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.virtual.plant import load_plant
+from identification.twomass import TwoMassParams
+from tuner.archive import list_runs, read_run
+from tuner.design.loop import LoopStructure, SpeedGains
+from tuner.design.margins import max_stable_gain_multiplier
+
+from .conftest import PLANTS, CliRunner
+
+#: The virtual drive's gains when the plant file sets none (EDS 0x2000 defaults).
+EDS_GAINS = SpeedGains(kp=0.5, ki=5.0)
+
+
+def stability_limit(plant: Path) -> float:
+    """Largest multiplier on the plant file's drive gains with a stable loop."""
+    c = load_plant(plant)
+    model = TwoMassParams(c.jm, c.jl, c.ks, c.kv)
+    loop = LoopStructure(
+        c.control_period_s, c.current_loop_pole_rad_s, c.computation_delay_samples, c.feedback
+    )
+    gains = SpeedGains(
+        c.speed_kp if c.speed_kp is not None else EDS_GAINS.kp,
+        c.speed_ki if c.speed_ki is not None else EDS_GAINS.ki,
+    )
+    return max_stable_gain_multiplier(model, loop, gains)
+
+
+def one_error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture
+def load_side_eds_gains(tmp_path: Path) -> Path:
+    text = (PLANTS / "paper-load.toml").read_text()
+    lines = [line for line in text.splitlines() if not line.startswith("speed_k")]
+    path = tmp_path / "load-eds.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def resonance_440(tmp_path: Path) -> Path:
+    # The paper's inertias with a stiffer shaft: omega_p = sqrt(ks (1/jm + 1/jl)) = 2 pi 440.
+    text = (PLANTS / "paper.toml").read_text()
+    ks = (2 * math.pi * 440.0) ** 2 / (1 / 0.00062 + 1 / 0.00084)
+    path = tmp_path / "f440.toml"
+    path.write_text(text.replace("ks = 350.0", f"ks = {ks:.1f}"))
+    assert f"ks = {ks:.1f}" in path.read_text()
+    return path
+
+
+def test_gains_far_above_the_limit_are_identified_at_a_gain_below_it(
+    cli: CliRunner, archive: Path, load_side_eds_gains: Path
+) -> None:
+    limit = stability_limit(load_side_eds_gains)
+    assert limit < 0.1  # the delivered gains are more than ten times the limit
+    r = cli("identify", "--sim", "--sim-plant", str(load_side_eds_gains), "--json")
+    assert r.code == 0, r.err
+    out = r.json()
+    assert out["resonance_hz"] == pytest.approx(157.6, rel=0.01)
+    exp = out["experiment"]
+    # Below the true limit, and not needlessly far below it (within 20x).
+    assert limit / 20.0 < exp["loop_gain"] < limit
+    assert exp["limit"] == pytest.approx(limit, rel=0.3)
+    assert "stability limit" in exp["reason"]
+    assert out["gains"]["kp"] == pytest.approx(EDS_GAINS.kp * exp["loop_gain"])
+    (summary,) = list_runs(archive)
+    run = read_run(summary.path)
+    # The probes that ran are evidence in the run file, and so is the decision.
+    assert "probe" in run.captures
+    assert run.results["safe_start"]["loop_gain"] == exp["loop_gain"]
+    # The drive got its own gains back (the run's parameter snapshot after).
+    assert run.parameters["after"]["speed_kp"] == pytest.approx(EDS_GAINS.kp, rel=1e-6)
+
+
+def test_a_forced_loop_gain_is_not_second_guessed(
+    cli: CliRunner, load_side_eds_gains: Path
+) -> None:
+    r = cli("identify", "--sim", "--sim-plant", str(load_side_eds_gains), "--loop-gain", "0.5")
+    assert r.code == 2, r.err
+    line = one_error_line(r.err)
+    assert "identify refused the capture" in line and "(now 0.5)" in line
+
+
+def test_a_30_s_excitation_is_split_into_segments_inside_the_travel_window(
+    cli: CliRunner, archive: Path
+) -> None:
+    r = cli("identify", "--sim", "--duration", "30", "--json")
+    assert r.code == 0, r.err
+    out = r.json()
+    assert out["resonance_hz"] == pytest.approx(157.6, rel=0.01)
+    assert out["experiment"]["segments"] >= 2
+    (summary,) = list_runs(archive)
+    cap = read_run(summary.path).captures["identify"]
+    pos = cap.signals["position_rad"]
+    speed = cap.signals["speed_rad_s"]
+    assert np.nanmax(np.abs(pos - pos[0])) < 62.8
+    assert cap.n_samples * cap.sample_period_s > 30.0  # all of the 30 s were excited
+    # Each segment is held at one speed, either way; none is analysed through zero.
+    lengths = cap.meta["segment_samples"]
+    skip = cap.meta["settle_samples"]
+    start = 0
+    for length in lengths:
+        seg = speed[start + skip : start + length]
+        assert np.all(seg > 0.0) or np.all(seg < 0.0)
+        start += length
+    again = cli("identify", "--from-run", str(summary.path), "--json")
+    assert again.code == 0, again.err
+    assert again.json()["resonance_hz"] == pytest.approx(out["resonance_hz"], rel=0.005)
+
+
+def test_a_plan_that_cannot_fit_is_refused_before_the_drive_is_enabled(
+    cli: CliRunner, archive: Path
+) -> None:
+    r = cli("identify", "--sim", "--duration", "30", "--speed", "50", "--max-travel", "20")
+    assert r.code == 2, r.err
+    line = one_error_line(r.err)
+    assert "travel window" in line and "--speed" in line
+    (summary,) = list_runs(archive)
+    assert read_run(summary.path).captures == {}  # nothing moved
+
+
+def test_a_band_above_the_capture_rate_names_the_sync_period(cli: CliRunner) -> None:
+    r = cli("identify", "--sim", "--band", "100:450")
+    assert r.code == 2, r.err
+    assert "--sync-period 0.000625" in one_error_line(r.err)
+    bad = cli("identify", "--sim", "--sync-period", "0.0003")
+    assert bad.code == 2
+    assert "multiple of the drive's control period" in one_error_line(bad.err)
+
+
+def test_440_hz_at_1_khz_says_which_sync_period_and_that_period_works(
+    cli: CliRunner, resonance_440: Path
+) -> None:
+    r = cli("identify", "--sim", "--sim-plant", str(resonance_440))
+    assert r.code == 2, r.err
+    line = one_error_line(r.err)
+    assert "--sync-period 0.000625" in line
+    ok = cli(
+        "identify",
+        "--sim",
+        "--sim-plant",
+        str(resonance_440),
+        "--sync-period",
+        "0.000625",
+        "--json",
+    )
+    assert ok.code == 0, ok.err
+    out = ok.json()
+    assert out["sample_period_s"] == pytest.approx(0.000625)
+    assert out["resonance_hz"] == pytest.approx(440.0, rel=0.01)
+
+
+@pytest.mark.parametrize("loop", ["closed", "open"])
+def test_step_excitation_identifies_and_rings_down(
+    cli: CliRunner, archive: Path, loop: str
+) -> None:
+    extra = ["--open-loop"] if loop == "open" else []
+    r = cli("identify", "--sim", "--excitation", "step", *extra, "--json")
+    assert r.code == 0, r.err
+    out = r.json()
+    assert out["resonance_hz"] == pytest.approx(157.6, rel=0.01)
+    ring = out["ringdown"]
+    assert ring is not None, out["warnings"]
+    assert ring["hz"] == pytest.approx(157.6, rel=0.05)
+    (summary,) = list_runs(archive)
+    cap = read_run(summary.path).captures["identify"]
+    injected = cap.signals["target_torque_nm" if loop == "open" else "torque_offset_nm"]
+    assert np.count_nonzero(np.diff(injected)) > 10  # a train of edges, not one step
+    assert np.nanmax(np.abs(cap.signals["speed_rad_s"])) < 60.0
