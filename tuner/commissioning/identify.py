@@ -455,8 +455,9 @@ def _run_identify(
         gains: SpeedGains | None = None
         for number in range(1, MAX_ATTEMPTS + 1):
             gains = present.scaled(factor) if present is not None else None
-            if number > 1:
-                _brake(drive, opts, plan, None if gains is None else gains.scaled(0.1))
+            # A soft loop's quick stop may end before the axis is at rest (it then
+            # coasts): braked in torque mode, so that the next enable is allowed.
+            _brake(drive, opts, plan, None if gains is None or number == 1 else gains.scaled(0.1))
             name = "identify" if number == 1 else f"identify_{number}"
             meta = analysis.loop_meta(
                 excitation=opts.excitation,
@@ -490,8 +491,10 @@ def _run_identify(
                 break
             attempts.append(Attempt(None if gains is None else factor, problem))
             saturated = problem.startswith("the torque demand was at the clamp")
-            # Unforced, a saturated loop is retried too: the loop's own oscillation saturates.
-            if forced or gains is None:
+            # Unforced, a saturated loop is retried too (the loop's own oscillation
+            # saturates), but once only: saturated again at lower gains, it is the amplitude.
+            again = saturated and len(attempts) > 1 and "at the clamp" in attempts[-2].outcome
+            if forced or gains is None or again:
                 _record_attempts(run, choice, attempts, plan)
                 raise InputError(
                     f"identify refused the capture: {problem}; "
@@ -561,10 +564,12 @@ def _run_identify(
                     "from the plant's resonance)"
                 )
             pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+            brake_to_rest(drive, opts.limits, 0.5 * limit)
             ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
             has_ringdown = True
         elif not opts.open_loop:
             pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+            brake_to_rest(drive, opts.limits, 0.5 * limit)
             ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
             has_ringdown = True
     finally:
