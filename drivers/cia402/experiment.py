@@ -387,6 +387,7 @@ class Experiment:
         on_block: BlockCallback | None = None,
         block_cycles: int = BLOCK_CYCLES,
         continue_travel: bool = False,
+        check_scale: bool = True,
     ) -> Capture:
         """Run one setpoint sequence, one sample per SYNC cycle.
 
@@ -420,6 +421,10 @@ class Experiment:
             Measure the travel window from where the previous run of this
             experiment started, not from where this one starts: a sequence of
             runs (segments going back and forth) stays inside one window.
+        check_scale : bool
+            Compare the integrated speed with the position moved
+            (:meth:`_check_speed_scale`); off for runs too short for it (a few
+            tens of ms of an oscillating axis).
 
         Returns
         -------
@@ -491,7 +496,8 @@ class Experiment:
             self.drive.remove_fault_listener(self._on_fault)
             self._unsubscribe()
         capture = self._capture(rows, lost, setpoints)
-        self._check_speed_scale(capture)
+        if check_scale:
+            self._check_speed_scale(capture)
         return capture
 
     def present_speed_rad_s(self) -> float:
@@ -951,7 +957,11 @@ def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float
             torque = limit
             if inertia is not None:
                 torque = min(limit, inertia * abs(speed) / (n * period))
-            cap = ex.run(target_torque_nm=np.full(n, -math.copysign(torque, speed)))
+            cap = ex.run(
+                target_torque_nm=np.full(n, -math.copysign(torque, speed)),
+                continue_travel=True,
+                check_scale=False,
+            )
             change = abs(speed - float(cap.speed_rad_s[-1]))
             if change > 0.0:
                 inertia = torque * n * period / change

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from identification.twomass import TwoMassParams
 from tuner.commissioning.identify import run_identify
@@ -45,6 +46,8 @@ SEED = int(os.environ.get("SERVOTUNE_BENCH_SEED", "10"))
 CONTROL_PERIODS_S = (62.5e-6, 125e-6, 250e-6)
 #: Ratio Ki/Kp of the delivered gains, 1/s (the shipped plants' 10).
 KI_OVER_KP = 10.0
+#: Largest delivered Kp, N m s/rad (the virtual drive's 0x2000:1 range ends at 10).
+KP_MAX = 8.0
 
 
 @dataclass(frozen=True)
@@ -107,7 +110,11 @@ def draw(rng: np.random.Generator, seed: int) -> Plant:
     unit = SpeedGains(kp=1.0, ki=KI_OVER_KP)
     limit = stability_limit(model, loop, unit)
     factor = log_uniform(0.05, 3.0)
-    kp = min(1e3, factor * limit)
+    # The drive's Kp object holds 0..10 N m s/rad: scale the whole axis (inertias,
+    # stiffness, damping alike keep resonance and damping ratio) so that it fits.
+    scale = min(1.0, KP_MAX / (factor * limit))
+    jm, jl, ks, kv, limit = jm * scale, jl * scale, ks * scale, kv * scale, limit * scale
+    kp = factor * limit
     rated = (jm + jl) * log_uniform(2000.0, 6000.0)
     return Plant(
         jm=jm,
@@ -127,6 +134,7 @@ def draw(rng: np.random.Generator, seed: int) -> Plant:
     )
 
 
+@pytest.mark.timeout(0)  # hundreds of plants take tens of minutes
 def test_random_plants_identify_at_defaults(tmp_path: Path) -> None:
     rng = np.random.default_rng(SEED)
     errors: list[float] = []
@@ -163,6 +171,7 @@ def test_random_plants_identify_at_defaults(tmp_path: Path) -> None:
             continue
         finally:
             wall.append(time.perf_counter() - started)
+            print(f"plant {i + 1}/{N_PLANTS}: {time.perf_counter() - started:.1f} s", flush=True)
         if result.experiment is not None:
             for attempt in result.experiment.attempts:
                 if attempt.outcome.startswith("stopped"):
