@@ -932,7 +932,8 @@ def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float
     apply at most ``torque_nm`` (N m) against the measured speed; the torque of
     each next step follows from the speed change of the last (the inertia
     measured on the way), so the axis stops without reversing. Inside the
-    usual windows, ending in quick stop and disable like any experiment.
+    torque clamp and a speed window of at least the coasting speed, ending in
+    quick stop and disable like any experiment.
 
     Returns
     -------
@@ -945,7 +946,15 @@ def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float
     speed = float(drive.read(drive.profile.signals["speed"]))
     if abs(speed) <= rest:
         return speed
-    with drive.experiment("torque", limits, moving=True) as ex:
+    # It only slows the axis down: the speed window starts at twice the coasting speed
+    # (a ringing load-side sensor reads above it), and the travel window (already left,
+    # perhaps, while coasting) does not apply.
+    braking = SafetyLimits(
+        torque_nm=limits.torque_nm,
+        speed_rad_s=max(limits.speed_rad_s, 2.0 * abs(speed)),
+        travel_rad=None,
+    )
+    with drive.experiment("torque", braking, moving=True) as ex:
         period = ex.sample_period_s
         n = max(1, round(BRAKE_STEP_S / period))
         limit = min(torque_nm, ex.torque_limit_nm)

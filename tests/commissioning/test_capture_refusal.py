@@ -66,7 +66,8 @@ def test_a_loop_that_runs_away_is_refused_with_what_to_do(
 
 def test_a_saturated_capture_is_refused(cli: CliRunner) -> None:
     # The loop's reaction adds to the 0.285 N m excitation: the demand reaches ~1 N m.
-    r = cli("identify", "--sim", "--max-torque", "0.6")
+    # Forced gains: unforced, the safe start retries at lower gains (whose reaction fits).
+    r = cli("identify", "--sim", "--max-torque", "0.6", "--loop-gain", "1")
     assert r.code == 2, r.err
     line = one_error_line(r.err)
     assert "the torque demand was at the clamp of 0.6 N m" in line

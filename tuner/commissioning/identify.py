@@ -491,10 +491,8 @@ def _run_identify(
                 break
             attempts.append(Attempt(None if gains is None else factor, problem))
             saturated = problem.startswith("the torque demand was at the clamp")
-            # Unforced, a saturated loop is retried too (the loop's own oscillation
-            # saturates), but once only: saturated again at lower gains, it is the amplitude.
-            again = saturated and len(attempts) > 1 and "at the clamp" in attempts[-2].outcome
-            if forced or gains is None or again:
+            # Unforced, a saturated loop is retried too: the loop's own oscillation saturates.
+            if forced or gains is None:
                 _record_attempts(run, choice, attempts, plan)
                 raise InputError(
                     f"identify refused the capture: {problem}; "
@@ -504,10 +502,16 @@ def _run_identify(
         else:
             _record_attempts(run, choice, attempts, plan)
             tried = ", ".join(f"{a.loop_gain:.3g}" for a in attempts if a.loop_gain is not None)
+            clamped = "at the clamp" in attempts[-1].outcome
+            advice = (
+                "give a lower --amplitude or a higher --max-torque, or --open-loop"
+                if clamped
+                else "give --open-loop, or a lower --loop-gain, or lower the drive's "
+                "speed-loop gains"
+            )
             raise InputError(
                 f"identify gave up after {len(attempts)} attempts at {tried} x the present "
-                f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): give "
-                "--open-loop, or a lower --loop-gain, or lower the drive's speed-loop gains"
+                f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): {advice}"
             )
         if len(attempts) > 1:
             reason = (
