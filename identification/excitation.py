@@ -8,7 +8,6 @@ API
 duration_s=None)``
 ``step(amplitude, sample_period_s, duration_s, *, delay_s=0.0)``
 ``pulse(amplitude, sample_period_s, duration_s, width_s, *, delay_s=0.0)``
-``step_train(amplitude, sample_period_s, duration_s, *, hold_s=(0.1, 0.3), seed=1)``
 ``doublet_train(amplitude, sample_period_s, duration_s, *, width_s=(..), rest_s=(..), seed=1)``
 ``plan_segments(speed_rad_s, duration_s, settle_s, travel_rad)`` -> :class:`SegmentPlan`
 
@@ -372,51 +371,6 @@ def _pulse(
         # First spectral null of a rectangular pulse: 1/width.
         high = min(0.5 / period, 1.0 / (width * period))
     return Excitation(samples, period, kind, amplitude, (0.0, high), _crest(samples))
-
-
-def step_train(
-    amplitude: float,
-    sample_period_s: float,
-    duration_s: float,
-    *,
-    hold_s: tuple[float, float] = (0.1, 0.3),
-    seed: int = 1,
-) -> Excitation:
-    """Steps between ``+amplitude`` and ``-amplitude``, each level held a random time.
-
-    For a closed speed loop: every edge rings the resonance down while the loop
-    holds the speed, and the random hold times (unlike a square wave, whose
-    power sits on odd harmonics only) spread the power over the band, so the
-    same record gives a frequency response. The mean is about zero.
-
-    Parameters
-    ----------
-    amplitude : float
-        Step height from zero, N m (edges are ``2 * amplitude``).
-    sample_period_s : float
-        Sample period, s.
-    duration_s : float
-        Record length, s.
-    hold_s : (float, float)
-        Shortest and longest hold of a level, s; the shortest is at least two samples.
-    seed : int
-        Seed of the hold times.
-    """
-    amplitude, period = _check_common(amplitude, sample_period_s)
-    n = _n_samples(duration_s, period)
-    lo, hi = _holds(hold_s, period, n)
-    rng = np.random.default_rng(seed)
-    samples = np.empty(n)
-    k, level = 0, amplitude
-    while k < n:
-        length = int(rng.integers(lo, hi + 1))
-        samples[k : k + length] = level
-        k += length
-        level = -level
-    high = min(0.5 / period, 1.0 / (2.0 * period))
-    return Excitation(
-        samples, period, "step", amplitude, (1.0 / (hi * period), high), _crest(samples)
-    )
 
 
 def doublet_train(
