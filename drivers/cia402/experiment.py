@@ -226,6 +226,8 @@ class Experiment:
         self._faults: list[Fault] = []
         self._sync_running = False
         self._subscribed: list[tuple[int, Callable[..., None]]] = []
+        #: Where the travel window is measured from (``"pos"``, rad), see ``run``.
+        self._travel_start: dict[str, float] = {}
 
     # -- set-up -----------------------------------------------------------------------------
 
@@ -387,6 +389,8 @@ class Experiment:
         progress: Callable[[int, int], None] | None = None,
         on_block: BlockCallback | None = None,
         block_cycles: int = BLOCK_CYCLES,
+        continue_travel: bool = False,
+        check_scale: bool = True,
     ) -> Capture:
         """Run one setpoint sequence, one sample per SYNC cycle.
 
@@ -416,6 +420,14 @@ class Experiment:
             last block are handed over first.
         block_cycles : int
             Cycles per block (default :data:`BLOCK_CYCLES`).
+        continue_travel : bool
+            Measure the travel window from where the previous run of this
+            experiment started, not from where this one starts: a sequence of
+            runs (segments going back and forth) stays inside one window.
+        check_scale : bool
+            Compare the integrated speed with the position moved
+            (:meth:`_check_speed_scale`); off for runs too short for it (a few
+            tens of ms of an oscillating axis).
 
         Returns
         -------
@@ -463,6 +475,8 @@ class Experiment:
         rows: list[list[float] | None] = [None] * n
         lost = np.zeros(n, dtype=bool)
         blocks = _Blocks(self, rows, lost, setpoints, on_block, block_cycles)
+        if not continue_travel:
+            self._travel_start = {}
         self._faults.clear()
         self.drive.add_fault_listener(self._on_fault)
         try:
@@ -485,7 +499,8 @@ class Experiment:
             self.drive.remove_fault_listener(self._on_fault)
             self._unsubscribe()
         capture = self._capture(rows, lost, setpoints)
-        self._check_speed_scale(capture)
+        if check_scale:
+            self._check_speed_scale(capture)
         return capture
 
     def present_speed_rad_s(self) -> float:
@@ -627,7 +642,7 @@ class Experiment:
 
         self._subscribe(on_tpdo)
         names = self._tx_names()
-        start: dict[str, float] = {}
+        start = self._travel_start
         sync = self.drive.network.sync
         step = max(1, n // 100)
         for k in range(n):
@@ -685,7 +700,7 @@ class Experiment:
             self._subscribed.append((SYNC_COB_ID, slots.on_sync))
         tx_cobs = {p.cob_id for p in self._tx}
         names = self._tx_names()
-        start: dict[str, float] = {}
+        start = self._travel_start
         step = max(1, n // 100)
         k = -1
         if not self._sync_running:
@@ -905,6 +920,67 @@ class Experiment:
                 time.sleep(0.005)
             if self.drive.statusword & 0x6F != 0x07:
                 return
+
+
+#: Length of one braking step of :func:`brake_to_rest`, s.
+BRAKE_STEP_S = 0.02
+#: Longest :func:`brake_to_rest` brakes before giving up, s.
+BRAKE_MAX_S = 5.0
+
+
+def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float:
+    """Bring a coasting axis to rest with torque against its speed; return the final speed.
+
+    After a quick stop at gains the loop could not hold (the quick stop brakes
+    with the speed loop), the axis may coast: the next experiment would refuse
+    to enable. In cyclic synchronous torque, steps of :data:`BRAKE_STEP_S`
+    apply at most ``torque_nm`` (N m) against the measured speed; the torque of
+    each next step follows from the speed change of the last (the inertia
+    measured on the way), so the axis stops without reversing. Inside the
+    torque clamp and a speed window of at least the coasting speed, ending in
+    quick stop and disable like any experiment.
+
+    Returns
+    -------
+    float
+        The measured speed at the end, rad/s (at most half the at-rest speed
+        when it succeeded).
+    """
+    window = limits.speed_rad_s
+    rest = max(REST_SPEED_RAD_S, 0.05 * window)
+    speed = float(drive.read(drive.profile.signals["speed"]))
+    if abs(speed) <= rest:
+        return speed
+    # It only slows the axis down: the speed window starts at twice the coasting speed
+    # (a ringing load-side sensor reads above it), and the travel window (already left,
+    # perhaps, while coasting) does not apply.
+    braking = SafetyLimits(
+        torque_nm=limits.torque_nm,
+        speed_rad_s=max(limits.speed_rad_s, 2.0 * abs(speed)),
+        travel_rad=None,
+    )
+    with drive.experiment("torque", braking, moving=True) as ex:
+        period = ex.sample_period_s
+        n = max(1, round(BRAKE_STEP_S / period))
+        limit = min(torque_nm, ex.torque_limit_nm)
+        inertia: float | None = None
+        for _ in range(max(1, round(BRAKE_MAX_S / BRAKE_STEP_S))):
+            speed = ex.present_speed_rad_s()
+            if abs(speed) <= 0.5 * rest:
+                break
+            torque = limit
+            if inertia is not None:
+                torque = min(limit, inertia * abs(speed) / (n * period))
+            cap = ex.run(
+                target_torque_nm=np.full(n, -math.copysign(torque, speed)),
+                continue_travel=True,
+                check_scale=False,
+            )
+            change = abs(speed - float(cap.speed_rad_s[-1]))
+            if change > 0.0:
+                inertia = torque * n * period / change
+        speed = ex.present_speed_rad_s()
+    return float(speed)
 
 
 class _Blocks:

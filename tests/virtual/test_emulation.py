@@ -191,7 +191,7 @@ def test_status_and_identify_pick_the_profile(family: str, cli: CliRunner) -> No
     result = ident.json()
     # The paper plant rings at 157.6 Hz whatever the drive family.
     assert result["resonance_hz"] == pytest.approx(157.65, rel=0.01)
-    assert result["closed_loop"] is True and "experiment" not in result
+    assert result["closed_loop"] is True
     assert result["gains"]["kp"] == pytest.approx(DEFAULT_GAINS[family][0], rel=2e-3)
 
 
@@ -200,11 +200,13 @@ def test_generic_profile_identifies_open_loop_by_default(cli: CliRunner) -> None
     assert ident.code == 0, ident.err
     result = ident.json()
     assert result["closed_loop"] is False
-    assert result["experiment"].startswith("open loop in cyclic synchronous torque (0x6071)")
+    assert result["experiment"]["reason"].startswith(
+        "open loop in cyclic synchronous torque (0x6071)"
+    )
     assert result["resonance_hz"] == pytest.approx(157.65, rel=0.01)
     text = cli("identify", "--sim", "--profile", "generic-cia402", "--duration", "1")
     assert text.code == 0, text.err
-    assert "experiment     open loop in cyclic synchronous torque" in text.out
+    assert "open loop (open loop in cyclic synchronous torque (0x6071)" in text.out
 
 
 def test_generic_profile_closed_loop_with_the_gains_given(cli: CliRunner) -> None:

@@ -47,6 +47,19 @@ def show_identify(r: IdentifyResult) -> None:
         ),
         ("lost cycles", f"{r.lost_cycles} SYNC periods" if r.lost_cycles is not None else "-"),
     ]
+    if r.experiment is not None:
+        gain = r.experiment.loop_gain
+        rows.append(
+            (
+                "loop gain",
+                ("open loop" if gain is None else f"{gain:.3g} x the present gains")
+                + f" ({r.experiment.reason})",
+            )
+        )
+        if r.experiment.segments > 1:
+            rows.append(
+                ("segments", f"{r.experiment.segments} in alternating direction (travel window)")
+            )
     if r.ringdown is not None:
         rows.append(
             (
@@ -55,8 +68,6 @@ def show_identify(r: IdentifyResult) -> None:
                 f"{fmt(r.ringdown.damping, '.4f')} (fit to the free decay)",
             )
         )
-    if r.experiment is not None:
-        rows.append(("experiment", r.experiment))
     emit_table(rows, "identify:")
     for w in r.warnings:
         warn(w)

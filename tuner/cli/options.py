@@ -259,6 +259,7 @@ _IDENTIFY_NAMES = (
     "max_torque",
     "max_speed",
     "max_travel",
+    "sync_period",
 )
 
 
@@ -274,6 +275,7 @@ def _identify_opts(values: dict[str, Any]) -> IdentifyOptions:
         kp=values.get("kp"),
         ki=values.get("ki"),
         limits=safety_limits(values["max_torque"], values["max_speed"], values["max_travel"]),
+        sync_period_s=values["sync_period"],
     )
 
 
@@ -335,6 +337,13 @@ def identify_options(*, loop_options: bool = False) -> Callable[[F], F]:
             show_default=True,
             metavar="RAD",
             help="Travel window from the start position.",
+        ),
+        click.option(
+            "--sync-period",
+            type=_POSITIVE,
+            metavar="S",
+            help="SYNC (capture) period of the experiment, s; a multiple of the drive's "
+            "control period [as the drive has it].",
         ),
     ]
     names: tuple[str, ...] = _IDENTIFY_NAMES

@@ -18,17 +18,24 @@ profile and read-only objects.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+import itertools
+import math
+import re
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
-from drivers.errors import DriveFaultError, RunawayError
+from drivers.cia402.experiment import brake_to_rest
+from drivers.errors import DriveError, DriveFaultError, RunawayError
 from identification import excitation as exc_mod
-from identification.errors import IdentificationError
+from identification.errors import IdentificationError, NyquistLimitError
+from identification.identify import NYQUIST_FRACTION
 from identification.resonance import fit_ringdown
 from tuner.archive import RunWriter
 from tuner.archive.reader import newest_run, read_run, resolve_run
@@ -41,9 +48,17 @@ from tuner.commissioning.drive_state import (
     snapshot,
 )
 from tuner.commissioning.options import CsvOptions, IdentifyOptions
-from tuner.commissioning.results import Excitation, Gains, IdentifyResult, Ringdown
-from tuner.design.loop import SpeedGains
-from tuner.errors import InputError
+from tuner.commissioning.results import (
+    Attempt,
+    Excitation,
+    ExperimentLoop,
+    Gains,
+    IdentifyResult,
+    Ringdown,
+)
+from tuner.design.loop import Compensator, LoopStructure, SpeedGains
+from tuner.design.margins import max_stable_gain_multiplier
+from tuner.errors import InputError, TuningError
 
 #: Progress callback: (label, samples done, samples total); total 0 starts a stage of
 #: unknown length (analysis, ring-down, design).
@@ -65,10 +80,19 @@ def ramp_hold(
     return target
 
 
+#: Rests between the doublets of a closed-loop step excitation, s.
+STEP_REST_CLOSED_S = (0.02, 0.08)
+
+
 def make_excitation(
     opts: IdentifyOptions, sample_period_s: float, amplitude_nm: float
 ) -> np.ndarray:
-    """Samples of the requested excitation, N m, one per SYNC period."""
+    """Samples of the requested excitation, N m, one per SYNC period.
+
+    A step is a train of doublets (a step up, a step down and back: no net
+    speed, so an open-loop axis stays in the windows), each followed by a rest
+    in which the resonance rings down.
+    """
     nyquist_hz = 0.5 / sample_period_s
     band = opts.band_hz or (5.0, 0.9 * nyquist_hz)
     if opts.excitation == "prbs":
@@ -82,7 +106,11 @@ def make_excitation(
             amplitude_nm, sample_period_s, duration_s=opts.duration_s, band_hz=band
         )
     elif opts.excitation == "step":
-        sig = exc_mod.step(amplitude_nm, sample_period_s, opts.duration_s)
+        # Closed loop the speed loop holds the axis: shorter rests, more power.
+        rest_s = (0.1, 0.3) if opts.open_loop else STEP_REST_CLOSED_S
+        sig = exc_mod.doublet_train(
+            amplitude_nm, sample_period_s, opts.duration_s, rest_s=rest_s, seed=opts.seed
+        )
     else:
         raise InputError(f"unknown excitation {opts.excitation!r}")
     return np.asarray(sig.samples, dtype=float)
@@ -102,127 +130,298 @@ def progress_callback(progress: Progress | None, label: str) -> Callable[[int, i
 def run_identify(
     drive: Drive, run: RunWriter, opts: IdentifyOptions, progress: Progress | None = None
 ) -> IdentifyResult:
-    """Excite the axis, capture, and identify the resonance and the two-mass model."""
+    """Excite the axis, capture, and identify the resonance and the two-mass model.
+
+    Planned before the axis moves (:func:`plan_experiment`: band against the
+    capture rate, amplitude against the torque clamp, speed x duration against
+    the travel window); closed loop without ``--loop-gain``, a short probe at
+    reduced gains first chooses the experiment's loop gain
+    (:func:`choose_loop_gain`), and an excitation that trips a window or grows
+    is retried at lower gains (:data:`MAX_ATTEMPTS` in all).
+    """
+    loop = loop_structure(drive)
+    with sync_period(drive, opts.sync_period_s, loop.control_period_s):
+        return _run_identify(drive, run, opts, loop, progress)
+
+
+def sync_period(
+    drive: Drive, period_s: float | None, control_period_s: float
+) -> contextlib.AbstractContextManager[None]:
+    """Set the drive's SYNC period (0x1006) to ``period_s`` for a block, then restore it.
+
+    ``None`` leaves the period alone. The period must be a whole multiple of the
+    drive's control period, s (:class:`InputError` otherwise, before any write).
+    """
+    if period_s is None:
+        return contextlib.nullcontext()
+    ratio = period_s / control_period_s
+    if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+        raise InputError(
+            f"--sync-period {period_s:g} s is not a multiple of the drive's control period "
+            f"({control_period_s * 1e6:g} us)"
+        )
+    return _sync_period(drive, period_s)
+
+
+@contextlib.contextmanager
+def _sync_period(drive: Drive, period_s: float) -> Iterator[None]:
+    before_s = drive.sample_period_s
+    drive.write("cycle_period_s", period_s)
+    try:
+        yield
+    finally:
+        drive.write("cycle_period_s", before_s)
+
+
+def suggested_sync_period(
+    frequency_hz: float, control_period_s: float, fraction: float = NYQUIST_FRACTION
+) -> float | None:
+    """Longest SYNC period, s, that resolves ``frequency_hz`` with a quarter to spare.
+
+    A multiple of the control period with ``1.25 * frequency_hz`` at most
+    ``fraction`` of the sample rate; ``None`` when not even one control period does.
+    """
+    longest_s = fraction / (1.25 * frequency_hz)
+    n = math.floor(longest_s / control_period_s + 1e-9)
+    return n * control_period_s if n >= 1 else None
+
+
+def _sync_advice(frequency_hz: float, control_period_s: float) -> str:
+    """What to give so that a capture resolves ``frequency_hz``."""
+    period_s = suggested_sync_period(frequency_hz, control_period_s)
+    if period_s is None:
+        return (
+            f"the drive's control period of {control_period_s * 1e6:g} us cannot resolve "
+            f"{frequency_hz:.4g} Hz"
+        )
+    return f"give --sync-period {period_s:.6g} (or shorter)"
+
+
+@dataclass(frozen=True)
+class ExperimentPlan:
+    """What the excitation will do, decided before the drive is enabled.
+
+    Attributes
+    ----------
+    amplitude_nm : float
+        Excitation amplitude, N m.
+    clamp_nm : float
+        The experiment's torque clamp, N m.
+    signal : ndarray
+        The whole excitation, N m, one sample per SYNC period.
+    segments : SegmentPlan or None
+        Closed loop: the constant-speed segments (alternating direction when one
+        does not fit the travel window); ``None`` open loop.
+    settle_samples : int
+        Settling samples before each segment.
+    """
+
+    amplitude_nm: float
+    clamp_nm: float
+    signal: np.ndarray
+    segments: exc_mod.SegmentPlan | None
+    settle_samples: int
+
+    def parts(self) -> list[np.ndarray]:
+        """The excitation split into the segments' parts, N m."""
+        count = 1 if self.segments is None else self.segments.segments
+        return [np.asarray(p) for p in np.array_split(self.signal, count)]
+
+
+#: Settling time before each excitation segment, s.
+SETTLE_S = 0.3
+
+
+def plan_experiment(drive: Drive, opts: IdentifyOptions) -> ExperimentPlan:
+    """Check the experiment against the windows and the capture rate before the axis moves.
+
+    Raises :class:`InputError` (exit 2, nothing enabled) for an amplitude above
+    the torque clamp, a band the capture rate cannot resolve (naming the
+    ``--sync-period`` that would), or a closed-loop run that cannot be split
+    into segments inside the travel window.
+    """
     period = drive.sample_period_s
     rated = drive.rated_torque_nm
     amplitude = opts.amplitude_nm if opts.amplitude_nm is not None else 0.05 * rated
-    limit = opts.limits.torque_clamp_nm(rated)
+    clamp = opts.limits.torque_clamp_nm(rated)
     if amplitude <= 0.0:
         raise InputError(f"--amplitude must be positive, got {amplitude:g} N m")
-    if amplitude > limit:
+    if amplitude > clamp:
         raise InputError(
             f"--amplitude {amplitude:g} N m exceeds the torque limit of the experiment "
-            f"({limit:g} N m)"
+            f"({clamp:g} N m)"
         )
-    opts, gains, notes = choose_loop(drive, opts)
-    feedback = feedback_side(drive)
-    loop = loop_structure(drive)
-    # Identified with the drive as it runs: an active compensator is part of the loop model.
-    active = active_compensator(drive, loop)
-    signal = make_excitation(opts, period, amplitude)
-    run.write_parameters("before", snapshot(drive))
-
-    restore: dict[str, float] = {}
-    if opts.loop_gain is not None and gains is not None:
-        if not 0.0 < opts.loop_gain <= 1.0:
-            raise InputError(f"--loop-gain must be in (0, 1], got {opts.loop_gain:g}")
-        restore = {"speed_kp": gains.kp, "speed_ki": gains.ki}
-        gains = gains.scaled(opts.loop_gain)
-        drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
-    n_settle = round(0.3 / period)
-    meta = analysis.loop_meta(
-        excitation=opts.excitation,
-        amplitude_nm=amplitude,
-        open_loop=opts.open_loop,
-        settle_samples=n_settle,
-        feedback=feedback,
-        gains=gains,
-        loop=loop,
-        compensator=active,
-    )
+    top_hz = NYQUIST_FRACTION / period
+    if opts.band_hz is not None and opts.band_hz[1] > top_hz:
+        control_s = loop_structure(drive).control_period_s
+        raise InputError(
+            f"--band up to {opts.band_hz[1]:g} Hz is above what a capture every "
+            f"{period * 1e3:g} ms resolves ({top_hz:g} Hz, {NYQUIST_FRACTION:g} of the sample "
+            f"rate): {_sync_advice(opts.band_hz[1], control_s)}"
+        )
     try:
-        injected = np.concatenate([np.zeros(n_settle), signal])
-        # Streamed into the run file as it arrives: a killed run keeps what was measured.
-        with (
-            drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
-            run.capture_sink("identify", period, meta=meta) as sink,
-        ):
-            if opts.open_loop:
+        signal = make_excitation(opts, period, amplitude)
+    except IdentificationError as exc:
+        raise InputError(f"the excitation cannot be made: {exc}") from None
+    n_settle = round(SETTLE_S / period)
+    segments = None
+    if not opts.open_loop:
+        try:
+            segments = exc_mod.plan_segments(
+                opts.speed_rad_s, opts.duration_s, n_settle * period, opts.limits.travel_rad
+            )
+        except IdentificationError as exc:
+            raise InputError(f"{exc} (or a shorter --duration)") from None
+    return ExperimentPlan(amplitude, clamp, signal, segments, n_settle)
+
+
+#: Loop gain of the safe start's probe, multiplier on the present gains.
+PROBE_GAIN = 0.1
+#: Length of the probe's excitation, s.
+PROBE_S = 1.0
+#: Gain margin the experiment's loop keeps from the limit the probe measured (6 dB).
+TARGET_MARGIN = 2.0
+#: Excitations tried (the first at the chosen gain, each next one lower).
+MAX_ATTEMPTS = 3
+#: Each retry divides the loop gain by this.
+RETRY_DIVISOR = 3.0
+
+
+@dataclass(frozen=True)
+class LoopGainChoice:
+    """The safe start's decision: the loop gain (multiplier) and why."""
+
+    factor: float
+    limit: float | None
+    reason: str
+
+
+def choose_loop_gain(
+    drive: Drive,
+    run: RunWriter,
+    opts: IdentifyOptions,
+    plan: ExperimentPlan,
+    gains: SpeedGains,
+    loop: LoopStructure,
+    active: Compensator,
+    feedback: str,
+) -> LoopGainChoice:
+    """Learn how far the present speed loop is from instability, choose the experiment's gain.
+
+    A :data:`PROBE_S` PRBS at :data:`PROBE_GAIN` times the present gains
+    (recorded as capture ``probe``) measures the open loop; scaled to the
+    present gains it gives the stability limit ``k`` (the multiplier at which
+    the gain margin is 0 dB). The experiment runs at ``min(1, k /
+    TARGET_MARGIN)``: at most the present gains, with 6 dB to spare. A probe
+    that trips is repeated at a tenth of its gain; a probe that shows no phase
+    crossover keeps the present gains (the retries still guard them).
+    """
+    period = drive.sample_period_s
+    probe_gain = PROBE_GAIN
+    amplitude = 0.5 * plan.amplitude_nm
+    signal = exc_mod.prbs(amplitude, period, duration_s=PROBE_S, seed=opts.seed + 1).samples
+    n_settle = plan.settle_samples
+    injected = np.concatenate([np.zeros(n_settle), signal])
+    speed = plan.segments.speeds_rad_s[0] if plan.segments is not None else opts.speed_rad_s
+    first = ""  # what the first probe did, when it was repeated
+    for attempt in range(2):
+        probe = gains.scaled(probe_gain)
+        drive.write_many({"speed_kp": probe.kp, "speed_ki": probe.ki})
+        try:
+            # Streamed: a probe that trips is evidence too.
+            with (
+                drive.experiment("velocity", opts.limits) as ex,
+                run.capture_sink(
+                    f"probe_{attempt + 1}" if attempt else "probe",
+                    period,
+                    meta={"loop_gain": probe_gain, "settle_samples": n_settle},
+                ) as sink,
+                _brake_at(drive, gains.scaled(probe_gain / RETRY_DIVISOR)),
+            ):
+                target = ramp_hold(n_settle, injected.size, speed, ex.present_speed_rad_s())
                 capture = ex.run(
-                    target_torque_nm=injected,
-                    progress=progress_callback(progress, "identify"),
-                    on_block=sink,
+                    target_velocity_rad_s=target, torque_offset_nm=injected, on_block=sink
                 )
-            else:
-                target = ramp_hold(
-                    n_settle, injected.size, opts.speed_rad_s, ex.present_speed_rad_s()
+                problem = analysis.capture_problem(
+                    capture, skip=n_settle, clamp_nm=plan.clamp_nm, open_loop=False, stationary=True
                 )
-                capture = ex.run(
-                    target_velocity_rad_s=target,
-                    torque_offset_nm=injected,
-                    progress=progress_callback(progress, "identify"),
-                    on_block=sink,
-                )
-    except (RunawayError, DriveFaultError) as exc:
-        if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
-            raise
-        raise InputError(
-            f"identify refused the capture: the experiment was stopped "
-            f"({' '.join(str(exc).split())}); {_what_to_do(opts, gains)}"
-        ) from exc
-    finally:
-        if restore:
-            drive.write_many(restore)
-    if progress is not None:
-        progress("analysis", 0, 0)  # a stage of unknown length: the fits
-    problem = analysis.capture_problem(
-        capture,
-        skip=n_settle,
-        clamp_nm=limit,
-        open_loop=opts.open_loop,
-        stationary=opts.excitation in ("prbs", "multisine"),
-    )
-    if problem is not None:
-        saturated = problem.startswith("the torque demand was at the clamp")
-        raise InputError(
-            f"identify refused the capture: {problem}; {_what_to_do(opts, gains, saturated)}"
+                if problem is not None:
+                    raise RunawayError(problem)  # still enabled: brake at lower gains
+        except (RunawayError, DriveFaultError) as exc:
+            if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+                raise
+            if attempt == 0:
+                first = f"the probe at {probe_gain:.3g} x the present gains was stopped or grew; "
+                probe_gain /= 10.0
+                # The quick stop and the brake work with the loop at the gains written now.
+                _brake(drive, opts, plan, gains.scaled(probe_gain / 10.0))
+                continue
+            return LoopGainChoice(
+                probe_gain / 10.0,
+                None,
+                f"even the probe at {probe_gain:.3g} x the present gains was stopped "
+                f"({' '.join(str(exc).split())})",
+            )
+        break
+    limits: list[float] = []
+    try:
+        measured = analysis.measured_open_loop(capture, skip=n_settle)
+        gm_db = float(measured.margins.gain_margin_db)
+        if math.isfinite(gm_db):
+            limits.append(probe_gain * 10.0 ** (gm_db / 20.0))
+    except (TuningError, IdentificationError, ValueError):
+        pass
+    model_limit = _model_limit(capture, n_settle, probe, gains, loop, active, feedback)
+    if model_limit is not None:
+        limits.append(model_limit)
+    if not limits:
+        return LoopGainChoice(
+            1.0,
+            None,
+            f"the probe at {probe_gain:.3g} x the present gains showed no phase crossover "
+            "and gave no model: present gains",
         )
-    found = analysis.identify_records(
-        [capture],
-        skip=n_settle,
-        feedback=feedback,
-        band_hz=opts.band_hz,
-        open_loop=opts.open_loop,
-        excitation=opts.excitation,
-        gains=gains,
-        loop=loop,
-        compensator=active,
-    )
-    warnings = [*notes.warnings, *found.warnings]
-    ringdown, has_ringdown = found.ringdown, found.has_ringdown
-    if not opts.open_loop and opts.excitation != "step":
-        pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
-        if progress is not None:
-            progress("ring-down", 0, 0)
-        ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
-        has_ringdown = True
-    result = replace(
-        found,
-        warnings=tuple(warnings),
-        ringdown=ringdown,
-        has_ringdown=has_ringdown,
-        node=drive.node_id,
-        run=run.name,
-        lost_cycles=int(capture.lost_count),
-        excitation=Excitation(
-            kind=opts.excitation, amplitude_nm=amplitude, duration_s=opts.duration_s
-        ),
-        gains=Gains.of(gains) if gains is not None else None,
-        experiment=notes.experiment,
-    )
-    run.write_result("identify", result.as_dict())
-    run.write_parameters("after", snapshot(drive))
-    return result
+    # The smaller one: a measured FRF coarser than a sharp peak overrates the margin.
+    limit = min(limits)
+    factor = min(1.0, limit / TARGET_MARGIN)
+    if factor >= 1.0:
+        reason = (
+            f"the probe puts the stability limit at {limit:.3g} x the present gains: "
+            "present gains kept"
+        )
+    else:
+        reason = (
+            f"the probe puts the stability limit at {limit:.3g} x the present gains: "
+            f"run at {factor:.3g} x to keep 6 dB of gain margin"
+        )
+    return LoopGainChoice(factor, limit, first + reason)
+
+
+def _model_limit(
+    capture: Capture,
+    skip: int,
+    probe: SpeedGains,
+    gains: SpeedGains,
+    loop: LoopStructure,
+    active: Compensator,
+    feedback: str,
+) -> float | None:
+    """Stability limit, multiplier on ``gains``, of the two-mass model fitted to the probe."""
+    try:
+        found = analysis.identify_records(
+            [capture],
+            skip=skip,
+            feedback=feedback,
+            gains=probe,
+            loop=loop,
+            compensator=active,
+        )
+        model = found.model.params()
+        structure = replace(loop, feedback="load" if feedback == "load" else "motor")
+        k = max_stable_gain_multiplier(model, structure, gains, active)
+    except (TuningError, IdentificationError, ValueError, ArithmeticError):
+        return None
+    return k if math.isfinite(k) and k > 0.0 else None
 
 
 @dataclass(frozen=True)
@@ -281,6 +480,454 @@ def choose_loop(
     return opts, present_gains(drive), LoopChoice()
 
 
+def _run_identify(
+    drive: Drive,
+    run: RunWriter,
+    opts: IdentifyOptions,
+    loop: LoopStructure,
+    progress: Progress | None,
+) -> IdentifyResult:
+    rated = drive.rated_torque_nm
+    # A profile without gain objects: open loop, or the gains stated with --kp/--ki.
+    opts, present, notes = choose_loop(drive, opts)
+    plan = plan_experiment(drive, opts)
+    amplitude, limit = plan.amplitude_nm, plan.clamp_nm
+    feedback = feedback_side(drive)
+    # Identified with the drive as it runs: an active compensator is part of the loop model.
+    active = active_compensator(drive, loop)
+    # Stated gains are the model's, not the drive's to write: no probe, no retries.
+    stated = opts.kp is not None and opts.ki is not None
+    run.write_parameters("before", snapshot(drive))
+    forced = opts.open_loop or opts.loop_gain is not None or stated
+    # Until the end the drive holds the gains of the experiment last run (every
+    # quick stop brakes with them: the present ones may not be stable); then restored.
+    try:
+        if present is None:
+            choice = LoopGainChoice(
+                1.0, None, notes.experiment or "open loop (--open-loop): no speed loop ran"
+            )
+        elif stated:
+            choice = LoopGainChoice(1.0, None, notes.experiment or "the gains given")
+        elif opts.loop_gain is not None:
+            choice = LoopGainChoice(opts.loop_gain, None, f"--loop-gain {opts.loop_gain:g} given")
+        else:
+            choice = choose_loop_gain(drive, run, opts, plan, present, loop, active, feedback)
+        n_settle = plan.settle_samples
+        attempts: list[Attempt] = []
+        factor = choice.factor
+        captures: list[Capture] = []
+        gains: SpeedGains | None = None
+        for number in range(1, MAX_ATTEMPTS + 1):
+            gains = present.scaled(factor) if present is not None else None
+            # A soft loop's quick stop may end before the axis is at rest (it then
+            # coasts): braked in torque mode, so that the next enable is allowed.
+            _brake(
+                drive,
+                opts,
+                plan,
+                None if gains is None or number == 1 or stated else gains.scaled(0.1),
+            )
+            name = "identify" if number == 1 else f"identify_{number}"
+            meta = analysis.loop_meta(
+                excitation=opts.excitation,
+                amplitude_nm=amplitude,
+                open_loop=opts.open_loop,
+                settle_samples=n_settle,
+                feedback=feedback,
+                gains=gains,
+                loop=loop,
+                compensator=active,
+            )
+            try:
+                captures, problem = _excite(
+                    drive,
+                    run,
+                    opts,
+                    plan,
+                    gains,
+                    present,
+                    name,
+                    meta,
+                    progress,
+                    write_gains=not stated,
+                )
+            except (RunawayError, DriveFaultError) as exc:
+                if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+                    raise
+                stopped = " ".join(str(exc).split())
+                attempts.append(Attempt(None if gains is None else factor, f"stopped: {stopped}"))
+                if forced or gains is None:
+                    _record_attempts(run, choice, attempts, plan)
+                    raise InputError(
+                        f"identify refused the capture: the experiment was stopped "
+                        f"({stopped}); {_what_to_do(opts, gains)}"
+                    ) from exc
+                factor /= RETRY_DIVISOR
+                continue
+            if problem is None:
+                attempts.append(Attempt(None if gains is None else factor, "ok"))
+                break
+            attempts.append(Attempt(None if gains is None else factor, problem))
+            saturated = problem.startswith("the torque demand was at the clamp")
+            # Unforced, a saturated loop is retried too: the loop's own oscillation saturates.
+            if forced or gains is None:
+                _record_attempts(run, choice, attempts, plan)
+                raise InputError(
+                    f"identify refused the capture: {problem}; "
+                    f"{_what_to_do(opts, gains, saturated)}"
+                )
+            factor /= RETRY_DIVISOR
+        else:
+            _record_attempts(run, choice, attempts, plan)
+            tried = ", ".join(f"{a.loop_gain:.3g}" for a in attempts if a.loop_gain is not None)
+            clamped = "at the clamp" in attempts[-1].outcome
+            advice = (
+                "give a lower --amplitude or a higher --max-torque, or --open-loop"
+                if clamped
+                else "give --open-loop, or a lower --loop-gain, or lower the drive's "
+                "speed-loop gains"
+            )
+            raise InputError(
+                f"identify gave up after {len(attempts)} attempts at {tried} x the present "
+                f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): {advice}"
+            )
+        if len(attempts) > 1:
+            reason = (
+                f"{choice.reason}; the experiment was stopped or grew at "
+                + ", ".join(f"{a.loop_gain:.3g}" for a in attempts[:-1] if a.loop_gain is not None)
+                + f" x, so it ran at {factor:.3g} x"
+            )
+        else:
+            reason = choice.reason
+        experiment = ExperimentLoop(
+            loop_gain=None if present is None else factor,
+            limit=choice.limit,
+            reason=reason,
+            attempts=tuple(attempts),
+            segments=1 if plan.segments is None else plan.segments.segments,
+        )
+        run.write_result("safe_start", experiment.as_dict())
+        records = [_centred(c, n_settle) for c in captures]
+        step = opts.excitation == "step"
+        try:
+            found = analysis.identify_records(
+                records,
+                skip=n_settle,
+                feedback=feedback,
+                band_hz=opts.band_hz,
+                open_loop=opts.open_loop,
+                excitation=None if step else opts.excitation,
+                gains=gains,
+                loop=loop,
+                compensator=active,
+            )
+        except NyquistLimitError as exc:
+            frequency_hz = _frequency_in(str(exc))
+            advice = (
+                _sync_advice(frequency_hz, loop.control_period_s)
+                if frequency_hz is not None
+                else "give a shorter --sync-period"
+            )
+            raise NyquistLimitError(f"{str(exc).split(';')[0]}; {advice}") from None
+        warnings = [*notes.warnings, *found.warnings]
+        ringdown, has_ringdown = found.ringdown, found.has_ringdown
+        if step and opts.open_loop:
+            ringdown = step_ringdown(records, n_settle, found.resonance_hz, warnings)
+            has_ringdown = True
+        elif step:
+            # Closed loop the steps ring at the loop's poles, not at the plant's resonance:
+            # said, and the plant's own ring-down measured after a torque pulse as always.
+            closed: list[str] = []
+            ring = step_ringdown(records, n_settle, found.resonance_hz, closed)
+            if ring is not None:
+                warnings.append(
+                    f"the speed loop's ring-down after the steps: {ring.hz:.1f} Hz, damping "
+                    f"ratio {ring.damping:.3g} (the closed loop's poles, {ring.deviation:+.1%} "
+                    "from the plant's resonance)"
+                )
+            pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+            brake_to_rest(drive, opts.limits, 0.5 * limit)
+            ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
+            has_ringdown = True
+        elif not opts.open_loop:
+            pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
+            brake_to_rest(drive, opts.limits, 0.5 * limit)
+            ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
+            has_ringdown = True
+    finally:
+        if present is not None and not stated:
+            drive.write_many({"speed_kp": present.kp, "speed_ki": present.ki})
+    result = replace(
+        found,
+        warnings=tuple(warnings),
+        ringdown=ringdown,
+        has_ringdown=has_ringdown,
+        node=drive.node_id,
+        run=run.name,
+        lost_cycles=int(sum(int(c.lost_count) for c in captures)),
+        excitation=Excitation(
+            kind=opts.excitation, amplitude_nm=amplitude, duration_s=opts.duration_s
+        ),
+        gains=Gains.of(gains) if gains is not None else None,
+        experiment=experiment,
+    )
+    run.write_result("identify", result.as_dict())
+    run.write_parameters("after", snapshot(drive))
+    return result
+
+
+def _record_attempts(
+    run: RunWriter, choice: LoopGainChoice, attempts: list[Attempt], plan: ExperimentPlan
+) -> None:
+    """Keep the safe start's decision and every attempt in the run file of a failed run."""
+    run.write_result(
+        "safe_start",
+        ExperimentLoop(
+            loop_gain=attempts[-1].loop_gain if attempts else None,
+            limit=choice.limit,
+            reason=choice.reason,
+            attempts=tuple(attempts),
+            segments=1 if plan.segments is None else plan.segments.segments,
+        ).as_dict(),
+    )
+
+
+def _frequency_in(text: str) -> float | None:
+    """The first frequency ``<number> Hz`` in a message, Hz."""
+    match = re.search(r"([0-9][0-9.e+-]*)\s*Hz", text)
+    try:
+        return float(match.group(1)) if match else None
+    except ValueError:
+        return None
+
+
+def _excite(
+    drive: Drive,
+    run: RunWriter,
+    opts: IdentifyOptions,
+    plan: ExperimentPlan,
+    gains: SpeedGains | None,
+    present: SpeedGains | None,
+    name: str,
+    meta: dict[str, object],
+    progress: Progress | None,
+    *,
+    write_gains: bool = True,
+) -> tuple[list[Capture], str | None]:
+    """Run the planned excitation once, streamed into capture ``name``; one capture per segment.
+
+    Returns the captures and what makes them unfit (:func:`_problem`, ``None``: fit).
+
+    The segments run in one experiment (the drive stays enabled, the travel
+    window is measured from where the first started); the capture in the run
+    file holds them one after the other, with ``segment_samples`` in its meta.
+    """
+    period = drive.sample_period_s
+    n_settle = plan.settle_samples
+    parts = plan.parts()
+    lengths = [n_settle + p.size for p in parts]
+    meta = {**meta, "segment_samples": lengths}
+    total = sum(lengths)
+    captures: list[Capture] = []
+    if gains is not None and write_gains:
+        drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+    brake = gains.scaled(1.0 / RETRY_DIVISOR) if gains is not None and write_gains else None
+    with (
+        drive.experiment("torque" if opts.open_loop else "velocity", opts.limits) as ex,
+        run.capture_sink(name, period, meta=meta) as sink,
+        _brake_at(drive, brake),
+    ):
+        done = 0
+        for i, part in enumerate(parts):
+            offset = done
+
+            def on_block(block: dict[str, Any], offset: int = offset) -> None:
+                # One capture in the file: the segments' times follow on.
+                sink({**block, "t_s": block["t_s"] + offset * period})
+
+            def tick(k: int, n: int, offset: int = offset) -> None:
+                if progress is not None:
+                    progress("identify", offset + k, total)
+
+            injected = np.concatenate([np.zeros(n_settle), part])
+            if opts.open_loop:
+                cap = ex.run(
+                    target_torque_nm=injected,
+                    progress=tick,
+                    on_block=on_block,
+                    continue_travel=i > 0,
+                )
+            else:
+                assert plan.segments is not None
+                target = ramp_hold(
+                    n_settle,
+                    injected.size,
+                    plan.segments.speeds_rad_s[i],
+                    ex.present_speed_rad_s(),
+                )
+                cap = ex.run(
+                    target_velocity_rad_s=target,
+                    torque_offset_nm=injected,
+                    progress=tick,
+                    on_block=on_block,
+                    continue_travel=i > 0,
+                )
+            captures.append(cap)
+            done += injected.size
+        problem = _problem(captures, n_settle, plan.clamp_nm, opts)
+        if problem is not None and brake is not None:
+            # The loop grew: the quick stop on the way out must brake at lower gains.
+            with contextlib.suppress(DriveError):
+                drive.write_many({"speed_kp": brake.kp, "speed_ki": brake.ki})
+    return captures, problem
+
+
+def _brake(
+    drive: Drive, opts: IdentifyOptions, plan: ExperimentPlan, gains: SpeedGains | None
+) -> None:
+    """Bring a coasting axis to rest before the next attempt (:func:`brake_to_rest`).
+
+    Its quick stop on the way out brakes with the speed loop: ``gains`` (well
+    below any that ran away) are written first, so that the loop holds.
+    """
+    if gains is not None:
+        drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+    brake_to_rest(drive, opts.limits, 0.5 * plan.clamp_nm)
+
+
+@contextlib.contextmanager
+def _brake_at(drive: Drive, gains: SpeedGains | None) -> Iterator[None]:
+    """On a tripped window, set the speed loop to ``gains`` before the quick stop brakes.
+
+    The quick stop brakes with the speed loop: at the gains that just ran away
+    it would not bring the axis to rest, and the next attempt needs it at rest.
+    """
+    try:
+        yield
+    except RunawayError:
+        if gains is not None:
+            with contextlib.suppress(DriveError):
+                drive.write_many({"speed_kp": gains.kp, "speed_ki": gains.ki})
+        raise
+
+
+def _problem(
+    captures: list[Capture], n_settle: int, clamp_nm: float, opts: IdentifyOptions
+) -> str | None:
+    """The first segment's problem (:func:`analysis.capture_problem`), or ``None``."""
+    for cap in captures:
+        problem = analysis.capture_problem(
+            cap,
+            skip=n_settle,
+            clamp_nm=clamp_nm,
+            open_loop=opts.open_loop,
+            stationary=opts.excitation in ("prbs", "multisine"),
+        )
+        if problem is not None:
+            return problem
+    return None
+
+
+def _centred(capture: Capture, skip: int) -> Capture:
+    """The capture with its speed and torque demand less their means after ``skip``.
+
+    Segments held at opposite speeds are joined for the analysis: without this
+    each join would be a jump of twice the speed, broadband power nobody injected.
+    """
+    data = capture.to_dict()
+    for key in ("speed_rad_s", "torque_demand_nm", "load_speed_rad_s", "target_velocity_rad_s"):
+        values = data.get(key)
+        if isinstance(values, np.ndarray) and values.size > skip:
+            tail = values[skip:]
+            ok = np.isfinite(tail)
+            if ok.any():
+                data[key] = values - float(np.mean(tail[ok]))
+    return Capture.from_dict(data)
+
+
+def split_segments(capture: Capture, meta: dict[str, Any]) -> list[Capture]:
+    """An identification capture as the segments it was run in (``segment_samples`` meta)."""
+    lengths = meta.get("segment_samples")
+    if not isinstance(lengths, list) or len(lengths) < 2 or sum(lengths) != capture.t_s.size:
+        return [capture]
+    data = capture.to_dict()
+    out: list[Capture] = []
+    start = 0
+    for length in lengths:
+        part = {
+            k: (v[start : start + int(length)] if isinstance(v, np.ndarray) else v)
+            for k, v in data.items()
+        }
+        out.append(Capture.from_dict(part))
+        start += int(length)
+    return out
+
+
+#: Shortest stretch after a step edge the ring-down fit takes, s.
+STEP_RINGDOWN_MIN_S = 0.05
+
+
+def step_ringdown(
+    records: list[Capture], skip: int, f_hz: float, warnings: list[str]
+) -> Ringdown | None:
+    """Ring-down of the resonance after the edges of a step excitation.
+
+    Every edge (a jump of the injected torque) is followed by a hold at constant
+    torque; the speed over each hold is fitted (:func:`fit_ringdown`, band
+    0.7 .. 1.3 of the identified resonance) and the median fit reported. With
+    the speed loop closed the ring-down shows the loop's poles, near but not on
+    the plant's resonance.
+    """
+    fits = []
+    for rec in records:
+        period = rec.sample_period_s
+        injected = rec.target_torque_nm if rec.mode == "torque" else rec.torque_offset_nm
+        inj = np.nan_to_num(np.asarray(injected, dtype=float))
+        y = _fill_nan(np.asarray(rec.speed_rad_s, dtype=float))
+        edges = [k for k in np.flatnonzero(np.diff(inj) != 0.0) + 1 if k > skip]
+        bounds = [*edges, inj.size]
+        band = (0.7 * f_hz, min(1.3 * f_hz, 0.45 / period))
+        for start, stop in itertools.pairwise(bounds):
+            if (stop - start) * period < max(STEP_RINGDOWN_MIN_S, 3.0 / f_hz):
+                continue
+            try:
+                ring = fit_ringdown(y[start:stop], period, band_hz=band)
+            except IdentificationError:
+                continue
+            lo, hi = ring.frequency_ci_hz
+            # A fit pinned to the band's edge, or with a wide interval, found no ring.
+            inside = 1.02 * band[0] < ring.frequency_hz < 0.98 * band[1]
+            if inside and math.isfinite(hi - lo) and hi - lo < 0.05 * ring.frequency_hz:
+                fits.append(ring)
+    if not fits:
+        warnings.append("no ring-down after the steps could be fitted")
+        return None
+    fits.sort(key=lambda r: r.frequency_hz)
+    ring = fits[len(fits) // 2]  # the median: robust to a few rests that rang badly
+    deviation = ring.frequency_hz / f_hz - 1.0
+    if abs(deviation) > RINGDOWN_TOLERANCE:
+        warnings.append(
+            f"the ring-down after the steps rings at {ring.frequency_hz:.1f} Hz, "
+            f"{deviation:+.1%} from the {f_hz:.1f} Hz of the frequency response"
+        )
+    return Ringdown(
+        hz=ring.frequency_hz,
+        hz_ci=ring.frequency_ci_hz,
+        damping=ring.zeta,
+        damping_ci=ring.zeta_ci,
+        deviation=deviation,
+    )
+
+
+def _fill_nan(x: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(x)
+    if ok.all() or not ok.any():
+        return np.nan_to_num(x)
+    idx = np.where(ok, np.arange(x.size), 0)
+    np.maximum.accumulate(idx, out=idx)
+    return np.nan_to_num(x[idx])
+
+
 #: CiA 402 error codes of a drive that stopped an unstable or saturated loop:
 #: excess torque, overspeed.
 LOOP_TRIP_CODES = (0x8311, 0x8400)
@@ -336,7 +983,7 @@ def identify_offline(
         raise InputError("give --from-run or --from-csv, not both")
     if from_run:
         source = read_run(resolve_run(archive, from_run))
-        cap = source.captures.get("identify")
+        cap = source.captures.get(_analysed_capture(source.results.get("safe_start")))
         if cap is None:
             raise InputError(f"run {source.name} holds no identification capture")
         capture = Capture.from_dict(
@@ -347,8 +994,8 @@ def identify_offline(
             }
         )
         node = source.node if source.node is not None else node
-        records = [capture]
         recorded = analysis.loop_from_meta(cap.meta)
+        records = [_centred(c, recorded["skip"]) for c in split_segments(capture, cap.meta)]
     else:
         csv = csv or CsvOptions()
         records = [analysis.capture_from_csv(path, **csv.columns()) for path in from_csv]
@@ -364,6 +1011,13 @@ def identify_offline(
         )
         run.write_result("identify", result.as_dict())
     return result
+
+
+def _analysed_capture(safe_start: Any) -> str:
+    """Name of the capture a live identification analysed: its last attempt's."""
+    attempts = safe_start.get("attempts") if isinstance(safe_start, dict) else None
+    count = len(attempts) if isinstance(attempts, list) else 1
+    return "identify" if count <= 1 else f"identify_{count}"
 
 
 def newest_identification(archive: Path, node: int, source: str | None) -> IdentifyResult:
