@@ -192,7 +192,10 @@ def test_status_and_identify_pick_the_profile(family: str, cli: CliRunner) -> No
     # The paper plant rings at 157.6 Hz whatever the drive family.
     assert result["resonance_hz"] == pytest.approx(157.65, rel=0.01)
     assert result["closed_loop"] is True
-    assert result["gains"]["kp"] == pytest.approx(DEFAULT_GAINS[family][0], rel=2e-3)
+    # The experiment ran at the safe start's share of the drive's own gains.
+    share = result["experiment"]["loop_gain"]
+    assert 0.0 < share <= 1.0
+    assert result["gains"]["kp"] == pytest.approx(share * DEFAULT_GAINS[family][0], rel=2e-3)
 
 
 def test_generic_profile_identifies_open_loop_by_default(cli: CliRunner) -> None:
