@@ -515,6 +515,11 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
             return [max(f / initial.antiresonance_hz, 1.02)]
         return [initial.resonance_ratio, 1.15, 1.6, 2.5]
 
+    # Closed loop: the delay sits inside the loop, and half a capture period there can
+    # make a loop near its stability limit unstable at every grid point (measured: the
+    # scan then picks a wrong valley and the fit ends outside the physical range).
+    delay0 = 0.0 if model.loop is not None else 0.5
+
     def score(
         freqs: NDArray[np.float64], zetas: tuple[float, ...]
     ) -> list[tuple[float, NDArray[np.float64]]]:
@@ -523,7 +528,7 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
             for zeta in zetas:
                 for ratio in ratios(float(f)):
                     guess = ModalGuess(initial.j_total, float(f), zeta, ratio)
-                    theta = model.start(guess, 0.5)
+                    theta = model.start(guess, delay0)
                     scored.append((_cost(fun, theta), theta))
         return sorted(scored, key=lambda item: item[0])
 
