@@ -1,0 +1,81 @@
+"""Issue 10: a speed loop delivered at 0.8x its stability limit hides no resonance.
+
+At such gains the loop suppresses the torque at the resonance (the sensitivity has
+a deep notch there), so the Welch plant estimate loses its coherence on the peak; the
+closed-loop record fit must still find the mode. The truth is computed here from the
+plant's parameters by the textbook formula, independently of the code under test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from identification.excitation import prbs
+from identification.identify import identify
+from identification.twomass import SpeedLoop
+from tests.identification.plant_sim import plant, simulate
+from tuner.design.loop import LoopStructure, SpeedGains
+from tuner.design.margins import max_stable_gain_multiplier
+
+DT = 1e-3
+LAG = 2000.0
+
+
+def near_limit_gains(params, fraction: float) -> tuple[float, float]:
+    """(Kp, Ki) at ``fraction`` of the loop's stability limit (PI corner at 1/10 of 10 Hz)."""
+    j = params.jm + params.jl
+    base = SpeedGains(kp=j * 2 * math.pi * 10.0, ki=j * 2 * math.pi * 10.0 * 2 * math.pi)
+    k = max_stable_gain_multiplier(params, LoopStructure(), base)
+    gains = base.scaled(fraction * k)
+    return gains.kp, gains.ki
+
+
+def true_resonance_hz(jm: float, jl: float, ks: float) -> float:
+    return math.sqrt(ks * (jm + jl) / (jm * jl)) / (2.0 * math.pi)
+
+
+@pytest.mark.parametrize(
+    ("resonance_hz", "zeta", "ratio"),
+    [
+        (80.0, 0.01, 1.4),
+        (230.0, 0.005, 2.0),
+        pytest.param(
+            35.0,
+            0.02,
+            1.2,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="open: the blind scan settles at 52 Hz (inertia guess from the "
+                "masked Welch FRF is 1.8x off); see the session report",
+            ),
+        ),
+    ],
+)
+def test_gains_at_0_8_of_the_limit_give_the_resonance_within_half_a_percent(
+    resonance_hz: float, zeta: float, ratio: float
+) -> None:
+    params = plant(resonance_hz, zeta, ratio)
+    kp, ki = near_limit_gains(params, 0.8)
+    # A good encoder: at Kp near the limit a coarse one swamps the torque with its noise.
+    cap = simulate(
+        params,
+        prbs(0.3, DT, 4.0, seed=2).samples,
+        gains=(kp, ki),
+        seed=4,
+        quantum_rad_s=0.01,
+        noise_rad_s=0.005,
+    )
+    result = identify(
+        cap.torque_nm[:, 0],
+        cap.speed_rad_s[:, 0],
+        DT,
+        injected_nm=cap.injected_nm[:, 0],
+        speed_loop=SpeedLoop(kp, ki),
+        lag_pole_rad_s=LAG,
+    )
+    truth = true_resonance_hz(params.jm, params.jl, params.ks)
+    assert result.resonance_hz == pytest.approx(truth, rel=0.005)
+    lo, hi = result.resonance_ci_hz
+    assert lo <= result.resonance_hz <= hi
