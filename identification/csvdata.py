@@ -5,6 +5,9 @@ API
 ``read_capture_csv(path, *, torque_column, speed_column, time_column=None,
 sample_rate_hz=None, load_speed_column=None, injected_column=None,
 delimiter=",") -> CsvCapture``
+``read_capture_meta(path) -> dict | None``
+    The description a ``# servotune-capture: {json}`` comment line carries (the
+    file ``servotune runs export --samples`` writes), else ``None``.
 
 The file (UTF-8, a byte order mark is fine) has one header line of column
 names, then one row per sample (blank lines and lines starting with ``#`` are
@@ -17,11 +20,12 @@ by line, to name the line at fault. Give either ``time_column``
 from __future__ import annotations
 
 import csv
+import json
 import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -182,6 +186,43 @@ def read_capture_csv(
         load_speed_rad_s=arrays.get("load speed"),
         injected_nm=arrays.get("injected torque"),
     )
+
+
+#: Start of the comment line that describes an exported capture (JSON follows).
+META_PREFIX = "# servotune-capture:"
+
+
+def read_capture_meta(path: str | Path) -> dict[str, Any] | None:
+    """The capture description of an exported CSV file, or ``None`` when it has none.
+
+    Only the comment lines before the header are looked at.
+
+    Raises
+    ------
+    DataFileError
+        The description is there but is not a JSON object.
+    """
+    path = Path(path)
+    try:
+        with _open_text(path) as file:
+            for number, line in enumerate(file, start=1):
+                if line.startswith(META_PREFIX):
+                    try:
+                        meta = json.loads(line[len(META_PREFIX) :])
+                    except ValueError as exc:
+                        raise DataFileError(
+                            f"{path}: line {number}: capture description is not JSON ({exc})"
+                        ) from None
+                    if not isinstance(meta, dict):
+                        raise DataFileError(
+                            f"{path}: line {number}: capture description is not a JSON object"
+                        )
+                    return meta
+                if _is_record(line):
+                    return None
+    except UnicodeDecodeError as exc:
+        raise DataFileError(f"{path}: not a UTF-8 text file ({exc.reason})") from None
+    return None
 
 
 def _is_record(line: str) -> bool:

@@ -163,7 +163,7 @@ def identify(
     speed_loop : SpeedLoop, optional
         The drive's PI speed controller during a closed-loop experiment.
     band_hz : tuple of float, optional
-        Band searched, Hz (default: 1 Hz to 0.45 times the sample rate).
+        Band searched, Hz (default: two Welch bins to 0.45 times the sample rate).
     lag_pole_rad_s : float, optional
         Known current-loop double pole, rad/s.
     resonance_ratio : float, optional
@@ -196,7 +196,6 @@ def identify(
     check_not_saturated(u, "torque demand")
     d = None if injected_nm is None else as_signal(injected_nm, "injected torque")
     closed = d is not None and not np.allclose(d, u, atol=1e-9 * float(np.max(np.abs(u))))
-    band = band_hz or (1.0, 0.45 / dt)
     notes: list[str] = []
     if closed:
         assert d is not None
@@ -209,6 +208,9 @@ def identify(
             )
     else:
         plant_frf, open_loop = estimate_frf(u, y, dt, resolution_hz=resolution_hz), None
+    # The record's resolution sets the lowest frequency it can show a mode at (two
+    # bins), not a fixed floor: a long record reaches a slow belt's mode.
+    band = band_hz or (2.0 * plant_frf.resolution_hz, 0.45 / dt)
     if _line_spectrum(d if closed and d is not None else u):
         notes.append(
             "periodic excitation: the quantised speed repeats with it, so the damping interval "
@@ -236,17 +238,19 @@ def identify(
         below = [n for n in notches if n.frequency_hz < peak.frequency_hz]
         notch = max(below, key=lambda n: n.prominence_db) if below else None
     no_resonance = NoResonanceError(
-        f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= "
-        f"{coherence_min}: the axis looks rigid there (or excite more strongly)"
+        f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= {coherence_min}"
     )
     # Without a peak (a mode narrower than the Welch bins, or a weak one) the model
     # search covers the whole band; the mode must then prove itself.
     blind = peak is None
-    blind_search = (max(2.0 * band[0], 5.0), min(band[1], NYQUIST_FRACTION / dt))
+    blind_search = (
+        max(2.0 * band[0], 4.0 * plant_frf.resolution_hz),
+        min(band[1], NYQUIST_FRACTION / dt),
+    )
     if peak is not None:
         # A running loop can shift the measured peak by tens of percent.
         low, high = 0.7 * peak.frequency_hz, 1.3 * peak.frequency_hz
-        search = (max(low, band[0], 0.5), min(high, band[1]))
+        search = (max(low, band[0], 2.0 * plant_frf.resolution_hz), min(high, band[1]))
     else:
         search = blind_search
     # Below the first notch or peak the axis moves as one rigid body.

@@ -72,6 +72,7 @@ def test_runs_export_samples_and_frames(
     assert run([*argv, "--samples", str(csv_out), "--frames", str(log_out)]) == 0
     assert "wrote 2 samples" in capsys.readouterr().out
     with open(csv_out, newline="") as f:
+        assert f.readline().startswith("# servotune-capture: ")
         assert list(csv.reader(f)) == [["t_s", "speed_rad_s"], ["0.0", "1.5"], ["0.001", "2.5"]]
     assert [m.arbitration_id for m in can.LogReader(log_out)] == [0x80]
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import threading
 import uuid
 from pathlib import Path
@@ -124,7 +125,11 @@ def test_samples_csv_reads_back_exactly(archive: Path, tmp_path: Path) -> None:
     out = tmp_path / "identify.csv"
     assert export_samples_csv(run.path, out, "identify") == ("identify", 700)
     with open(out, newline="") as f:
+        description = f.readline()
         rows = list(csv.reader(f))
+    # The comment line that lets identify --from-csv model the capture's loop.
+    assert description.startswith("# servotune-capture: {")
+    assert json.loads(description.split(":", 1)[1])["sample_period_s"] == 125e-6
     assert rows[0] == ["t_s", "speed_rad_s"]
     values = np.array(rows[1:], dtype=float)
     np.testing.assert_array_equal(values[:, 0], t)

@@ -1,6 +1,9 @@
 """Exports of a run file: samples to CSV, CAN frames to candump .log / .asc / .blf.
 
-The CSV has one header row of signal names (with units, e.g. ``t_s``,
+The CSV starts with one comment line ``# servotune-capture: {json}`` (the
+capture's name, sample period and metadata: the loop it ran in, so that
+``identify --from-csv`` of the file models the same loop as ``--from-run``),
+then one header row of signal names (with units, e.g. ``t_s``,
 ``speed_rad_s``) and one row per sample; floats are written with ``repr`` so
 they read back exactly. Frames go through python-can's own writers, chosen
 by the file extension, so every CAN tool that reads those formats reads them.
@@ -13,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import heapq
+import json
 import math
 import os
 from collections.abc import Iterator
@@ -63,6 +67,11 @@ def _writing_export(out: Path, created: list[bool]) -> Iterator[None]:
         raise InputError(f"cannot write {out}: {exc.strerror or exc}") from exc
 
 
+#: Start of the CSV comment line describing the capture; the same text that
+#: ``identification.csvdata.META_PREFIX`` reads (the archive may not import it).
+META_PREFIX = "# servotune-capture:"
+
+
 def choose_capture(captures: dict[str, RunCapture], name: str | None, run: str) -> RunCapture:
     """The capture called ``name``, or the only one when ``name`` is ``None``."""
     if not captures:
@@ -97,6 +106,12 @@ def export_samples_csv(
     created = [False]
     with _writing_export(out, created), open(out, "x", newline="", encoding="utf-8") as f:
         created[0] = True
+        description = {
+            "capture": chosen.name,
+            "sample_period_s": chosen.sample_period_s,
+            "meta": chosen.meta,
+        }
+        f.write(f"{META_PREFIX} {json.dumps(description, sort_keys=True)}\n")
         writer = csv.writer(f)
         writer.writerow(names)
         writer.writerows(zip(*columns, strict=True))

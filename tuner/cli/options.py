@@ -243,6 +243,8 @@ def csv_options(func: F) -> F:
     options = [
         click.option(
             "--feedback",
+            "--feedback-side",
+            "feedback",
             type=click.Choice(["motor", "load"]),
             default="motor",
             show_default=True,
@@ -277,6 +279,50 @@ def csv_options(func: F) -> F:
             help="CSV column of the injected torque offset, N m "
             "(closed-loop data); without it the data are taken as open loop.",
         ),
+        click.option(
+            "--position-column",
+            help="CSV column of the measured position, rad, differentiated into the speed "
+            "(instead of --speed-column).",
+        ),
+        click.option(
+            "--delimiter",
+            default=",",
+            show_default=True,
+            help="CSV field separator (one character; \\t for a tab).",
+        ),
+        click.option(
+            "--kp",
+            "kp_nm_s_rad",
+            type=float,
+            metavar="N_M_S/RAD",
+            help="Speed-loop Kp during closed-loop CSV data.",
+        ),
+        click.option(
+            "--ki",
+            "ki_nm_rad",
+            type=float,
+            metavar="N_M/RAD",
+            help="Speed-loop Ki during closed-loop CSV data [0].",
+        ),
+        click.option(
+            "--control-period",
+            "control_period_s",
+            type=float,
+            metavar="S",
+            help="Speed-loop period of closed-loop CSV data, s (with --kp).",
+        ),
+        click.option(
+            "--current-loop-pole",
+            "current_loop_pole_rad_s",
+            type=float,
+            metavar="RAD/S",
+            help="Current-loop double pole of closed-loop CSV data, rad/s (with --kp).",
+        ),
+        click.option(
+            "--loop-from-run",
+            metavar="RUN",
+            help="Take the speed loop of closed-loop CSV data from this run's capture.",
+        ),
     ]
     names = (
         "feedback",
@@ -285,8 +331,21 @@ def csv_options(func: F) -> F:
         "torque_column",
         "speed_column",
         "injected_column",
+        "position_column",
+        "delimiter",
+        "kp_nm_s_rad",
+        "ki_nm_rad",
+        "control_period_s",
+        "current_loop_pole_rad_s",
+        "loop_from_run",
     )
-    return _group(func, options, names, "csv", lambda v: CsvOptions(**v))
+
+    def make(values: dict[str, Any]) -> CsvOptions:
+        if values.get("delimiter") == "\\t":  # a tab is hard to type on a command line
+            values = {**values, "delimiter": "\t"}
+        return CsvOptions(**values)
+
+    return _group(func, options, names, "csv", make)
 
 
 def design_options(func: F) -> F:

@@ -245,32 +245,47 @@ def capture_from_csv(
     torque_column: str = "torque_nm",
     speed_column: str = "speed_rad_s",
     injected_column: str | None = None,
+    delimiter: str = ",",
+    position_column: str | None = None,
 ) -> Capture:
     """A recorded CSV file as a :class:`~drivers.capture.Capture` (torque mode without an
-    injected-torque column, velocity mode with one)."""
+    injected-torque column, velocity mode with one).
+
+    With ``position_column`` (rad) the speed is its backward difference, rad/s, as a
+    drive computes it from an encoder (the first row, which has no predecessor, is
+    dropped).
+    """
     data = read_capture_csv(
         path,
         torque_column=torque_column,
-        speed_column=speed_column,
+        speed_column=position_column or speed_column,
         time_column=None if sample_rate_hz else time_column,
         sample_rate_hz=sample_rate_hz,
         injected_column=injected_column,
+        delimiter=delimiter,
     )
-    n = data.speed_rad_s.size
+    first = 0
+    speed = data.speed_rad_s
+    if position_column is not None:
+        speed = np.concatenate([[0.0], np.diff(data.speed_rad_s) / data.sample_period_s])
+        first = 1
+    n = data.speed_rad_s.size - first
     zeros = np.zeros(n)
-    injected = data.injected_nm
+    injected = data.injected_nm[first:] if data.injected_nm is not None else None
+    torque = data.torque_nm[first:]
+    load = data.load_speed_rad_s[first:] if data.load_speed_rad_s is not None else None
     return Capture(
         sample_period_s=data.sample_period_s,
         mode="torque" if injected is None else "velocity",
-        t_s=data.time_s - data.time_s[0],
+        t_s=data.time_s[first:] - data.time_s[first],
         torque_offset_nm=injected if injected is not None else zeros,
         target_velocity_rad_s=zeros,
-        target_torque_nm=data.torque_nm if injected is None else zeros,
-        torque_demand_nm=data.torque_nm,
-        speed_rad_s=data.speed_rad_s,
+        target_torque_nm=torque if injected is None else zeros,
+        torque_demand_nm=torque,
+        speed_rad_s=speed[first:],
         statusword=np.zeros(n, dtype=np.uint16),
         lost=np.zeros(n, dtype=bool),
-        load_speed_rad_s=data.load_speed_rad_s,
+        load_speed_rad_s=load,
     )
 
 
@@ -366,6 +381,8 @@ def identify_records(
     loop: LoopStructure | None = None,
     compensator: Compensator | None = None,
     coefficients: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
+    known_lag: bool = True,
+    live: bool = True,
 ) -> IdentifyResult:
     """Resonance, modes and two-mass model of one or more excitation records.
 
@@ -386,6 +403,20 @@ def identify_records(
         in it (closed loop: the fit models them).
     coefficients : (num, den), optional
         The compensator as z^-1 coefficients instead of ``compensator`` (recorded runs).
+    known_lag : bool
+        Whether ``loop.current_loop_pole_rad_s`` is the drive's (from its profile) or
+        a default (a CSV's loop from the command line): only a known lag is modelled.
+    live : bool
+        The records come from this run's experiment (advice names the experiment's
+        options) rather than from files (advice names the analysis options).
+
+    Raises
+    ------
+    NoResonanceError
+        No resonance in the band: one line naming what the data lack and the one
+        option to change.
+    InputError
+        The identified resonance lies outside ``band_hz``.
     """
     d, u, y, period = _records(records, skip)
     speed_loop = None
@@ -410,14 +441,21 @@ def identify_records(
             resolution_hz=resolution_hz,
             speed_loop=speed_loop,
             band_hz=band_hz,
-            lag_pole_rad_s=loop.current_loop_pole_rad_s if loop is not None else None,
+            lag_pole_rad_s=loop.current_loop_pole_rad_s if loop is not None and known_lag else None,
         )
     except NoResonanceError as exc:
+        advice = "excite more strongly (--amplitude)" if live else "search another band (--band)"
         raise NoResonanceError(
-            f"{exc}: the axis looks rigid there (nothing to compensate), or excite more "
-            "strongly (--amplitude) or longer (--duration)"
+            f"{exc}: the axis looks rigid there (nothing to compensate); if a mode is "
+            f"expected, {advice}"
         ) from None
     fit = found.model
+    if band_hz is not None and not band_hz[0] <= fit.resonance_hz <= band_hz[1]:
+        # A fit may leave the searched band (its bounds are wider): the band is a promise.
+        raise NoResonanceError(
+            f"no resonance between {band_hz[0]:g} and {band_hz[1]:g} Hz: the nearest mode "
+            f"the data support is at {fit.resonance_hz:.4g} Hz; widen --band to include it"
+        )
     p = fit.params
     frf = found.plant_frf
     warnings = list(found.warnings)

@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from drivers.capture import Capture
 from drivers.cia402 import Drive
 from drivers.errors import DriveFaultError, RunawayError
 from identification import excitation as exc_mod
+from identification.csvdata import read_capture_meta
 from identification.errors import IdentificationError
 from identification.resonance import fit_ringdown
 from tuner.archive import RunWriter
@@ -42,7 +44,7 @@ from tuner.commissioning.drive_state import (
 )
 from tuner.commissioning.options import CsvOptions, IdentifyOptions
 from tuner.commissioning.results import Excitation, Gains, IdentifyResult, Ringdown
-from tuner.design.loop import SpeedGains
+from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.errors import InputError
 
 #: Progress callback: (label, samples done, samples total).
@@ -288,12 +290,9 @@ def identify_offline(
         records = [capture]
         recorded = analysis.loop_from_meta(cap.meta)
     else:
-        csv = csv or CsvOptions()
-        records = [analysis.capture_from_csv(path, **csv.columns()) for path in from_csv]
-        # Without an injected-torque column the torque demand itself is the excitation.
-        recorded = {"feedback": csv.feedback, "skip": 0, "open_loop": csv.injected_column is None}
+        records, recorded = _csv_records(archive, from_csv, csv or CsvOptions())
     with RunWriter.create(archive, "identify", node, list(argv)) as run:
-        found = analysis.identify_records(records, band_hz=opts.band_hz, **recorded)
+        found = analysis.identify_records(records, band_hz=opts.band_hz, live=False, **recorded)
         result = replace(
             found,
             node=node,
@@ -302,6 +301,67 @@ def identify_offline(
         )
         run.write_result("identify", result.as_dict())
     return result
+
+
+#: Columns of the CSV that ``runs export --samples`` writes of an identification capture.
+EXPORT_COLUMNS = {
+    "time_column": "t_s",
+    "torque_column": "torque_demand_nm",
+    "speed_column": "speed_rad_s",
+}
+
+
+def _csv_records(
+    archive: Path, paths: Sequence[Path], csv: CsvOptions
+) -> tuple[list[Capture], dict[str, Any]]:
+    """The records of ``--from-csv`` files and the loop they ran in.
+
+    The loop comes from, in this order: ``--kp``/``--ki``/``--control-period``,
+    ``--loop-from-run``, the ``# servotune-capture:`` description of an exported file;
+    without any of them the data are open loop (no injected column) or a closed loop
+    of unknown gains. An exported file's own columns are used unless the command line
+    names columns.
+    """
+    described = read_capture_meta(paths[0])
+    meta: dict[str, Any] = {}
+    if isinstance(described, dict) and isinstance(described.get("meta"), dict):
+        meta = dict(described["meta"])
+    columns = csv.columns()
+    if meta and csv.columns() == CsvOptions(delimiter=csv.delimiter).columns():
+        columns.update(EXPORT_COLUMNS)
+        if not meta.get("open_loop", False):
+            columns["injected_column"] = "torque_offset_nm"
+    records = [analysis.capture_from_csv(path, **columns) for path in paths]
+    closed = columns["injected_column"] is not None
+    recorded: dict[str, Any] = {"feedback": csv.feedback, "skip": 0, "open_loop": not closed}
+    if csv.kp_nm_s_rad is not None:
+        assert csv.control_period_s is not None  # CsvOptions checked it
+        recorded["gains"] = SpeedGains(kp=csv.kp_nm_s_rad, ki=csv.ki_nm_rad or 0.0)
+        pole = csv.current_loop_pole_rad_s
+        recorded["loop"] = LoopStructure(
+            control_period_s=csv.control_period_s,
+            feedback=csv.feedback,
+            **({} if pole is None else {"current_loop_pole_rad_s": pole}),
+        )
+        # Without --current-loop-pole the lag is unknown: the fit's delay stands for it.
+        recorded["known_lag"] = pole is not None
+    elif csv.loop_from_run:
+        source = read_run(resolve_run(archive, csv.loop_from_run))
+        cap = source.captures.get("identify")
+        if cap is None or not cap.meta.get("gains"):
+            raise InputError(
+                f"run {source.name} holds no closed-loop identification capture to take "
+                "the speed loop from"
+            )
+        loop = analysis.loop_from_meta(cap.meta)
+        recorded.update({k: v for k, v in loop.items() if k not in ("skip", "open_loop")})
+    elif meta:
+        loop = analysis.loop_from_meta(meta)
+        if columns["time_column"] == EXPORT_COLUMNS["time_column"]:
+            recorded["skip"] = loop["skip"]
+        recorded.update({k: v for k, v in loop.items() if k not in ("skip", "open_loop")})
+        recorded["open_loop"] = bool(meta.get("open_loop", False)) or not closed
+    return records, recorded
 
 
 def newest_identification(archive: Path, node: int, source: str | None) -> IdentifyResult:

@@ -211,6 +211,20 @@ class CsvOptions:
         the data are taken as open loop.
     feedback : {"motor", "load"}
         Which side's speed the data hold.
+    delimiter : str
+        Field separator (one character).
+    position_column : str or None
+        Column of a measured position, rad, differentiated into the speed
+        (instead of ``speed_column``).
+    kp_nm_s_rad, ki_nm_rad : float or None
+        The PI speed controller that ran during closed-loop data, N m s/rad and N m/rad.
+    control_period_s : float or None
+        Its control period, s (required with ``kp_nm_s_rad``).
+    current_loop_pole_rad_s : float or None
+        The drive's current-loop double pole, rad/s, if known (else the fit's delay
+        stands for the current loop's lag).
+    loop_from_run : str or None
+        A run whose identification capture describes the loop instead.
     """
 
     time_column: str = "time_s"
@@ -219,12 +233,49 @@ class CsvOptions:
     speed_column: str = "speed_rad_s"
     injected_column: str | None = None
     feedback: Literal["motor", "load"] = "motor"
+    delimiter: str = ","
+    position_column: str | None = None
+    kp_nm_s_rad: float | None = None
+    ki_nm_rad: float | None = None
+    control_period_s: float | None = None
+    current_loop_pole_rad_s: float | None = None
+    loop_from_run: str | None = None
 
     def __post_init__(self) -> None:
         if self.sample_rate_hz is not None:
             check_positive("--sample-rate", self.sample_rate_hz, " Hz")
         if self.feedback not in ("motor", "load"):
             raise InputError(f"--feedback must be motor or load, got {self.feedback!r}")
+        if len(self.delimiter) != 1 or self.delimiter in '\r\n"':
+            raise InputError(f"--delimiter must be one character, got {self.delimiter!r}")
+        if self.kp_nm_s_rad is not None:
+            check_positive("--kp", self.kp_nm_s_rad, " N m s/rad")
+        if self.ki_nm_rad is not None and not (
+            math.isfinite(self.ki_nm_rad) and self.ki_nm_rad >= 0.0
+        ):
+            raise InputError(f"--ki must be >= 0 N m/rad, got {self.ki_nm_rad!r}")
+        if self.control_period_s is not None:
+            check_positive("--control-period", self.control_period_s, " s")
+        if self.current_loop_pole_rad_s is not None:
+            check_positive("--current-loop-pole", self.current_loop_pole_rad_s, " rad/s")
+            if self.kp_nm_s_rad is None:
+                raise InputError("--current-loop-pole needs --kp (it describes that loop)")
+        if self.ki_nm_rad is not None and self.kp_nm_s_rad is None:
+            raise InputError("--ki needs --kp (the speed controller of the data)")
+        if self.kp_nm_s_rad is not None and self.control_period_s is None:
+            raise InputError("--kp needs --control-period (the speed loop's period, s)")
+        if self.kp_nm_s_rad is not None and self.loop_from_run is not None:
+            raise InputError("give --kp/--ki or --loop-from-run, not both")
+        if (self.kp_nm_s_rad is not None or self.loop_from_run) and not self.injected_column:
+            raise InputError(
+                "a closed-loop record needs the injected torque: give --injected-column "
+                "with --kp or --loop-from-run"
+            )
+
+    @property
+    def describes_loop(self) -> bool:
+        """Whether the options say which speed loop ran during the data."""
+        return self.kp_nm_s_rad is not None or self.loop_from_run is not None
 
     def columns(self) -> dict[str, Any]:
         """Keyword arguments of :func:`tuner.commissioning.analysis.capture_from_csv`."""
@@ -234,6 +285,8 @@ class CsvOptions:
             "torque_column": self.torque_column,
             "speed_column": self.speed_column,
             "injected_column": self.injected_column,
+            "delimiter": self.delimiter,
+            "position_column": self.position_column,
         }
 
 
