@@ -28,8 +28,10 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict:
     runs = sorted(archive.glob("*.mcap"))
     name = runs[-1].stem
     code = run(
-        ["runs", "export", name, "--samples", str(out), "--capture", "identify"]
-        + ["--archive", str(archive)]
+        [
+            *("runs", "export", name, "--samples", str(out), "--capture", "identify"),
+            *("--archive", str(archive)),
+        ]
     )
     assert code == 0
     return {"archive": archive, "run": name, "csv": out}

@@ -338,11 +338,8 @@ def _csv_records(
         assert csv.control_period_s is not None  # CsvOptions checked it
         recorded["gains"] = SpeedGains(kp=csv.kp_nm_s_rad, ki=csv.ki_nm_rad or 0.0)
         pole = csv.current_loop_pole_rad_s
-        recorded["loop"] = LoopStructure(
-            control_period_s=csv.control_period_s,
-            feedback=csv.feedback,
-            **({} if pole is None else {"current_loop_pole_rad_s": pole}),
-        )
+        given = LoopStructure(control_period_s=csv.control_period_s, feedback=csv.feedback)
+        recorded["loop"] = given if pole is None else replace(given, current_loop_pole_rad_s=pole)
         # Without --current-loop-pole the lag is unknown: the fit's delay stands for it.
         recorded["known_lag"] = pole is not None
     elif csv.loop_from_run:
