@@ -33,3 +33,7 @@ class DataFileError(IdentificationError):
 
 class NyquistLimitError(IdentificationError):
     """A resonance (or requested band) too close to the Nyquist frequency to be trusted."""
+
+
+class FitFailedError(IdentificationError):
+    """No two-mass model fits the data inside the physical range."""

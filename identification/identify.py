@@ -32,7 +32,7 @@ from numpy.typing import ArrayLike
 
 from identification._models import SpeedLoop
 from identification._signals import as_signal, check_not_saturated, check_period, same_length
-from identification.errors import NoResonanceError, NyquistLimitError
+from identification.errors import FitFailedError, NoResonanceError, NyquistLimitError
 from identification.frf import Frf, closed_loop_frf, estimate_frf
 from identification.resonance import (
     Mode,
@@ -220,11 +220,14 @@ def identify(
         modes = find_resonances(plant_frf, band_hz=band, coherence_min=coherence_min)
     except NoResonanceError:
         modes = []
-    notches = (
-        find_antiresonances(plant_frf, band_hz=band, coherence_min=coherence_min)
-        if feedback == "motor"
-        else []
-    )
+    try:
+        notches = (
+            find_antiresonances(plant_frf, band_hz=band, coherence_min=coherence_min)
+            if feedback == "motor"
+            else []
+        )
+    except NoResonanceError:
+        notches = []  # too few coherent bins: said once, below, by the rigid-body fit
     trusted = [m for m in modes if m.frequency_hz <= NYQUIST_FRACTION / dt]
     peak = trusted[0] if trusted else None
     if peak is None and modes:
@@ -238,7 +241,8 @@ def identify(
         below = [n for n in notches if n.frequency_hz < peak.frequency_hz]
         notch = max(below, key=lambda n: n.prominence_db) if below else None
     no_resonance = NoResonanceError(
-        f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= {coherence_min}"
+        f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz: no peak with coherence >= "
+        f"{coherence_min}, and no mode that the model search can pin down"
     )
     # Without a peak (a mode narrower than the Welch bins, or a weak one) the model
     # search covers the whole band; the mode must then prove itself.
@@ -263,7 +267,14 @@ def identify(
     try:
         j_total = rigid_body_inertia(plant_frf, band_hz=rigid_band, coherence_min=coherence_min)
     except NoResonanceError:
-        j_total = rigid_body_inertia(plant_frf, band_hz=band, coherence_min=coherence_min)
+        try:
+            j_total = rigid_body_inertia(plant_frf, band_hz=band, coherence_min=coherence_min)
+        except NoResonanceError:
+            raise NoResonanceError(
+                f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz: fewer than 3 bins "
+                f"have coherence >= {coherence_min}, the excitation did not reach the axis "
+                "there"
+            ) from None
 
     def fit(search_hz: tuple[float, float], antiresonance_hz: float | None) -> TwoMassFit:
         guess = ModalGuess(
@@ -287,11 +298,18 @@ def identify(
             resonance_ratio=resonance_ratio or math.sqrt(2.0),
         )
 
-    model = fit(search, None if notch is None else notch.frequency_hz)
-    if not blind and not _convincing(model):
-        # The Welch peak misled the search (a spurious or loop-shifted peak): go blind.
-        blind = True
-        model = fit(blind_search, None)
+    try:
+        model = fit(search, None if notch is None else notch.frequency_hz)
+        if not blind and not _convincing(model):
+            # The Welch peak misled the search (a spurious or loop-shifted peak): go blind.
+            blind = True
+            model = fit(blind_search, None)
+    except FitFailedError:
+        # One message for every way the data fail to show a mode.
+        raise NoResonanceError(
+            f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz that the data support: "
+            "no two-mass model with damping below 0.7 fits them"
+        ) from None
     if blind and not _convincing(model):
         raise no_resonance
     if blind:

@@ -36,7 +36,7 @@ from scipy import optimize
 
 from identification._models import SpeedLoop, direct_response, lifted_response, plant_tf
 from identification._signals import as_signal, check_period, same_length
-from identification.errors import IdentificationError, InsufficientDataError, InvalidSignalError
+from identification.errors import FitFailedError, InsufficientDataError, InvalidSignalError
 from identification.frf import Frf
 
 __all__ = [
@@ -600,7 +600,7 @@ def _solve(
         if best is None or result.cost < best.cost:
             best = result
     if best is None:
-        raise IdentificationError(
+        raise FitFailedError(
             "the two-mass model fit did not converge inside the physical range; check the "
             "data (excitation level, sensor side) and the band"
         )

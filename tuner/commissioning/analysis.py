@@ -446,8 +446,7 @@ def identify_records(
     except NoResonanceError as exc:
         advice = "excite more strongly (--amplitude)" if live else "search another band (--band)"
         raise NoResonanceError(
-            f"{exc}: the axis looks rigid there (nothing to compensate); if a mode is "
-            f"expected, {advice}"
+            f"{exc}; a rigid axis there needs no compensator, else {advice}"
         ) from None
     fit = found.model
     if band_hz is not None and not band_hz[0] <= fit.resonance_hz <= band_hz[1]:

@@ -1,0 +1,92 @@
+"""Issue 10: the shared real recordings (../shared/realdata, its README) as tests.
+
+The MATLAB files are converted here to CSV (scipy.io.loadmat) and read with
+``identify --from-csv`` and its column options: no data format of our own is
+involved, as for any logger's file. Skipped, saying so, when the shared folder is
+absent.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.commissioning.conftest import CliRunner
+
+REPO = Path(__file__).resolve().parents[2]
+# ../shared relative to the repository root (/work/shared beside /work/main).
+SHARED = next(
+    (p for p in (REPO.parent / "shared", Path("/work/shared")) if (p / "realdata").is_dir()),
+    None,
+)
+pytestmark = pytest.mark.skipif(
+    SHARED is None, reason="the shared real recordings (../shared/realdata) are absent"
+)
+
+
+def _loadmat(path: Path) -> dict:
+    scipy_io = pytest.importorskip("scipy.io")
+    return dict(scipy_io.loadmat(path))
+
+
+def _hsm150_csv(name: str, out: Path) -> Path:
+    assert SHARED is not None
+    data = _loadmat(SHARED / "realdata" / "hsm150" / f"{name}.mat")["data"]
+    # Columns per the README: time (s), ..., velocity (rad/s), torque command (N m).
+    path = out / f"{name}.csv"
+    np.savetxt(path, data[:, [0, 3, 4]], delimiter=",", header="t,w,tq", comments="")
+    return path
+
+
+def _mte360_csv(name: str, out: Path) -> Path:
+    assert SHARED is not None
+    m = _loadmat(SHARED / "realdata" / "mte360" / f"{name}.mat")
+    table = np.hstack([m["t"], m["u"], m["v1"]])
+    path = out / f"{name}.csv"
+    np.savetxt(path, table, delimiter=",", header="t,u,v1", comments="")
+    return path
+
+
+def test_the_rigid_hsm150_rig_reports_no_resonance_with_one_consistent_message(
+    cli: CliRunner, tmp_path: Path
+) -> None:
+    errors = []
+    for name in ("idf_neg_0.04_1", "idf_pos_0.06_1"):
+        path = _hsm150_csv(name, tmp_path)
+        result = cli(
+            "identify", "--from-csv", str(path), "--time-column", "t", "--speed-column", "w",
+            "--torque-column", "tq",
+        )  # fmt: skip
+        assert result.code == 2, result.out
+        errors.append(result.err.strip())
+    for err in errors:
+        assert len(err.splitlines()) == 1
+        assert err.startswith("error: no resonance between 2 and 450 Hz")
+        # Advice for a file: an analysis option, never an experiment's.
+        assert err.endswith("a rigid axis there needs no compensator, else search another "
+                            "band (--band)")  # fmt: skip
+        for live_only in ("--amplitude", "--duration", "--loop-gain", "SYNC"):
+            assert live_only not in err
+
+
+@pytest.mark.parametrize("name", ["velocity_response_1_5", "velocity_response_2"])
+def test_the_damped_mte360_cart_reports_its_mode_or_says_the_data_cannot_support_one(
+    cli: CliRunner, tmp_path: Path, name: str
+) -> None:
+    path = _mte360_csv(name, tmp_path)
+    result = cli(
+        "identify", "--from-csv", str(path), "--time-column", "t", "--torque-column", "u",
+        "--speed-column", "v1", "--json",
+    )  # fmt: skip
+    if result.code == 0:
+        found = result.json()
+        assert 2.6 <= found["resonance_hz"] <= 3.3
+        assert 0.15 <= found["damping"] <= 0.4
+    else:
+        assert result.code == 2
+        err = result.err.strip()
+        assert len(err.splitlines()) == 1
+        assert "that the data support" in err or "pin down" in err
+        assert "did not converge" not in err
