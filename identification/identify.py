@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy import signal as sps
 
 from identification._models import SpeedLoop
 from identification._signals import as_signal, check_not_saturated, check_period, same_length
@@ -129,6 +130,78 @@ def _convincing(model: TwoMassFit) -> bool:
     damped_like_a_mode = model.zeta_p < 0.2 and model.zeta_p_ci[1] < 2.0 * model.zeta_p
     compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
     return bool(narrow and damped_like_a_mode and compliant)
+
+
+#: A peak of measured over fitted response at least this high is a mode the model lacks, dB.
+UNMODELLED_MIN_DB = 6.0
+#: Peaks within this relative distance of the fitted resonance belong to it.
+SAME_MODE_TOLERANCE = 0.15
+
+
+def _unmodelled_modes(
+    frf: Frf,
+    model: TwoMassFit,
+    band: tuple[float, float],
+    coherence_min: float,
+    known: list[Mode],
+    j_total: float,
+) -> list[Mode]:
+    """Resonances the two-mass fit does not describe: peaks of |measured / model|.
+
+    A second mode near a stronger one need not stand out of the plain FRF by
+    6 dB, but it does out of the ratio to the fitted model (which takes the first).
+    In closed loop the ratio is of the plant estimate, as the model is of the plant.
+    """
+    keep = (frf.freq_hz >= band[0]) & (
+        frf.freq_hz <= min(band[1], NYQUIST_FRACTION / frf.sample_period_s)
+    )
+    keep &= frf.coherence >= coherence_min
+    index = np.flatnonzero(keep)
+    if index.size < 5:
+        return []
+    freq = frf.freq_hz[index]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio_db = 20.0 * np.log10(np.abs(frf.response[index] / model.response(freq)))
+    ok = np.isfinite(ratio_db)
+    freq, ratio_db, index = freq[ok], ratio_db[ok], index[ok]
+    if freq.size < 5:
+        return []
+    peaks, props = sps.find_peaks(ratio_db, prominence=UNMODELLED_MIN_DB)
+    rigid_db = 20.0 * np.log10(np.abs(frf.response[index]) * 2.0 * math.pi * freq * j_total)
+    found: list[Mode] = []
+    taken = [model.resonance_hz, *(m.frequency_hz for m in known)]
+    for i, prominence in zip(peaks, props["prominences"], strict=True):
+        f = float(freq[i])
+        if any(abs(f / other - 1.0) <= SAME_MODE_TOLERANCE for other in taken):
+            continue
+        if ratio_db[i] < UNMODELLED_MIN_DB:
+            continue
+        # The model's own antiresonance makes a ratio peak too: a mode is also a peak of
+        # the measured response itself.
+        near = rigid_db[max(i - 2, 0) : i + 3]
+        if rigid_db[i] < float(np.max(near)) or rigid_db[i] < 0.0:
+            continue
+        power = 10.0 ** ((ratio_db - ratio_db[i]) / 10.0)
+        lo, hi = i, i
+        while lo > 0 and power[lo - 1] > 0.5:
+            lo -= 1
+        while hi < power.size - 1 and power[hi + 1] > 0.5:
+            hi += 1
+        resolved = lo < i and hi > i
+        width = float(freq[min(hi + 1, freq.size - 1)] - freq[max(lo - 1, 0)])
+        found.append(
+            Mode(
+                kind="resonance",
+                frequency_hz=f,
+                zeta=0.5 * width / f,
+                damping_resolved=resolved,
+                prominence_db=float(prominence),
+                gain_db=float(rigid_db[i]),
+                coherence=float(frf.coherence[index[i]]),
+            )
+        )
+        taken.append(f)
+    return found
 
 
 def identify(
@@ -333,6 +406,7 @@ def identify(
             f"the two-mass model leaves {100 * model.rms_residual:.0f}% of the speed "
             "unexplained: more than one mode, or lags not modelled"
         )
+    modes = [*modes, *_unmodelled_modes(plant_frf, model, band, coherence_min, modes, j_total)]
     return Identification(
         model=model,
         modes=tuple(modes),

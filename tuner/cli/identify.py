@@ -38,11 +38,17 @@ def show_identify(r: IdentifyResult) -> None:
         ("coherence", f"{fmt(r.coherence, '.3f')} (at the resonance, 0 .. 1)"),
         (
             "FRF peaks",
-            ", ".join(f"{m.hz:.1f} Hz" for m in r.modes)
+            ", ".join(
+                f"{m.hz:.1f} Hz ({fmt(m.gain_db, '.0f', 'dB')}"
+                f"{', designed for' if m.designed_for else ''})"
+                for m in r.modes
+            )
             + " (peak bins of the Welch FRF, not fitted)"
             if r.modes
             else "-",
         ),
+        ("designed for", r.design_mode or "-"),
+        ("95 % interval", r.interval_includes or "-"),
         ("lost cycles", f"{r.lost_cycles} SYNC periods" if r.lost_cycles is not None else "-"),
     ]
     if r.ringdown is not None:

@@ -21,6 +21,7 @@ from identification.csvdata import read_capture_csv
 from identification.errors import IdentificationError, NoResonanceError
 from identification.frf import Frf, closed_loop_frf
 from identification.identify import identify
+from identification.resonance import Mode as PeakMode
 from identification.resonance import fit_ringdown
 from identification.twomass import SpeedLoop, TwoMassParams
 from tuner.commissioning.results import (
@@ -449,6 +450,7 @@ def identify_records(
             f"{exc}; a rigid axis there needs no compensator, else {advice}"
         ) from None
     fit = found.model
+    designed, design_mode, others = _designed_mode(found.modes, fit.resonance_hz, fit.zeta_p)
     if band_hz is not None and not band_hz[0] <= fit.resonance_hz <= band_hz[1]:
         # A fit may leave the searched band (its bounds are wider): the band is a promise.
         raise NoResonanceError(
@@ -458,6 +460,12 @@ def identify_records(
     p = fit.params
     frf = found.plant_frf
     warnings = list(found.warnings)
+    for other in others:
+        # A one-mode model must not hide a second mode: say it, with its figures.
+        warnings.append(
+            f"a second resonance at {other.frequency_hz:.4g} Hz ({other.gain_db:.0f} dB over "
+            f"the rigid body, damping about {other.zeta:.2g}) is not in the two-mass model"
+        )
     ringdown = None
     if excitation == "step":
         try:
@@ -487,9 +495,13 @@ def identify_records(
                 damping=m.zeta,
                 prominence_db=m.prominence_db,
                 damping_resolved=m.damping_resolved,
+                gain_db=m.gain_db,
+                designed_for=m is designed,
             )
             for m in found.modes
         ),
+        design_mode=design_mode,
+        interval_includes=INTERVAL_INCLUDES,
         antiresonances=tuple(
             Antiresonance(hz=m.frequency_hz, damping=m.zeta) for m in found.antiresonances
         ),
@@ -506,6 +518,38 @@ def identify_records(
         ringdown=ringdown,
         has_ringdown=ringdown is not None,
     )
+
+
+#: What the resonance's 95 % interval accounts for (stated in every result).
+INTERVAL_INCLUDES = (
+    "the noise of this record and a model-error floor (0.005 % on the frequency); not "
+    "repeat-to-repeat or in-service drift (the design adds --allowance for that)"
+)
+#: Welch peaks within this relative distance of the fitted resonance are the fitted mode.
+SAME_MODE_TOLERANCE = 0.15
+
+
+def _designed_mode(
+    modes: tuple[PeakMode, ...], resonance_hz: float, zeta: float
+) -> tuple[PeakMode | None, str, list[PeakMode]]:
+    """The Welch peak the fit describes, why it is the one, and the other peaks."""
+    near = [m for m in modes if abs(m.frequency_hz / resonance_hz - 1.0) <= SAME_MODE_TOLERANCE]
+    designed = min(near, key=lambda m: abs(m.frequency_hz - resonance_hz)) if near else None
+    others = [m for m in modes if m is not designed and m not in near]
+    kind = "heavily damped " if zeta >= 0.1 else ""
+    if designed is None:
+        why = (
+            f"the {kind}mode at {resonance_hz:.4g} Hz found by the model fit (no Welch peak "
+            "marks it)"
+        )
+    elif others:
+        why = (
+            f"the {kind}mode at {resonance_hz:.4g} Hz: the strongest one that the two-mass "
+            "fit describes; the others are listed as warnings"
+        )
+    else:
+        why = f"the {kind}mode at {resonance_hz:.4g} Hz, the only one in the band"
+    return designed, why, others
 
 
 #: A capture with the torque demand at the clamp for more samples than this is refused.

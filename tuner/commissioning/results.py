@@ -98,12 +98,19 @@ class Model(Record):
 
 @dataclass(frozen=True)
 class Mode(Record):
-    """One resonance of the measured plant: frequency (Hz), damping ratio, prominence (dB)."""
+    """One resonance of the measured plant: frequency (Hz), damping ratio, prominence (dB).
+
+    ``gain_db`` is its strength, the peak over the rigid-body response 1/(J s), dB;
+    ``designed_for`` marks the mode the two-mass model (and so the compensator) is fitted
+    to (see ``IdentifyResult.design_mode``).
+    """
 
     hz: float
     damping: float
     prominence_db: float
     damping_resolved: bool
+    gain_db: float = math.nan
+    designed_for: bool = False
 
 
 @dataclass(frozen=True)
@@ -189,6 +196,8 @@ class IdentifyResult(Record):
     excitation: Excitation | None = field(default=None, metadata=_OMIT)
     gains: Gains | None = field(default=None, metadata=_OMIT)
     source: str | list[str] | None = field(default=None, metadata=_OMIT)
+    design_mode: str = ""
+    interval_includes: str = ""
     has_ringdown: bool = field(default=False, metadata=_INTERNAL)
 
     def as_dict(self) -> dict[str, Any]:
@@ -232,6 +241,8 @@ class IdentifyResult(Record):
                     damping=_float(x, "damping"),
                     prominence_db=_float(x, "prominence_db"),
                     damping_resolved=bool(x.get("damping_resolved", False)),
+                    gain_db=_float(x, "gain_db"),
+                    designed_for=bool(x.get("designed_for", False)),
                 )
                 for x in data.get("modes", [])
             ),
@@ -251,6 +262,8 @@ class IdentifyResult(Record):
             warnings=tuple(data.get("warnings", ())),
             ringdown=Ringdown.from_dict(ring) if ring else None,
             has_ringdown="ringdown" in data,
+            design_mode=str(data.get("design_mode", "")),
+            interval_includes=str(data.get("interval_includes", "")),
             node=data.get("node"),
             run=data.get("run"),
             lost_cycles=data.get("lost_cycles"),
