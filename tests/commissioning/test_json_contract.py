@@ -58,8 +58,18 @@ EXPECTED_KEYS: dict[str, list[str]] = {
         "lost_cycles",
         "excitation",
         "gains",
+        # Added by issue 10: which mode the design is for and why, what the interval holds.
+        "design_mode",
+        "interval_includes",
     ],
-    "identify.modes[]": ["hz", "damping", "prominence_db", "damping_resolved"],
+    "identify.modes[]": [
+        "hz",
+        "damping",
+        "prominence_db",
+        "damping_resolved",
+        "gain_db",  # added by issue 10: the mode's strength
+        "designed_for",  # added by issue 10
+    ],
     "identify.model": ["jm", "jl", "ks", "kv"],
     "identify.frf": [*FRF, "coherence"],
     "identify.model_frf": FRF,
