@@ -29,11 +29,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy import signal as sps
 from scipy.fft import next_fast_len
 
 from identification._models import SpeedLoop
 from identification._signals import as_signal, check_not_saturated, check_period, same_length
-from identification.errors import NoResonanceError, NyquistLimitError
+from identification.errors import FitFailedError, NoResonanceError, NyquistLimitError
 from identification.frf import Frf, closed_loop_frf, estimate_frf
 from identification.resonance import (
     Mode,
@@ -135,6 +136,78 @@ def _convincing(model: TwoMassFit) -> bool:
     return bool(narrow and damped_like_a_mode and compliant)
 
 
+#: A peak of measured over fitted response at least this high is a mode the model lacks, dB.
+UNMODELLED_MIN_DB = 6.0
+#: Peaks within this relative distance of the fitted resonance belong to it.
+SAME_MODE_TOLERANCE = 0.15
+
+
+def _unmodelled_modes(
+    frf: Frf,
+    model: TwoMassFit,
+    band: tuple[float, float],
+    coherence_min: float,
+    known: list[Mode],
+    j_total: float,
+) -> list[Mode]:
+    """Resonances the two-mass fit does not describe: peaks of |measured / model|.
+
+    A second mode near a stronger one need not stand out of the plain FRF by
+    6 dB, but it does out of the ratio to the fitted model (which takes the first).
+    In closed loop the ratio is of the plant estimate, as the model is of the plant.
+    """
+    keep = (frf.freq_hz >= band[0]) & (
+        frf.freq_hz <= min(band[1], NYQUIST_FRACTION / frf.sample_period_s)
+    )
+    keep &= frf.coherence >= coherence_min
+    index = np.flatnonzero(keep)
+    if index.size < 5:
+        return []
+    freq = frf.freq_hz[index]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio_db = 20.0 * np.log10(np.abs(frf.response[index] / model.response(freq)))
+    ok = np.isfinite(ratio_db)
+    freq, ratio_db, index = freq[ok], ratio_db[ok], index[ok]
+    if freq.size < 5:
+        return []
+    peaks, props = sps.find_peaks(ratio_db, prominence=UNMODELLED_MIN_DB)
+    rigid_db = 20.0 * np.log10(np.abs(frf.response[index]) * 2.0 * math.pi * freq * j_total)
+    found: list[Mode] = []
+    taken = [model.resonance_hz, *(m.frequency_hz for m in known)]
+    for i, prominence in zip(peaks, props["prominences"], strict=True):
+        f = float(freq[i])
+        if any(abs(f / other - 1.0) <= SAME_MODE_TOLERANCE for other in taken):
+            continue
+        if ratio_db[i] < UNMODELLED_MIN_DB:
+            continue
+        # The model's own antiresonance makes a ratio peak too: a mode is also a peak of
+        # the measured response itself.
+        near = rigid_db[max(i - 2, 0) : i + 3]
+        if rigid_db[i] < float(np.max(near)) or rigid_db[i] < 0.0:
+            continue
+        power = 10.0 ** ((ratio_db - ratio_db[i]) / 10.0)
+        lo, hi = i, i
+        while lo > 0 and power[lo - 1] > 0.5:
+            lo -= 1
+        while hi < power.size - 1 and power[hi + 1] > 0.5:
+            hi += 1
+        resolved = lo < i and hi > i
+        width = float(freq[min(hi + 1, freq.size - 1)] - freq[max(lo - 1, 0)])
+        found.append(
+            Mode(
+                kind="resonance",
+                frequency_hz=f,
+                zeta=0.5 * width / f,
+                damping_resolved=resolved,
+                prominence_db=float(prominence),
+                gain_db=float(rigid_db[i]),
+                coherence=float(frf.coherence[index[i]]),
+            )
+        )
+        taken.append(f)
+    return found
+
+
 def identify(
     torque_nm: ArrayLike,
     speed_rad_s: ArrayLike,
@@ -167,7 +240,7 @@ def identify(
     speed_loop : SpeedLoop, optional
         The drive's PI speed controller during a closed-loop experiment.
     band_hz : tuple of float, optional
-        Band searched, Hz (default: 1 Hz to 0.45 times the sample rate).
+        Band searched, Hz (default: two Welch bins to 0.45 times the sample rate).
     lag_pole_rad_s : float, optional
         Known current-loop double pole, rad/s.
     resonance_ratio : float, optional
@@ -200,7 +273,6 @@ def identify(
     check_not_saturated(u, "torque demand")
     d = None if injected_nm is None else as_signal(injected_nm, "injected torque")
     closed = d is not None and not np.allclose(d, u, atol=1e-9 * float(np.max(np.abs(u))))
-    band = band_hz or (1.0, 0.45 / dt)
     notes: list[str] = []
     if closed:
         assert d is not None
@@ -213,6 +285,9 @@ def identify(
             )
     else:
         plant_frf, open_loop = estimate_frf(u, y, dt, resolution_hz=resolution_hz), None
+    # The record's resolution sets the lowest frequency it can show a mode at (two
+    # bins), not a fixed floor: a long record reaches a slow belt's mode.
+    band = band_hz or (2.0 * plant_frf.resolution_hz, 0.45 / dt)
     if _line_spectrum(d if closed and d is not None else u):
         notes.append(
             "periodic excitation: the quantised speed repeats with it, so the damping interval "
@@ -222,11 +297,14 @@ def identify(
         modes = find_resonances(plant_frf, band_hz=band, coherence_min=coherence_min)
     except NoResonanceError:
         modes = []
-    notches = (
-        find_antiresonances(plant_frf, band_hz=band, coherence_min=coherence_min)
-        if feedback == "motor"
-        else []
-    )
+    try:
+        notches = (
+            find_antiresonances(plant_frf, band_hz=band, coherence_min=coherence_min)
+            if feedback == "motor"
+            else []
+        )
+    except NoResonanceError:
+        notches = []  # too few coherent bins: said once, below, by the rigid-body fit
     trusted = [m for m in modes if m.frequency_hz <= NYQUIST_FRACTION / dt]
     peak = trusted[0] if trusted else None
     if peak is None and modes:
@@ -240,17 +318,20 @@ def identify(
         below = [n for n in notches if n.frequency_hz < peak.frequency_hz]
         notch = max(below, key=lambda n: n.prominence_db) if below else None
     no_resonance = NoResonanceError(
-        f"no resonance between {band[0]:g} and {band[1]:g} Hz with coherence >= "
-        f"{coherence_min}: the axis looks rigid there (or excite more strongly)"
+        f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz: no peak with coherence >= "
+        f"{coherence_min}, and no mode that the model search can pin down"
     )
     # Without a peak (a mode narrower than the Welch bins, or a weak one) the model
     # search covers the whole band; the mode must then prove itself.
     blind = peak is None
-    blind_search = (max(2.0 * band[0], 5.0), min(band[1], NYQUIST_FRACTION / dt))
+    blind_search = (
+        max(2.0 * band[0], 4.0 * plant_frf.resolution_hz),
+        min(band[1], NYQUIST_FRACTION / dt),
+    )
     if peak is not None:
         # A running loop can shift the measured peak by tens of percent.
         low, high = 0.7 * peak.frequency_hz, 1.3 * peak.frequency_hz
-        search = (max(low, band[0], 0.5), min(high, band[1]))
+        search = (max(low, band[0], 2.0 * plant_frf.resolution_hz), min(high, band[1]))
     else:
         search = blind_search
     # Below the first notch or peak the axis moves as one rigid body.
@@ -263,7 +344,14 @@ def identify(
     try:
         j_total = rigid_body_inertia(plant_frf, band_hz=rigid_band, coherence_min=coherence_min)
     except NoResonanceError:
-        j_total = rigid_body_inertia(plant_frf, band_hz=band, coherence_min=coherence_min)
+        try:
+            j_total = rigid_body_inertia(plant_frf, band_hz=band, coherence_min=coherence_min)
+        except NoResonanceError:
+            raise NoResonanceError(
+                f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz: fewer than 3 bins "
+                f"have coherence >= {coherence_min}, the excitation did not reach the axis "
+                "there"
+            ) from None
 
     def fit(search_hz: tuple[float, float], antiresonance_hz: float | None) -> TwoMassFit:
         guess = ModalGuess(
@@ -287,11 +375,18 @@ def identify(
             resonance_ratio=resonance_ratio or math.sqrt(2.0),
         )
 
-    model = fit(search, None if notch is None else notch.frequency_hz)
-    if not blind and not _convincing(model):
-        # The Welch peak misled the search (a spurious or loop-shifted peak): go blind.
-        blind = True
-        model = fit(blind_search, None)
+    try:
+        model = fit(search, None if notch is None else notch.frequency_hz)
+        if not blind and not _convincing(model):
+            # The Welch peak misled the search (a spurious or loop-shifted peak): go blind.
+            blind = True
+            model = fit(blind_search, None)
+    except FitFailedError:
+        # One message for every way the data fail to show a mode.
+        raise NoResonanceError(
+            f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz that the data support: "
+            "no two-mass model with damping below 0.7 fits them"
+        ) from None
     if blind and not _convincing(model):
         raise no_resonance
     if blind:
@@ -315,6 +410,7 @@ def identify(
             f"the two-mass model leaves {100 * model.rms_residual:.0f}% of the speed "
             "unexplained: more than one mode, or lags not modelled"
         )
+    modes = [*modes, *_unmodelled_modes(plant_frf, model, band, coherence_min, modes, j_total)]
     return Identification(
         model=model,
         modes=tuple(modes),
