@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import queue
 import struct
 import threading
 import time
@@ -49,6 +50,8 @@ HOST_HEARTBEAT_PERIOD_S = 0.1
 DRIVE_HEARTBEAT_PERIOD_S = 0.1
 #: The drive disables itself when the host's heartbeat is missing this long.
 CONSUMER_HEARTBEAT_TIME_S = 0.5
+#: After an interrupted SDO transfer, how long its late answer is waited for, s.
+SDO_SETTLE_S = 0.2
 #: The same for a drive in lockstep with this process (the in-process virtual drive):
 #: host and drive die together and its plant waits for each SYNC, so the watchdog only
 #: has to tell a stopped host from a starved one on a loaded machine.
@@ -247,6 +250,7 @@ class Drive:
         self.sync_echo = sync_echo
         self.timeout_s = timeout_s
         self._faults: list[Fault] = []
+        self._sdo_interrupted = False
         self._fault_listeners: list[Callable[[Fault], None]] = []
         self._lock = threading.Lock()
         self._heartbeat_task: _HeartbeatProducer | None = None
@@ -394,12 +398,24 @@ class Drive:
             )
         return BusError(f"{action} {param.name} on {self.channel_label} failed: {exc}")
 
+    def _settle_sdo(self) -> None:
+        """After an interrupted transfer (Ctrl-C mid-request) its answer may still arrive and
+        would be taken for the next request's: wait for it and drop it."""
+        if self._sdo_interrupted:
+            self._sdo_interrupted = False
+            time.sleep(scaled(SDO_SETTLE_S))
+            self.node.sdo.responses = queue.Queue()
+
     def _upload(self, param: Parameter) -> float | int:
         fmt = "<" + DATA_TYPES[param.type][0]
+        self._settle_sdo()
         try:
             data = self.node.sdo.upload(param.index, param.subindex)
         except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as exc:
             raise self._sdo_error("reading", param, exc) from None
+        except BaseException:
+            self._sdo_interrupted = True
+            raise
         size = struct.calcsize(fmt)
         if len(data) < size:
             raise SdoError(
@@ -411,10 +427,14 @@ class Drive:
     def _download(self, param: Parameter, raw: float | int) -> None:
         fmt = "<" + DATA_TYPES[param.type][0]
         data = struct.pack(fmt, raw)
+        self._settle_sdo()
         try:
             self.node.sdo.download(param.index, param.subindex, data)
         except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as exc:
             raise self._sdo_error("writing", param, exc) from None
+        except BaseException:
+            self._sdo_interrupted = True
+            raise
 
     @property
     def rated_torque_nm(self) -> float:

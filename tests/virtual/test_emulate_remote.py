@@ -6,6 +6,7 @@ real-time experiment across processes depends on the machine's load.)"""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -39,6 +40,8 @@ def test_status_finds_the_emulated_family(url: str, family: str, vendor_id: int)
             capture_output=True,
             text=True,
             timeout=120,
+            # Piped and without COLUMNS: one line per row, as a script reads it.
+            env={k: v for k, v in os.environ.items() if k != "COLUMNS"},
         )
         assert status.returncode == 0, status.stderr
         assert f"(profile {family})" in status.stdout

@@ -229,7 +229,7 @@ def test_generic_profile_closed_loop_with_the_gains_given(cli: CliRunner) -> Non
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (("--kp", "0.5"), "--kp and --ki go together"),
+        (("--ki", "5"), "--ki needs --kp"),
         (("--kp", "0.5", "--ki", "5", "--open-loop"), "drop --open-loop"),
         (("--profile", "virtual", "--kp", "0.5", "--ki", "5"), "reads them from the drive"),
         (("--sim-emulate", "nosuch"), "cannot emulate 'nosuch'"),

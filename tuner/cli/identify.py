@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from tuner.commissioning.identify import identify_offline, run_identify
 from tuner.commissioning.options import BusOptions, CsvOptions, IdentifyOptions
 from tuner.commissioning.results import IdentifyResult
 from tuner.commissioning.run import drive_run
+from tuner.errors import InputError
 
 
 def show_identify(r: IdentifyResult) -> None:
@@ -105,6 +107,14 @@ def identify(
     """Excite the axis, log speed and torque, find the resonance."""
     if from_run or from_csv:
         one = single_axis(bus, "identify --from-run/--from-csv")
+        if identify_opts.kp is not None:
+            if not from_csv:
+                raise InputError("--kp/--ki describe a live drive or --from-csv data, not a run")
+            # Here they are the controller the CSV data ran with.
+            csv = dataclasses.replace(csv, kp_nm_s_rad=identify_opts.kp, ki_nm_rad=identify_opts.ki)
+            identify_opts = dataclasses.replace(identify_opts, kp=None, ki=None)
+        if from_csv:
+            csv.check_loop()
         result = identify_offline(
             archive,
             one.node,

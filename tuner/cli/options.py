@@ -362,13 +362,14 @@ def identify_options(*, loop_options: bool = False) -> Callable[[F], F]:
                 "--kp",
                 type=click.FloatRange(min=0.0, min_open=True),
                 metavar="NMS/RAD",
-                help="Speed-loop Kp the drive runs with, N m s/rad (profile without gain objects).",
+                help="Speed-loop Kp, N m s/rad: the drive's (a profile without gain objects) "
+                "or the one closed-loop --from-csv data ran with.",
             ),
             click.option(
                 "--ki",
                 type=click.FloatRange(min=0.0),
                 metavar="NM/RAD",
-                help="Speed-loop Ki the drive runs with, N m/rad (with --kp).",
+                help="Speed-loop Ki, N m/rad, with --kp [0].",
             ),
         ]
         names = (*names, "loop_gain", "open_loop", "kp", "ki")
@@ -432,20 +433,6 @@ def csv_options(func: F) -> F:
             help="CSV field separator (one character; \\t for a tab).",
         ),
         click.option(
-            "--kp",
-            "kp_nm_s_rad",
-            type=float,
-            metavar="N_M_S/RAD",
-            help="Speed-loop Kp during closed-loop CSV data.",
-        ),
-        click.option(
-            "--ki",
-            "ki_nm_rad",
-            type=float,
-            metavar="N_M/RAD",
-            help="Speed-loop Ki during closed-loop CSV data [0].",
-        ),
-        click.option(
             "--control-period",
             "control_period_s",
             type=float,
@@ -474,8 +461,6 @@ def csv_options(func: F) -> F:
         "injected_column",
         "position_column",
         "delimiter",
-        "kp_nm_s_rad",
-        "ki_nm_rad",
         "control_period_s",
         "current_loop_pole_rad_s",
         "loop_from_run",

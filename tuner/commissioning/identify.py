@@ -456,20 +456,21 @@ def choose_loop(
         ``--kp``/``--ki`` for a profile that reads the gains from the drive.
     """
     profile = drive.profile
-    if opts.kp is not None and opts.ki is not None:
+    if opts.kp is not None:
+        ki = opts.ki if opts.ki is not None else 0.0
         if profile.has_speed_gains:
             raise InputError(
                 f"--kp/--ki are for a drive whose gains the profile cannot read; profile "
                 f"{profile.name!r} reads them from the drive (leave --kp/--ki out)"
             )
         lost = (
-            f"closed loop with the gains given (Kp {opts.kp:g} N m s/rad, Ki {opts.ki:g} "
+            f"closed loop with the gains given (Kp {opts.kp:g} N m s/rad, Ki {ki:g} "
             f"N m/rad), not read from the drive: profile {profile.name!r} has no gain "
             "objects, so the model is only right if the drive runs exactly these, and apply "
             "can neither restore nor change them"
         )
         note = "closed loop (CSV) with the gains given on the command line (--kp/--ki)"
-        return opts, SpeedGains(kp=opts.kp, ki=opts.ki), LoopChoice(note, (lost,))
+        return opts, SpeedGains(kp=opts.kp, ki=ki), LoopChoice(note, (lost,))
     if opts.open_loop:
         return opts, None, LoopChoice()
     if not profile.has_speed_gains:
@@ -497,7 +498,7 @@ def _run_identify(
     # Identified with the drive as it runs: an active compensator is part of the loop model.
     active = active_compensator(drive, loop)
     # Stated gains are the model's, not the drive's to write: no probe, no retries.
-    stated = opts.kp is not None and opts.ki is not None
+    stated = opts.kp is not None
     run.write_parameters("before", snapshot(drive))
     forced = opts.open_loop or opts.loop_gain is not None or stated
     # Until the end the drive holds the gains of the experiment last run (every
@@ -1037,6 +1038,7 @@ def _csv_records(
     of unknown gains. An exported file's own columns are used unless the command line
     names columns.
     """
+    csv.check_loop()
     described = read_capture_meta(paths[0])
     meta: dict[str, Any] = {}
     if isinstance(described, dict) and isinstance(described.get("meta"), dict):

@@ -204,11 +204,11 @@ class IdentifyOptions:
                 raise InputError(f"--band needs 0 < F1 < F2, got {lo:g}:{hi:g}")
         if self.loop_gain is not None:
             check_range("--loop-gain", self.loop_gain, 0.0, 1.0, lo_open=True)
-        if (self.kp is None) != (self.ki is None):
-            raise InputError("--kp and --ki go together (the gains the drive runs with)")
-        if self.kp is not None and self.ki is not None:
+        if self.ki is not None and self.kp is None:
+            raise InputError("--ki needs --kp (the speed controller the drive runs)")
+        if self.kp is not None:
             check_positive("--kp", self.kp, " N m s/rad")
-            if not (math.isfinite(self.ki) and self.ki >= 0.0):
+            if self.ki is not None and not (math.isfinite(self.ki) and self.ki >= 0.0):
                 raise InputError(f"--ki must be a finite number >= 0, got {self.ki:g} N m/rad")
             if self.open_loop:
                 raise InputError("--kp/--ki are for a closed-loop experiment: drop --open-loop")
@@ -290,8 +290,15 @@ class CsvOptions:
             check_positive("--control-period", self.control_period_s, " s")
         if self.current_loop_pole_rad_s is not None:
             check_positive("--current-loop-pole", self.current_loop_pole_rad_s, " rad/s")
-            if self.kp_nm_s_rad is None:
-                raise InputError("--current-loop-pole needs --kp (it describes that loop)")
+
+    def check_loop(self) -> None:
+        """Refuse a loop description that does not go together (:class:`InputError`).
+
+        Separate from the per-value checks: ``--kp``/``--ki`` come from the identify
+        options and join these only when the data are a CSV file.
+        """
+        if self.current_loop_pole_rad_s is not None and self.kp_nm_s_rad is None:
+            raise InputError("--current-loop-pole needs --kp (it describes that loop)")
         if self.ki_nm_rad is not None and self.kp_nm_s_rad is None:
             raise InputError("--ki needs --kp (the speed controller of the data)")
         if self.kp_nm_s_rad is not None and self.control_period_s is None:
