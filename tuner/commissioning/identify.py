@@ -37,6 +37,7 @@ from identification import excitation as exc_mod
 from identification.csvdata import read_capture_meta
 from identification.errors import IdentificationError, NyquistLimitError
 from identification.identify import NYQUIST_FRACTION
+from identification.resonance import Ringdown as FittedRingdown
 from identification.resonance import fit_ringdown
 from tuner.archive import RunWriter
 from tuner.archive.reader import newest_run, read_run, resolve_run
@@ -906,19 +907,7 @@ def step_ringdown(
         return None
     fits.sort(key=lambda r: r.frequency_hz)
     ring = fits[len(fits) // 2]  # the median: robust to a few rests that rang badly
-    deviation = ring.frequency_hz / f_hz - 1.0
-    if abs(deviation) > RINGDOWN_TOLERANCE:
-        warnings.append(
-            f"the ring-down after the steps rings at {ring.frequency_hz:.1f} Hz, "
-            f"{deviation:+.1%} from the {f_hz:.1f} Hz of the frequency response"
-        )
-    return Ringdown(
-        hz=ring.frequency_hz,
-        hz_ci=ring.frequency_ci_hz,
-        damping=ring.zeta,
-        damping_ci=ring.zeta_ci,
-        deviation=deviation,
-    )
+    return _ringdown(ring, f_hz, "the steps", warnings)
 
 
 def _fill_nan(x: np.ndarray) -> np.ndarray:
@@ -1138,10 +1127,15 @@ def _ringdown_check(
     except IdentificationError as exc:
         warnings.append(f"no ring-down cross-check: {exc}")
         return None
+    return _ringdown(ring, f_hz, "a torque pulse", warnings)
+
+
+def _ringdown(ring: FittedRingdown, f_hz: float, after: str, warnings: list[str]) -> Ringdown:
+    """The ring-down fit as a result; a warning when it is off the FRF's resonance."""
     deviation = ring.frequency_hz / f_hz - 1.0
     if abs(deviation) > RINGDOWN_TOLERANCE:
         warnings.append(
-            f"the ring-down after a torque pulse rings at {ring.frequency_hz:.1f} Hz, "
+            f"the ring-down after {after} rings at {ring.frequency_hz:.1f} Hz, "
             f"{deviation:+.1%} from the {f_hz:.1f} Hz of the frequency response"
         )
     return Ringdown(
