@@ -305,27 +305,14 @@ def plot_loop(figure: type[Figure], verify: Mapping[str, Any], tune: bool = Fals
     pm = number(verify, "measured", "phase_margin_deg")
     gm_model = number(verify, "gain_margin_db")
     pm_model = number(verify, "phase_margin_deg")
-    margins = []
-    if gm is not None or gm_model is not None:
-        margins.append(
-            "GM "
-            + " / ".join(
-                t for t in (
-                    f"{gm:.1f} dB measured" if gm is not None else "",
-                    f"{gm_model:.1f} dB model" if gm_model is not None else "",
-                ) if t
-            )
-        )  # fmt: skip
-    if pm is not None or pm_model is not None:
-        margins.append(
-            "PM "
-            + " / ".join(
-                t for t in (
-                    f"{pm:.1f} deg measured" if pm is not None else "",
-                    f"{pm_model:.1f} deg model" if pm_model is not None else "",
-                ) if t
-            )
-        )  # fmt: skip
+    margins = [
+        text
+        for text in (
+            _margin_text("GM", "dB", gm, gm_model),
+            _margin_text("PM", "deg", pm, pm_model),
+        )
+        if text
+    ]
     # Margins in the title line, not beside the curves: nothing is overprinted.
     verdict = verify.get("passed")
     head = "Open loop before and after the compensator" if tune else "Open loop"
@@ -502,3 +489,13 @@ def make_plots(run: Run) -> list[Plot]:
         if name.startswith(STEP_PREFIXES):
             plots.append(plot_capture(figure, capture, verify, identify))
     return [p for p in plots if p is not None]
+
+
+def _margin_text(name: str, unit: str, measured: float | None, model: float | None) -> str:
+    """``GM 9.3 dB measured / 12.7 dB model`` from what is known, ``""`` for neither."""
+    parts = [
+        f"{value:.1f} {unit} {what}"
+        for value, what in ((measured, "measured"), (model, "model"))
+        if value is not None
+    ]
+    return f"{name} {' / '.join(parts)}" if parts else ""
