@@ -9,7 +9,8 @@ resonance_ratio=None, resolution_hz=None, coherence_min=0.6) -> Identification``
 :class:`Identification` (frozen): ``model`` (:class:`TwoMassFit`), ``modes``
 (FRF peaks, dominant first), ``antiresonances``, ``plant_frf`` and
 ``open_loop_frf`` (:class:`Frf`), ``coherence_at_resonance``, ``closed_loop``,
-``warnings``; shortcuts ``resonance_hz``, ``resonance_ci_hz``, ``zeta_p``,
+``warnings``, ``interval`` (what the intervals include: :class:`HonestInterval`);
+shortcuts ``resonance_hz``, ``resonance_ci_hz``, ``zeta_p``,
 ``zeta_p_ci``, ``t_osc_s``, ``t_osc_ci_s``.
 
 Steps: Welch FRF (closed-loop aware) -> peaks and notches relative to the rigid
@@ -43,6 +44,7 @@ from identification.resonance import (
     rigid_body_inertia,
 )
 from identification.twomass import ModalGuess, TwoMassFit, fit_two_mass_records
+from identification.uncertainty import HonestInterval, honest_fit
 
 #: A resonance above this fraction of the sample rate is not trusted (aliasing, lags).
 NYQUIST_FRACTION = 0.4
@@ -71,6 +73,9 @@ class Identification:
         Whether the data came from a running speed loop.
     warnings : tuple of str
         Everything the data support poorly; empty when all is well.
+    interval : HonestInterval or None
+        What the model's resonance and damping intervals include (the fit's own
+        interval widened by the spread over segments of the record).
     """
 
     model: TwoMassFit
@@ -81,6 +86,7 @@ class Identification:
     coherence_at_resonance: float
     closed_loop: bool
     warnings: tuple[str, ...] = field(default=())
+    interval: HonestInterval | None = None
 
     @property
     def resonance_hz(self) -> float:
@@ -411,6 +417,8 @@ def identify(
             "unexplained: more than one mode, or lags not modelled"
         )
     modes = [*modes, *_unmodelled_modes(plant_frf, model, band, coherence_min, modes, j_total)]
+    # Honest intervals: the fit's, widened by the disagreement between record segments.
+    model, interval = honest_fit(model, u, y, dt, injected_nm=d if closed else None)
     return Identification(
         model=model,
         modes=tuple(modes),
@@ -420,4 +428,5 @@ def identify(
         coherence_at_resonance=coherence,
         closed_loop=closed,
         warnings=(*notes, *model.warnings),
+        interval=interval,
     )

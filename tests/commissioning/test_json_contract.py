@@ -64,6 +64,11 @@ EXPECTED_KEYS: dict[str, list[str]] = {
         # Added by issue 10: which mode the design is for and why, what the interval holds.
         "design_mode",
         "interval_includes",
+        # Added by issue 10 (honest intervals): what set the interval, over how many
+        # segments, and the fit's own interval before the widening.
+        "interval_basis",
+        "interval_segments",
+        "fit_resonance_ci_hz",
     ],
     "identify.modes[]": [
         "hz",

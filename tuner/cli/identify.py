@@ -26,6 +26,15 @@ from tuner.commissioning.run import drive_run
 from tuner.errors import InputError
 
 
+def interval_basis(r: IdentifyResult) -> str:
+    """What set the resonance interval, as one short phrase."""
+    if r.interval_segments == 0:
+        return "fit only" if r.interval_basis else ""
+    if r.interval_basis == "segments":
+        return f"widened by the spread of {r.interval_segments} segments"
+    return f"fit; {r.interval_segments} segments agree"
+
+
 def show_identify(r: IdentifyResult) -> None:
     """Print an identification for people (warnings on stderr)."""
     lo, hi = r.resonance_ci_hz
@@ -34,7 +43,9 @@ def show_identify(r: IdentifyResult) -> None:
         (
             "resonance",
             f"{fmt(r.resonance_hz, '.2f', 'Hz')} two-mass fit  "
-            f"(95 %: {fmt(lo, '.2f')} .. {fmt(hi, '.2f')} Hz)",
+            f"(95 %: {fmt(lo, '.2f')} .. {fmt(hi, '.2f')} Hz"
+            + (f", {basis}" if (basis := interval_basis(r)) else "")
+            + ")",
         ),
         ("antiresonance", fmt(r.antiresonance_hz, ".2f", "Hz")),
         ("damping", f"{fmt(r.damping, '.4f')} (ratio zeta_p of the fit)"),

@@ -24,6 +24,7 @@ from identification.identify import identify
 from identification.resonance import Mode as PeakMode
 from identification.resonance import fit_ringdown
 from identification.twomass import SpeedLoop, TwoMassParams
+from identification.uncertainty import HonestInterval
 from tuner.commissioning.results import (
     Antiresonance,
     IdentifyResult,
@@ -501,7 +502,12 @@ def identify_records(
             for m in found.modes
         ),
         design_mode=design_mode,
-        interval_includes=INTERVAL_INCLUDES,
+        interval_includes=_interval_includes(found.interval),
+        interval_basis=found.interval.basis if found.interval else "fit",
+        interval_segments=found.interval.segments if found.interval else 0,
+        fit_resonance_ci_hz=(
+            found.interval.fit_resonance_ci_hz if found.interval else fit.resonance_ci_hz
+        ),
         antiresonances=tuple(
             Antiresonance(hz=m.frequency_hz, damping=m.zeta) for m in found.antiresonances
         ),
@@ -525,6 +531,19 @@ INTERVAL_INCLUDES = (
     "the noise of this record and a model-error floor (0.005 % on the frequency); not "
     "repeat-to-repeat or in-service drift (the design adds --allowance for that)"
 )
+
+
+def _interval_includes(interval: HonestInterval | None) -> str:
+    """What the final resonance interval accounts for, in words."""
+    if interval is None or interval.segments == 0:
+        return INTERVAL_INCLUDES + "; the record was too short to compare its segments"
+    return (
+        "the noise of this record, a model-error floor (0.005 % on the frequency) and the "
+        f"spread between {interval.segments} segments of it (coloured noise, drift, lags "
+        "the model lacks); not in-service drift (the design adds --allowance for that)"
+    )
+
+
 #: Welch peaks within this relative distance of the fitted resonance are the fitted mode.
 SAME_MODE_TOLERANCE = 0.15
 

@@ -206,7 +206,11 @@ class IdentifyResult(Record):
     ``run`` are filled in once the result belongs to a run; ``lost_cycles``,
     ``excitation`` and ``gains`` are those of a live experiment, ``source`` the
     recorded data of an offline one. ``ringdown`` is written when a ring-down was
-    tried (``has_ringdown``), ``null`` when that fit failed.
+    tried (``has_ringdown``), ``null`` when that fit failed. ``resonance_ci_hz`` is
+    the final interval: the larger of the fit's own (``fit_resonance_ci_hz``) and
+    the Student-t interval of the resonance over ``interval_segments`` segments of
+    the record; ``interval_basis`` says which one set it (``"fit"`` or
+    ``"segments"``), ``interval_includes`` what it accounts for.
     """
 
     resonance_hz: float
@@ -241,6 +245,9 @@ class IdentifyResult(Record):
     experiment: ExperimentLoop | None = field(default=None, metadata=_OMIT)
     design_mode: str = ""
     interval_includes: str = ""
+    interval_basis: str = ""
+    interval_segments: int = 0
+    fit_resonance_ci_hz: tuple[float, float] = (math.nan, math.nan)
     has_ringdown: bool = field(default=False, metadata=_INTERNAL)
 
     def as_dict(self, *, full: bool = True) -> dict[str, Any]:
@@ -307,6 +314,9 @@ class IdentifyResult(Record):
             has_ringdown="ringdown" in data,
             design_mode=str(data.get("design_mode", "")),
             interval_includes=str(data.get("interval_includes", "")),
+            interval_basis=str(data.get("interval_basis", "")),
+            interval_segments=int(data.get("interval_segments", 0) or 0),
+            fit_resonance_ci_hz=_pair(data, "fit_resonance_ci_hz"),
             node=data.get("node"),
             run=data.get("run"),
             lost_cycles=data.get("lost_cycles"),
