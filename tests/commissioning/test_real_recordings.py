@@ -8,6 +8,7 @@ absent.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -90,3 +91,46 @@ def test_the_damped_mte360_cart_reports_its_mode_or_says_the_data_cannot_support
         assert len(err.splitlines()) == 1
         assert "that the data support" in err or "pin down" in err
         assert "did not converge" not in err
+
+
+# Issue 10, honest intervals: two runs of the same experiment must agree. Where a mode
+# is found its 95 % intervals overlap (and meet the README's reference range); where
+# the data support none, both runs say so in the same words.
+REPEATS = {
+    "hsm150": (("idf_neg_0.04_1", "idf_pos_0.06_1"), None),
+    "mte360": (("velocity_response_1_5", "velocity_response_2"), (2.8, 3.1)),
+}
+
+
+@pytest.mark.parametrize("rig", sorted(REPEATS))
+def test_repeat_runs_of_one_experiment_give_overlapping_intervals_or_the_same_refusal(
+    cli: CliRunner, tmp_path: Path, rig: str
+) -> None:
+    names, reference_hz = REPEATS[rig]
+    outcomes = []
+    for name in names:
+        if rig == "hsm150":
+            path = _hsm150_csv(name, tmp_path)
+            columns = ("--time-column", "t", "--speed-column", "w", "--torque-column", "tq")
+        else:
+            path = _mte360_csv(name, tmp_path)
+            columns = ("--time-column", "t", "--speed-column", "v1", "--torque-column", "u")
+        result = cli("identify", "--from-csv", str(path), *columns, "--json")
+        assert result.code in (0, 2), result.err
+        outcomes.append(result)
+    codes = {r.code for r in outcomes}
+    assert len(codes) == 1, [r.err for r in outcomes]  # both find a mode, or neither
+    if codes == {2}:
+        # The same verdict for the same band (the reason's wording may differ per run).
+        verdict = re.compile(r"error: (no resonance between \S+ and \S+ Hz)")
+        found = [verdict.match(r.err) for r in outcomes]
+        assert all(found), [r.err for r in outcomes]
+        assert len({m.group(1) for m in found if m is not None}) == 1
+        return
+    intervals = [r.json()["resonance_ci_hz"] for r in outcomes]
+    assert max(lo for lo, _ in intervals) <= min(hi for _, hi in intervals)
+    assert reference_hz is not None
+    for lo, hi in intervals:
+        assert lo <= reference_hz[1] and hi >= reference_hz[0]
+    for r in outcomes:
+        assert r.json()["interval_basis"] in ("fit", "segments")
