@@ -113,16 +113,33 @@ class HonestInterval:
         return f"{self.basis} (larger of the fit and the spread over {self.segments} segments)"
 
 
+def _local_band(fit: TwoMassFit) -> tuple[float, float]:
+    """The band of the local fits, Hz: around the resonance (closed loop: down past the
+    antiresonance).
+
+    Open loop the mode shows in a narrow band, where a tilt absorbs lags the model
+    lacks. A running loop spreads it: there the antiresonance carries much of what the
+    data say of the resonance (through the fitted ratio); measured on the virtual
+    drive, a band without it scattered the segments 3x more (+-1.3 % for +-0.45 %).
+    """
+    half = max(LOCAL_HALF_WIDTH, 4.0 * fit.zeta_p)
+    low, high = fit.resonance_hz * (1.0 - half), fit.resonance_hz * (1.0 + half)
+    closed = fit.speed_loop is not None
+    if closed and math.isfinite(fit.antiresonance_hz) and fit.antiresonance_hz > 0.0:
+        low = min(low, fit.antiresonance_hz * (1.0 - half))
+    return (max(low, 0.0), high)
+
+
 def _segment_count(
-    n_samples: int, dt: float, resonance_hz: float, zeta: float, n_transient: int
+    n_samples: int, dt: float, fit: TwoMassFit, band_hz: tuple[float, float], n_transient: int
 ) -> int:
     """K from the record length: each segment must resolve the mode in its local band."""
-    half = max(LOCAL_HALF_WIDTH, 4.0 * zeta)
     # Half again as many equations (2 per bin) as unknowns (transient, 4 gain terms, 2 fitted
     # and a margin).
     bins = max(MIN_LOCAL_BINS, math.ceil(1.5 * (n_transient + 7)))
-    # Bins of a segment of m samples are 1/(m dt) apart; the local band is 2 half f0 wide.
-    min_samples = max(MIN_PERIODS / (resonance_hz * dt), bins / (2.0 * half * resonance_hz * dt))
+    # Bins of a segment of m samples are 1/(m dt) apart.
+    width_hz = band_hz[1] - band_hz[0]
+    min_samples = max(MIN_PERIODS / (fit.resonance_hz * dt), bins / (width_hz * dt))
     return min(MAX_SEGMENTS, int(n_samples // math.ceil(min_samples)))
 
 
@@ -145,7 +162,7 @@ def _local_estimate(
     x: NDArray[np.float64],
     y: NDArray[np.float64],
     dt: float,
-    half_width: float,
+    band_hz: tuple[float, float],
 ) -> tuple[float, float] | None:
     """Resonance (Hz) and damping of one segment: the model's shape near the resonance.
 
@@ -155,8 +172,8 @@ def _local_estimate(
     """
     i_f, i_z = model.names.index("ln_resonance_hz"), model.names.index("ln_zeta_p")
     f0 = math.exp(theta0[i_f])
-    freq_all = np.fft.rfftfreq(x.size, dt)
-    keep = np.abs(freq_all / f0 - 1.0) <= half_width
+    freq_all = np.asarray(np.fft.rfftfreq(x.size, dt), dtype=np.float64)
+    keep = (freq_all >= band_hz[0]) & (freq_all <= band_hz[1]) & (freq_all > 0.0)
     freq = freq_all[keep]
     xf = np.fft.rfft(x - x.mean())[keep]
     yf = np.fft.rfft(y - y.mean())[keep]
@@ -245,11 +262,11 @@ def segment_spread(
     model = _Model(fit.feedback, dt, fit.lag_pole_rad_s, fit.resonance_ratio, fit.speed_loop)
     theta0 = _theta(model, fit)
     n_transient = model.response(theta0, np.array([fit.resonance_hz]))[1].size
-    k = segments or _segment_count(y.size, dt, fit.resonance_hz, fit.zeta_p, n_transient)
+    band = _local_band(fit)
+    k = segments or _segment_count(y.size, dt, fit, band, n_transient)
     if k < MIN_SEGMENTS:
         return None
     length = y.size // k
-    half_width = max(LOCAL_HALF_WIDTH, 4.0 * fit.zeta_p)
     found = [
         _local_estimate(
             model,
@@ -257,7 +274,7 @@ def segment_spread(
             x[i * length : (i + 1) * length],
             y[i * length : (i + 1) * length],
             dt,
-            half_width,
+            band,
         )
         for i in range(k)
     ]
