@@ -72,6 +72,14 @@ SYNC_COB_ID = 0x80
 #: Fixed period with SYNC echo: a SYNC without TPDOs after this many periods is lost.
 LATE_AFTER_PERIODS = 50
 LATE_AFTER_MIN_S = 0.25
+#: Fixed period with SYNC echo: an answer later than this fraction of that bound means
+#: the drive falls behind the SYNC (it stops the run before answers would count as lost).
+BEHIND_FRACTION = 0.8
+#: Fixed period: a drive answering SYNCs more than this many periods late has SYNCs
+#: queued; the stop halts SYNC until the setpoints are zeroed (its SDO answers wait behind
+#: them) and waits up to this many times that backlog longer for each SDO answer.
+BACKLOG_PERIODS = 5
+BACKLOG_DRAIN_FACTOR = 4.0
 #: How long a quick stop may take before the drive is disabled anyway, s.
 QUICK_STOP_WAIT_S = 1.5
 #: SDO response timeout while stopping, s (canopen's default is 0.3 s).
@@ -225,6 +233,11 @@ class Experiment:
         self._tx: list[_Pdo] = []
         self._faults: list[Fault] = []
         self._sync_running = False
+        #: Fixed period: how late the drive answered SYNCs in the last run, s (its backlog).
+        self._behind_s = 0.0
+        #: Fixed period with SYNC echo: the matcher of every run while SYNC runs.
+        self._echo_slots: _SyncSlots | None = None
+        self._echo_subscribed: list[tuple[int, Callable[..., None]]] = []
         self._subscribed: list[tuple[int, Callable[..., None]]] = []
         #: Where the travel window is measured from (``"pos"``, rad), see ``run``.
         self._travel_start: dict[str, float] = {}
@@ -569,11 +582,16 @@ class Experiment:
             self.drive.network.subscribe(pdo.cob_id, callback)
             self._subscribed.append((pdo.cob_id, callback))
 
-    def _unsubscribe(self) -> None:
-        for cob_id, callback in self._subscribed:
+    def _unsubscribe(self, *, matcher: bool = False) -> None:
+        """Drop this run's subscriptions (``matcher``: the SYNC echo matcher's too)."""
+        subscribed = self._subscribed + (self._echo_subscribed if matcher else [])
+        for cob_id, callback in subscribed:
             with contextlib.suppress(KeyError, ValueError):
                 self.drive.network.unsubscribe(cob_id, callback)
         self._subscribed.clear()
+        if matcher:
+            self._echo_subscribed.clear()
+            self._echo_slots = None
 
     def _check(
         self, k: int, values: list[float], names: list[str], start: dict[str, float]
@@ -686,18 +704,52 @@ class Experiment:
         setpoint_rows = [tuple(row) for row in setpoints]
         # (slot, frames) per SYNC cycle, from the receive thread; frames None = nothing came.
         completed: queue.Queue[tuple[int, dict[int, bytes] | None]] = queue.Queue()
-        slots = _SyncSlots(
-            first_cob=self._tx[0].cob_id,
-            period_s=period,
-            by_sync=self.drive.sync_echo,
-            put=completed.put,
-            send_next=lambda j: self._send_setpoints(setpoint_rows[min(j, n - 1)]),
-        )
+
+        def send_next(j: int) -> None:
+            self._send_setpoints(setpoint_rows[min(j, n - 1)])
+
         self._send_setpoints(setpoint_rows[0])
-        self._subscribe(slots.on_tpdo)
-        if self.drive.sync_echo:
-            self.drive.network.subscribe(SYNC_COB_ID, slots.on_sync)
-            self._subscribed.append((SYNC_COB_ID, slots.on_sync))
+        slots = self._echo_slots
+        if slots is not None:  # SYNC runs on from the last run: slot 0 is the next SYNC
+            slots.begin(completed.put, send_next)
+        else:
+            slots = _SyncSlots(
+                first_cob=self._tx[0].cob_id,
+                period_s=period,
+                by_sync=self.drive.sync_echo,
+                put=completed.put,
+                send_next=send_next,
+            )
+            if self._sync_running:  # not counted from its start: from the next echo
+                slots.begin(completed.put, send_next)
+            if self.drive.sync_echo:
+                # One matcher for as long as SYNC runs: it knows which answers are to
+                # SYNCs from before a run (unsubscribed in shutdown).
+                self._echo_slots = slots
+                for cob_id in [p.cob_id for p in self._tx] + [SYNC_COB_ID]:
+                    handler = slots.on_sync if cob_id == SYNC_COB_ID else slots.on_tpdo
+                    self.drive.network.subscribe(cob_id, handler)
+                    self._echo_subscribed.append((cob_id, handler))
+            else:
+                self._subscribe(slots.on_tpdo)
+        try:
+            self._receive_fixed(slots, completed, setpoints, progress, rows, lost, blocks)
+        finally:
+            slots.end()
+
+    def _receive_fixed(
+        self,
+        slots: _SyncSlots,
+        completed: queue.Queue[tuple[int, dict[int, bytes] | None]],
+        setpoints: NDArray[np.float64],
+        progress: Callable[[int, int], None] | None,
+        rows: list[list[float] | None],
+        lost: NDArray[np.bool_],
+        blocks: _Blocks,
+    ) -> None:
+        """The main thread's part of :meth:`_run_fixed`: check and store each cycle."""
+        n = len(setpoints)
+        period = self.sample_period_s
         tx_cobs = {p.cob_id for p in self._tx}
         names = self._tx_names()
         start = self._travel_start
@@ -715,6 +767,9 @@ class Experiment:
                 if self._faults:
                     self._check(max(k, 0), [0.0], ["statusword"], start)
                 raise self._stalled(k + 1) from None
+            if slots.behind is not None:
+                self._behind_s = slots.behind[1]
+                raise self._fell_behind(max(k, 0), *slots.behind)
             if slot <= k:
                 continue
             lost[k + 1 : min(slot, n)] = True  # cycles that never showed up at all
@@ -734,7 +789,17 @@ class Experiment:
                 progress(k + 1, n)
         if progress is not None:
             progress(n, n)
+        self._behind_s = slots.max_lateness_s
         self._check_lost(lost)
+
+    def _fell_behind(self, k: int, cycles: int, lateness_s: float) -> ExperimentError:
+        period_ms = self.sample_period_s * 1e3
+        return ExperimentError(
+            f"node {self.drive.node_id} on {self.drive.channel_label} fell behind the SYNC at "
+            f"cycle {k}: it answered a SYNC {lateness_s:.3g} s late, {cycles} SYNC cycles of "
+            f"{period_ms:g} ms behind; it cannot keep up with this cycle period (0x1006); "
+            "quick stop"
+        )
 
     def _stop_sync(self) -> None:
         if self._sync_running:
@@ -847,13 +912,20 @@ class Experiment:
         DriveError
             Without ``quick``: the first failure of a stop that was confirmed.
         """
-        self._unsubscribe()
+        self._unsubscribe(matcher=True)
         drive = self.drive
         errors: list[DriveError] = []
         sdo = drive.node.sdo
         normal_timeout_s = sdo.RESPONSE_TIMEOUT
         # A drive that is behind on SYNCs answers late; still better than giving up.
-        sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, scaled(SHUTDOWN_SDO_TIMEOUT_S))
+        backlog_s = self._behind_s if not self.lockstep else 0.0
+        sdo.RESPONSE_TIMEOUT = max(
+            normal_timeout_s, scaled(SHUTDOWN_SDO_TIMEOUT_S) + BACKLOG_DRAIN_FACTOR * backlog_s
+        )
+        if backlog_s > BACKLOG_PERIODS * self.sample_period_s:
+            # It reads our SDO requests only after the SYNCs queued before them: more
+            # SYNCs would only push the stop further back (restarted for the quick stop).
+            self._stop_sync()
         try:
             state = self._shutdown(errors)
             self._restore_max_torque(errors)
@@ -1045,12 +1117,27 @@ class _SyncSlots:
     """Assigns received TPDOs to SYNC cycles in fixed-period mode (receive thread).
 
     With the bus echoing the host's own frames (``by_sync``), every SYNC opens a
-    slot and the cycle's first TPDO fills the oldest open one; a slot left
-    empty for longer than :data:`LATE_AFTER_PERIODS` periods (at least
-    :data:`LATE_AFTER_MIN_S`) is lost. Without the echo, the slot of a cycle is
-    estimated from the time since the previous cycle's first TPDO, which is
-    exact with a steady SYNC (hardware or kernel timing) and counts a late SYNC
-    as a lost cycle.
+    slot and each answer (the cycle's TPDOs) fills the oldest open one. CiA 301:
+    a node sends its synchronous TPDOs once per SYNC, in the order of the SYNCs,
+    with the values sampled at that SYNC; a slow node may send them after the
+    next SYNC. So answers are matched to SYNCs first in, first out, for as long
+    as SYNC runs (one matcher serves every run of an experiment, :meth:`begin`):
+    an answer a cycle or more late is still its own SYNC's sample, and one to a
+    SYNC from before the run is known as such and dropped. The time stamps (the
+    bus's one clock: the kernel's on SocketCAN, the server's on python-can-remote)
+    settle the rest: an answer stamped before the oldest open SYNC cannot answer
+    it (dropped, counted in :attr:`stale`); one that arrives while no SYNC is
+    open (its SYNC's echo is still on its way) waits for the next echo. A SYNC
+    still unanswered :attr:`late_s` after it was sent (at least
+    :data:`LATE_AFTER_PERIODS` periods, :data:`LATE_AFTER_MIN_S`) is lost: no
+    answer is that late. A drive whose answers lag by more than
+    :data:`BEHIND_FRACTION` of that falls behind the SYNC period (an overloaded
+    or emulated node): :attr:`behind` is set and the run stops, rather than
+    counting its late answers as lost cycles or giving them to the wrong SYNC.
+
+    Without the echo (one matcher per run), the slot of a cycle is estimated
+    from the time since the previous cycle's first TPDO, which is exact with a
+    steady SYNC (hardware or kernel timing) and counts a late SYNC as a lost cycle.
     """
 
     def __init__(
@@ -1066,31 +1153,82 @@ class _SyncSlots:
         self.period_s = period_s
         self.by_sync = by_sync
         self.late_s = scaled(max(LATE_AFTER_PERIODS * period_s, LATE_AFTER_MIN_S))
+        self.open: collections.deque[tuple[int, float]] = collections.deque()
+        self.syncs = 0  # SYNC echoes seen since the matcher started
+        #: The answer being received: (SYNC number, frames); None: it is dropped (stale).
+        self.current: tuple[int | None, dict[int, bytes]] | None = None
+        self.last_ts: float | None = None
+        #: by_sync: the answer being received, waiting for its SYNC's echo (time stamp, frames).
+        self.waiting: tuple[float, dict[int, bytes]] | None = None
+        #: by_sync: answers dropped as answering no SYNC still open.
+        self.stale = 0
+        self.begin(put, send_next, from_sync=0)
+
+    def begin(
+        self,
+        put: Callable[[tuple[int, dict[int, bytes] | None]], None],
+        send_next: Callable[[int], None],
+        *,
+        from_sync: int | None = None,
+    ) -> None:
+        """Start a run: its slot 0 is SYNC number ``from_sync`` (``None``: the next echo)."""
+        # The receive thread reads these: nothing is emitted until the run is set up.
+        self.active = False
         self.put = put
         self.send_next = send_next
-        self.open: collections.deque[tuple[int, float]] = collections.deque()
-        self.syncs = 0
-        self.current: tuple[int, dict[int, bytes]] | None = None
-        self.last_ts: float | None = None
-        self.sent = 1  # setpoint rows sent so far (row 0 before SYNC started)
+        self.sent = 1  # setpoint rows sent so far (row 0 before the run's first SYNC)
+        #: The largest time from a SYNC of this run to its answer, s.
+        self.max_lateness_s = 0.0
+        #: (SYNC cycles, seconds) behind, once the drive fell too far behind in this run.
+        self.behind: tuple[int, float] | None = None
+        self.run_from = from_sync
+        self.active = True
+
+    def end(self) -> None:
+        """The run is over: its answers still coming in are matched and dropped."""
+        self.active = False
+
+    def _emit(self, sync: int | None, frames: dict[int, bytes] | None) -> None:
+        first = self.run_from
+        if self.active and sync is not None and first is not None and sync >= first:
+            self.put((sync - first, frames))
 
     def _next_setpoints(self) -> None:
-        self.send_next(self.sent)
-        self.sent += 1
+        if self.active:
+            self.send_next(self.sent)
+            self.sent += 1
 
     def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.run_from is None:
+            self.run_from = self.syncs
         self.open.append((self.syncs, timestamp))
         self.syncs += 1
         # Right after SYNC is the earliest moment for the next setpoints.
         self._next_setpoints()
+        if self.waiting is not None:
+            # An answer came before this SYNC's echo: it is this SYNC's if sent after it.
+            answer_ts, frames = self.waiting
+            self.waiting = None
+            self.current = (self._match(answer_ts), frames)
 
-    def _new_slot(self, timestamp: float) -> int | None:
-        if self.by_sync:
-            while self.open and timestamp - self.open[0][1] > self.late_s:
-                self.put((self.open.popleft()[0], None))
-            return self.open.popleft()[0] if self.open else None
+    def _match(self, timestamp: float) -> int | None:
+        """The SYNC of an answer stamped ``timestamp`` (by_sync); ``None``: stale."""
+        while self.open and timestamp - self.open[0][1] > self.late_s:
+            self._emit(self.open.popleft()[0], None)
+        if not self.open or timestamp < self.open[0][1]:
+            self.stale += 1
+            return None
+        sync, sync_ts = self.open.popleft()
+        if self.active and self.run_from is not None and sync >= self.run_from:
+            lateness_s = timestamp - sync_ts
+            self.max_lateness_s = max(self.max_lateness_s, lateness_s)
+            if lateness_s > BEHIND_FRACTION * self.late_s and self.behind is None:
+                self.behind = (len(self.open) + 1, lateness_s)
+        return sync
+
+    def _new_slot(self, timestamp: float) -> int:
         self._next_setpoints()
-        if self.last_ts is None or self.current is None:
+        if self.last_ts is None or self.current is None or self.current[0] is None:
             slot = 0
         else:
             slot = self.current[0] + max(1, round((timestamp - self.last_ts) / self.period_s))
@@ -1098,16 +1236,31 @@ class _SyncSlots:
         return slot
 
     def on_tpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        waiting = self.waiting
+        if waiting is not None:
+            if can_id != self.first_cob and can_id not in waiting[1]:
+                waiting[1][can_id] = bytes(data)  # more of the answer waiting for its SYNC
+                return
+            # A second answer and still no SYNC echo: the first one answered an older SYNC.
+            self.waiting = None
+            self.stale += 1
         cycle = self.current
         # A cycle starts with its first TPDO, or with any TPDO the current cycle
         # already has (the first one of the new cycle was lost).
-        if can_id == self.first_cob or cycle is None or can_id in cycle[1]:
-            if cycle is not None:
-                self.put(cycle)
-            slot = self._new_slot(timestamp)
-            self.current = None if slot is None else (slot, {can_id: bytes(data)})
-        else:
+        if cycle is not None and can_id != self.first_cob and can_id not in cycle[1]:
             cycle[1][can_id] = bytes(data)
+            return
+        if cycle is not None:
+            self._emit(*cycle)
+        frames = {can_id: bytes(data)}
+        if not self.by_sync:
+            self.current = (self._new_slot(timestamp), frames)
+        elif self.open:
+            # A stale answer stays current (SYNC None) so that its other TPDOs are dropped too.
+            self.current = (self._match(timestamp), frames)
+        else:
+            self.current = None
+            self.waiting = (timestamp, frames)
 
 
 def _or(value: NDArray[np.float64] | None, default: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -30,10 +30,16 @@ candump_pid=$!
 # still runs at 125 us.
 plant="${SERVOTUNE_E2E_PLANT:-drivers/virtual/plants/belt.toml}"
 cycle_s="${SERVOTUNE_E2E_CYCLE_S:-0.004}"
-# Emulated processes stall for tenths of a second: every host time-out 4 times longer
-# (drivers/timing.py), so a stall is not taken for a dead drive.
-export SERVOTUNE_TIME_SCALE="${SERVOTUNE_TIME_SCALE:-4}"
-servotune sim "${bus[@]}" --plant "$plant" --state-file "$work/drive.json" >"$work/sim.log" 2>&1 &
+# Emulated processes stall for tenths of a second, and the emulated drive answers its
+# SYNCs up to a second late when the guest gets less than its two CPUs: every host
+# time-out 10 times longer (drivers/timing.py; the most it accepts), so a stall is not
+# taken for a dead drive, and identify stops only when the drive answers more than 2 s
+# behind the SYNC (0.2 s on a real bus).
+export SERVOTUNE_TIME_SCALE="${SERVOTUNE_TIME_SCALE:-10}"
+# The drive keeps the pace of the SYNC: it goes first when the guest's CPUs are short
+# (the guest runs as root; without the right, nice warns and runs it unprioritised).
+nice -n -10 servotune sim "${bus[@]}" --plant "$plant" --state-file "$work/drive.json" \
+  >"$work/sim.log" 2>&1 &
 sim_pid=$!
 # The sim prints its first line once its node is on the bus (imports take a while here).
 for _ in $(seq 1 300); do
