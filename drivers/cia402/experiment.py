@@ -76,10 +76,11 @@ LATE_AFTER_MIN_S = 0.25
 #: the drive falls behind the SYNC (it stops the run before answers would count as lost).
 BEHIND_FRACTION = 0.8
 #: Fixed period: a drive answering SYNCs more than this many periods late has SYNCs
-#: queued; the stop halts SYNC until the setpoints are zeroed (its SDO answers wait behind
-#: them) and waits up to this many times that backlog longer for each SDO answer.
+#: queued; the stop halts SYNC (its SDO answers wait behind them) and waits up to this
+#: many times that backlog longer for each SDO answer (a drive that falls behind takes
+#: longer than a period per SYNC: the emulated one up to about 8).
 BACKLOG_PERIODS = 5
-BACKLOG_DRAIN_FACTOR = 4.0
+BACKLOG_DRAIN_FACTOR = 10.0
 #: How long a quick stop may take before the drive is disabled anyway, s.
 QUICK_STOP_WAIT_S = 1.5
 #: SDO response timeout while stopping, s (canopen's default is 0.3 s).
@@ -894,7 +895,10 @@ class Experiment:
         the drive to leave QUICK STOP ACTIVE, disable voltage, and read the
         statusword back after each command. Runs on every way out of
         :meth:`drivers.cia402.Drive.experiment`. SYNC keeps running during the
-        quick stop (the virtual drive's time advances only on SYNC).
+        quick stop (the virtual drive's time advances only on SYNC), unless the
+        drive was answering SYNCs late (:data:`BACKLOG_PERIODS`): then SYNC stops
+        first, the SDO answers are waited for longer, and the SYNCs it has queued
+        carry it through the quick stop.
 
         Parameters
         ----------
@@ -922,12 +926,14 @@ class Experiment:
         sdo.RESPONSE_TIMEOUT = max(
             normal_timeout_s, scaled(SHUTDOWN_SDO_TIMEOUT_S) + BACKLOG_DRAIN_FACTOR * backlog_s
         )
-        if backlog_s > BACKLOG_PERIODS * self.sample_period_s:
+        behind = backlog_s > BACKLOG_PERIODS * self.sample_period_s
+        if behind:
             # It reads our SDO requests only after the SYNCs queued before them: more
-            # SYNCs would only push the stop further back (restarted for the quick stop).
+            # SYNCs would only push the stop further back. The queued ones carry it
+            # through the quick stop (a real drive brakes on its own clock anyway).
             self._stop_sync()
         try:
-            state = self._shutdown(errors)
+            state = self._shutdown(errors, restart_sync=not behind)
             self._restore_max_torque(errors)
         finally:
             sdo.RESPONSE_TIMEOUT = normal_timeout_s
@@ -941,7 +947,7 @@ class Experiment:
         if errors and not quick:
             raise errors[0]
 
-    def _shutdown(self, errors: list[DriveError]) -> str | None:
+    def _shutdown(self, errors: list[DriveError], *, restart_sync: bool = True) -> str | None:
         """Run the stop sequence; return the confirmed final state (``None``: unknown)."""
         drive = self.drive
 
@@ -960,7 +966,12 @@ class Experiment:
                 self._send_setpoints((0.0,) * sum(len(p.signals) for p in self._rx))
         for name in self._setpoint_names():
             attempt(lambda name=name: drive.write(name, 0.0))  # type: ignore[misc]
-        if not self.lockstep and not self._sync_running and self.sample_period_s > 0:
+        if (
+            restart_sync
+            and not self.lockstep
+            and not self._sync_running
+            and self.sample_period_s > 0
+        ):
             with contextlib.suppress(Exception):
                 drive.network.sync.start(self.sample_period_s)
                 self._sync_running = True
