@@ -81,6 +81,9 @@ BEHIND_FRACTION = 0.8
 #: longer than a period per SYNC: the emulated one up to about 8).
 BACKLOG_PERIODS = 5
 BACKLOG_DRAIN_FACTOR = 10.0
+#: A drive behind the SYNC has worked through its queue when every SYNC is answered and
+#: no frame came for this long after SYNC stopped, s.
+DRAINED_QUIET_S = 0.05
 #: How long a quick stop may take before the drive is disabled anyway, s.
 QUICK_STOP_WAIT_S = 1.5
 #: SDO response timeout while stopping, s (canopen's default is 0.3 s).
@@ -916,22 +919,22 @@ class Experiment:
         DriveError
             Without ``quick``: the first failure of a stop that was confirmed.
         """
-        self._unsubscribe(matcher=True)
         drive = self.drive
         errors: list[DriveError] = []
         sdo = drive.node.sdo
         normal_timeout_s = sdo.RESPONSE_TIMEOUT
         # A drive that is behind on SYNCs answers late; still better than giving up.
         backlog_s = self._behind_s if not self.lockstep else 0.0
-        sdo.RESPONSE_TIMEOUT = max(
-            normal_timeout_s, scaled(SHUTDOWN_SDO_TIMEOUT_S) + BACKLOG_DRAIN_FACTOR * backlog_s
-        )
+        drain_s = scaled(SHUTDOWN_SDO_TIMEOUT_S) + BACKLOG_DRAIN_FACTOR * backlog_s
+        sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, drain_s)
         behind = backlog_s > BACKLOG_PERIODS * self.sample_period_s
         if behind:
             # It reads our SDO requests only after the SYNCs queued before them: more
             # SYNCs would only push the stop further back. The queued ones carry it
             # through the quick stop (a real drive brakes on its own clock anyway).
             self._stop_sync()
+            self._wait_drained(drain_s)
+        self._unsubscribe(matcher=True)
         try:
             state = self._shutdown(errors, restart_sync=not behind)
             self._restore_max_torque(errors)
@@ -990,6 +993,22 @@ class Experiment:
             with contextlib.suppress(DriveError):
                 drive.set_nmt("PRE-OPERATIONAL")
         return final
+
+    def _wait_drained(self, limit_s: float) -> None:
+        """After SYNC stopped: wait (up to ``limit_s``) until the drive answered every SYNC.
+
+        Done when no SYNC is unanswered and the bus was quiet for
+        :data:`DRAINED_QUIET_S` (scaled): the last echoes may still be on their way.
+        """
+        slots = self._echo_slots
+        if slots is None:
+            return
+        quiet_s = scaled(DRAINED_QUIET_S)
+        deadline = time.monotonic() + limit_s
+        while time.monotonic() < deadline:
+            if not slots.open and time.monotonic() - slots.last_frame_s > quiet_s:
+                return
+            time.sleep(0.01)
 
     def _wait_quick_stop(self) -> None:
         """Poll until the drive has left QUICK STOP ACTIVE (it brakes, then disables)."""
@@ -1173,6 +1192,8 @@ class _SyncSlots:
         self.waiting: tuple[float, dict[int, bytes]] | None = None
         #: by_sync: answers dropped as answering no SYNC still open.
         self.stale = 0
+        #: When the last SYNC echo or TPDO came, s (time.monotonic).
+        self.last_frame_s = time.monotonic()
         self.begin(put, send_next, from_sync=0)
 
     def begin(
@@ -1210,6 +1231,7 @@ class _SyncSlots:
             self.sent += 1
 
     def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.last_frame_s = time.monotonic()
         if self.run_from is None:
             self.run_from = self.syncs
         self.open.append((self.syncs, timestamp))
@@ -1247,6 +1269,7 @@ class _SyncSlots:
         return slot
 
     def on_tpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.last_frame_s = time.monotonic()
         waiting = self.waiting
         if waiting is not None:
             if can_id != self.first_cob and can_id not in waiting[1]:

@@ -277,13 +277,21 @@ def test_a_drive_slower_than_the_sync_is_reported_as_behind_not_as_lost_cycles(
         time.sleep(0.0015)  # 1.5 ms per SYNC at a 1 ms period: falls behind for good
         return _frames(holder[0], k)
 
-    with echoing({"on_sync": slow}) as (drive, _):
+    with echoing({"on_sync": slow}) as (drive, fake):
         exp = Experiment(drive, "velocity", SafetyLimits(), max_lost_fraction=0.01, lockstep=False)
         exp.prepare()
         holder.append(exp)
         with pytest.raises(ExperimentError) as info:
             exp.run(target_velocity_rad_s=1.0, n_cycles=5000, check_scale=False)
-        exp._stop_sync()
+        behind_by = len(exp._echo_slots.open) if exp._echo_slots is not None else 0
+        started = time.monotonic()
+        # Its SDO answers wait behind the SYNCs it has queued: the stop waits for them.
+        exp.shutdown(quick=True, cause=info.value)
+        stop_s = time.monotonic() - started
+        assert drive.cia402_state == "SWITCH ON DISABLED"
+        assert fake.written(0x60B2, 0)[-1] == 0  # the torque offset zeroed
+    assert behind_by > 20
+    assert stop_s >= 0.0015 * behind_by * 0.5  # it worked through its backlog first
     text = str(info.value)
     assert text.startswith(f"node {NODE} on vtest fell behind the SYNC at cycle ")
     assert "cannot keep up with this cycle period (0x1006); quick stop" in text
