@@ -75,7 +75,7 @@ LATE_AFTER_MIN_S = 0.25
 #: Fixed period with SYNC echo: an answer later than this fraction of that bound means
 #: the drive falls behind the SYNC (it stops the run before answers would count as lost).
 BEHIND_FRACTION = 0.8
-#: Fixed period: a drive answering SYNCs more than this many periods late has SYNCs
+#: Fixed period: a drive that fell behind (by more than this many periods) has SYNCs
 #: queued; the stop halts SYNC (its SDO answers wait behind them) and waits up to this
 #: many times that backlog longer for each SDO answer (a drive that falls behind takes
 #: longer than a period per SYNC: the emulated one up to about 8).
@@ -237,7 +237,8 @@ class Experiment:
         self._tx: list[_Pdo] = []
         self._faults: list[Fault] = []
         self._sync_running = False
-        #: Fixed period: how late the drive answered SYNCs in the last run, s (its backlog).
+        #: Fixed period: how late the drive answered when it fell behind the SYNC, s (0: it
+        #: kept up).
         self._behind_s = 0.0
         #: Fixed period with SYNC echo: the matcher of every run while SYNC runs.
         self._echo_slots: _SyncSlots | None = None
@@ -793,7 +794,8 @@ class Experiment:
                 progress(k + 1, n)
         if progress is not None:
             progress(n, n)
-        self._behind_s = slots.max_lateness_s
+        # Kept up: the stop keeps SYNC running (the virtual drive brakes only on SYNC).
+        self._behind_s = 0.0
         self._check_lost(lost)
 
     def _fell_behind(self, k: int, cycles: int, lateness_s: float) -> ExperimentError:
@@ -899,9 +901,9 @@ class Experiment:
         statusword back after each command. Runs on every way out of
         :meth:`drivers.cia402.Drive.experiment`. SYNC keeps running during the
         quick stop (the virtual drive's time advances only on SYNC), unless the
-        drive was answering SYNCs late (:data:`BACKLOG_PERIODS`): then SYNC stops
-        first, the SDO answers are waited for longer, and the SYNCs it has queued
-        carry it through the quick stop.
+        run stopped because the drive fell behind the SYNC: then SYNC stops
+        first, the drive's answers to the SYNCs it has queued are waited for, the
+        SDO answers longer, and those queued SYNCs carry it through the quick stop.
 
         Parameters
         ----------
