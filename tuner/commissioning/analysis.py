@@ -559,6 +559,12 @@ SATURATION_SAMPLES_MAX = 5
 GROWTH_RATIO_MAX = 1.5
 #: Segments of the record whose RMS the growth check compares.
 GROWTH_SEGMENTS = 8
+#: Largest exponent p of a growth RMS ~ t^p (t from the excitation's start, over the
+#: record's second half) accepted from a stable loop: a driven mode building up from
+#: rest grows at most linearly (resonant forcing; random forcing ~ t^0.5), an unstable
+#: loop exponentially; the margin over 1 is for the scatter of a narrowband response's
+#: segment RMS (a lightly damped mode gives few independent cycles per segment).
+GROWTH_POWER_MAX = 1.5
 
 
 def capture_problem(
@@ -575,7 +581,9 @@ def capture_problem(
       with its frequency): the RMS of the loop's own reaction (torque demand less
       the injected torque) or of the speed error growing over the record, by more
       than :data:`GROWTH_RATIO_MAX` both in the trend over
-      :data:`GROWTH_SEGMENTS` segments and from the first to the last quarter.
+      :data:`GROWTH_SEGMENTS` segments and from the first to the last quarter,
+      and faster than t^:data:`GROWTH_POWER_MAX` (a lightly damped stable mode
+      builds up from rest for many seconds, but never faster than that).
 
     Parameters
     ----------
@@ -635,7 +643,16 @@ def capture_problem(
         quarter = GROWTH_SEGMENTS // 4
         first = float(np.sqrt(np.mean(rms[:quarter] ** 2)))
         last = float(np.sqrt(np.mean(rms[-quarter:] ** 2)))
-        if trend > GROWTH_RATIO_MAX and last > GROWTH_RATIO_MAX * first:
+        # Growth exponent over the second half, segment centres timed from the
+        # excitation's start: a build-up has slowed down there, a runaway has not.
+        half = rms.size // 2
+        centres = np.arange(half, rms.size) + 0.5
+        power = float(np.polyfit(np.log(centres), np.log(rms[half:]), 1)[0])
+        if (
+            trend > GROWTH_RATIO_MAX
+            and last > GROWTH_RATIO_MAX * first
+            and power > GROWTH_POWER_MAX
+        ):
             return (
                 f"{label} grew over the record (RMS {first:.3g} {unit} in the first "
                 f"quarter, {last:.3g} {unit} in the last)"
