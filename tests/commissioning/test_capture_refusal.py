@@ -54,6 +54,22 @@ def test_a_growing_loop_is_refused_not_fitted(
     assert nothing.code == 2 and "no identification" in nothing.err
 
 
+def test_a_loop_just_above_its_limit_is_refused_by_its_own_model(
+    cli: CliRunner, archive: Path, hot_load_plant: Path
+) -> None:
+    # Kp 0.036, 3 % above the limit: it grows too slowly over the record for the growth
+    # check (a lightly damped stable mode builds up alike), but the model fitted to the
+    # capture is unstable at the gains it ran at, so nothing fitted to it is trusted.
+    r = cli("identify", "--sim", "--sim-plant", str(hot_load_plant), "--loop-gain", "0.18")
+    assert r.code == 2, r.err
+    line = one_error_line(r.err)
+    assert "identify refused the capture" in line
+    assert "puts the stability limit at 0.9" in line
+    assert "--loop-gain" in line and "--open-loop" in line
+    (summary,) = list_runs(archive)
+    assert "identify" not in read_run(summary.path).results
+
+
 def test_a_loop_that_runs_away_is_refused_with_what_to_do(
     cli: CliRunner, hot_load_plant: Path
 ) -> None:

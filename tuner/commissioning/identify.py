@@ -632,6 +632,8 @@ def _run_identify(
                 else "give a shorter --sync-period"
             )
             raise NyquistLimitError(f"{str(exc).split(';')[0]}; {advice}") from None
+        if gains is not None and not opts.open_loop:
+            _refuse_unstable_model(found, gains, loop, active, feedback, opts)
         warnings = [*notes.warnings, *found.warnings]
         ringdown, has_ringdown = found.ringdown, found.has_ringdown
         if step and opts.open_loop:
@@ -677,6 +679,34 @@ def _run_identify(
     run.write_result("identify", result.as_dict())
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+def _refuse_unstable_model(
+    found: IdentifyResult,
+    gains: SpeedGains,
+    loop: LoopStructure,
+    active: Compensator,
+    feedback: str,
+    opts: IdentifyOptions,
+) -> None:
+    """Refuse a capture whose own model says the loop ran unstable during it.
+
+    The growth check on the capture cannot tell a loop slightly above its limit from a
+    lightly damped mode building up over a short record; the fitted model can: its
+    closed loop at the experiment's gains must be stable, or nothing fitted to that
+    capture (a linear, time-invariant model of an unstable loop) is to be trusted.
+    """
+    try:
+        model = found.model.params()
+        structure = replace(loop, feedback="load" if feedback == "load" else "motor")
+        limit = max_stable_gain_multiplier(model, structure, gains, active)
+    except (TuningError, IdentificationError, ValueError, ArithmeticError):
+        return
+    if math.isfinite(limit) and limit < 1.0:
+        raise InputError(
+            f"identify refused the capture: the model fitted to it puts the stability limit "
+            f"at {limit:.3g} x the gains the experiment ran at; {_what_to_do(opts, gains)}"
+        )
 
 
 def _record_attempts(
