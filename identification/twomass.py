@@ -174,6 +174,14 @@ _MAX_DELAY_SAMPLES = 6.0
 _BLOCK_SAMPLES = 16384
 #: At most this many blocks enter a record fit (evenly spread over a longer record).
 _MAX_BLOCKS = 24
+#: Bins x blocks above which the record fit merges bins (see ``_Groups``).
+_REDUCE_ABOVE = 20_000
+#: A merged group spans at most this fraction of its distance to the mode, Hz/Hz.
+_GROUP_RHO = 0.1
+#: Relative resolution of the merged scan inside the search range (its grid is 1 %).
+_SCAN_RESOLUTION = 0.004
+#: Fewest bins a merged group holds (two fitted moments and a 2x2 Gram per group).
+_MIN_GROUP = 4
 
 #: Standard deviation floors of the log parameters (model error, not noise).
 _MODEL_FLOOR = {
@@ -733,6 +741,7 @@ def fit_two_mass_records(
     resonance_ratio: float = math.sqrt(2.0),
     block_samples: int = _BLOCK_SAMPLES,
     max_blocks: int = _MAX_BLOCKS,
+    reduce: bool | None = None,
 ) -> TwoMassFit:
     """Fit the two-mass model to a torque/speed record, transient included.
 
@@ -781,6 +790,10 @@ def fit_two_mass_records(
         Block length for long records, samples.
     max_blocks : int
         Most blocks fitted.
+    reduce : bool, optional
+        Fit on merged bins (single bins at the mode, wider groups away from it; the
+        cost then grows with groups x blocks, not bins x blocks). Default: when the
+        record holds more than a few tens of thousands of bins x blocks.
 
     Returns
     -------
@@ -826,45 +839,271 @@ def fit_two_mass_records(
     yf = np.fft.rfft(yb, axis=1)[:, keep].T
     scale = float(np.sqrt(np.mean(np.abs(yf) ** 2)))
     xf, yf = xf / scale, yf / scale
-    z_inv = np.exp(-2j * np.pi * freq * dt)
-
-    def projected(
-        xs: NDArray[np.complex128],
-        ys: NDArray[np.complex128],
-        weight: NDArray[np.float64] | None = None,
-    ) -> Residual:
-        w = np.ones(2 * freq.size) if weight is None else np.concatenate([weight, weight])
-
-        def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
-            g, den = model.response(theta, freq)
-            err = ys - g[:, None] * xs
-            # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
-            a = np.polyval(den[::-1], z_inv)
-            basis = z_inv[:, None] ** np.arange(den.size) / a[:, None]
-            q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w[:, None])
-            e = np.concatenate([err.real, err.imag]) * w[:, None]
-            return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
-
-        return residual
-
-    residual = projected(xf, yf)
+    n_blocks = xf.shape[1]
     # Long records: search the start on a few blocks, one local fit on all of them.
-    long = xf.shape[1] > 4
-    scan = projected(xf[:, :4], yf[:, :4]) if long else None
-    result = _solve(residual, model, initial, scan, max_starts=1 if long else 2)
-    # Second pass weighted by the local residual level: the loop and the lags colour
-    # the noise, and equal weights would misstate the intervals.
-    weight = _noise_weight(result.fun, freq.size, xf.shape[1])
-    residual = projected(xf, yf, weight)
-    result = _refine(residual, model, initial, result.x)
-    n_res = result.fun.size
-    n_transient = model.response(result.x, freq[:1])[1].size * xb.shape[0]
-    dof = n_res - len(model.names) - n_transient
-    rms = math.sqrt(float(np.mean(result.fun**2)) * 2.0)  # data RMS is 1 after scaling
+    long = n_blocks > 4
+    if reduce is None:
+        reduce = freq.size * n_blocks > _REDUCE_ABOVE
+    if reduce:
+        result, n_eff, floor = _fit_reduced(model, initial, freq, xf, yf, dt, long)
+    else:
+        result, n_eff, floor = _fit_full(model, initial, freq, xf, yf, dt, long)
+    n_transient = model.response(result.x, freq[:1])[1].size * n_blocks
+    dof = n_eff - len(model.names) - n_transient
+    result.cost = float(result.cost) + 0.5 * floor
+    # The data RMS is 1 after scaling.
+    rms = math.sqrt((float(np.sum(result.fun**2)) + floor) / (0.5 * n_eff))
     fit = _summarise(model, result.x, _covariance(result, dof), rms)
     if notes:
         fit = _with_warnings(fit, notes)
     return fit
+
+
+def _projected(
+    model: _Model,
+    freq: NDArray[np.float64],
+    dt: float,
+    xs: NDArray[np.complex128],
+    ys: NDArray[np.complex128],
+    weight: NDArray[np.float64] | None = None,
+) -> Residual:
+    """Residual on every bin and block, the transient projected out (weights per bin)."""
+    z_inv = np.exp(-2j * np.pi * freq * dt)
+    w = np.ones(2 * freq.size) if weight is None else np.concatenate([weight, weight])
+
+    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        g, den = model.response(theta, freq)
+        err = ys - g[:, None] * xs
+        # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
+        a = np.polyval(den[::-1], z_inv)
+        basis = z_inv[:, None] ** np.arange(den.size) / a[:, None]
+        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w[:, None])
+        e = np.concatenate([err.real, err.imag]) * w[:, None]
+        return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
+
+    return residual
+
+
+def _fit_full(
+    model: _Model,
+    initial: ModalGuess,
+    freq: NDArray[np.float64],
+    xf: NDArray[np.complex128],
+    yf: NDArray[np.complex128],
+    dt: float,
+    long: bool,
+) -> tuple[optimize.OptimizeResult, int, float]:
+    """The fit on every bin of every block (the reference the reduced fit is tested against).
+
+    Returns the result, the number of real data points and the constant part of the
+    cost (zero here).
+    """
+    residual = _projected(model, freq, dt, xf, yf)
+    scan = _projected(model, freq, dt, xf[:, :4], yf[:, :4]) if long else None
+    result = _solve(residual, model, initial, scan, max_starts=1 if long else 2)
+    # Second pass weighted by the local residual level: the loop and the lags colour
+    # the noise, and equal weights would misstate the intervals.
+    weight = _noise_weight(result.fun, freq.size, xf.shape[1])
+    result = _refine(_projected(model, freq, dt, xf, yf, weight), model, initial, result.x)
+    return result, 2 * xf.size, 0.0
+
+
+class _Groups:
+    """Adjacent DFT bins merged into groups, with the statistics the fit needs.
+
+    Within a group both the model and the transient are taken as linear in frequency
+    (g_k = g_c + s d_k with d_k = f_k - f_c; g_c, s from the model at the centre and
+    the edges; likewise the transient basis). Then the sum over the group's bins and
+    blocks of |y - g x - t|^2 splits exactly into (a) a quadratic form in (g_c, s) from
+    2x2 Gram statistics summed over the blocks, of the part of the data orthogonal to
+    {1, d} in the group, and (b) per block, the error's projections on 1 and d, from
+    which the transient is projected out. The cost grows with groups x blocks, not bins
+    x blocks. A group of one bin is that bin.
+    """
+
+    def __init__(
+        self,
+        starts: NDArray[np.intp],
+        freq: NDArray[np.float64],
+        xf: NDArray[np.complex128],
+        yf: NDArray[np.complex128],
+    ) -> None:
+        self.starts = starts
+        self.counts = np.diff(np.append(starts, freq.size))
+        m = self.counts.astype(np.float64)
+        self.n_bins = freq.size
+        self.f_c = np.add.reduceat(freq, starts) / m
+        ends = np.append(starts[1:], freq.size) - 1
+        self.f_lo, self.f_hi = freq[starts], freq[ends]
+        self.multi = self.counts >= _MIN_GROUP
+        delta = freq - np.repeat(self.f_c, self.counts)
+        d2 = np.add.reduceat(delta**2, starts)
+        self.d2 = d2
+        inv_d2 = np.where(d2 > 0.0, 1.0 / np.where(d2 > 0.0, d2, 1.0), 0.0)
+        dx = delta[:, None] * xf
+
+        def sums(a: NDArray[np.complex128]) -> NDArray[np.complex128]:
+            return np.asarray(np.add.reduceat(a, starts, axis=0), dtype=np.complex128)
+
+        def moments(
+            a: NDArray[np.complex128],
+        ) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.complex128]]:
+            """Sums of a and d a per group and block, and a less its fit on {1, d}."""
+            s0, s1 = sums(a), sums(delta[:, None] * a)
+            fit = np.repeat(s0 / m[:, None], self.counts, axis=0)
+            fit += delta[:, None] * np.repeat(s1 * inv_d2[:, None], self.counts, axis=0)
+            return s0, s1, a - fit
+
+        self.x0, self.x1, u1 = moments(xf)
+        _, self.dx1, u2 = moments(dx)  # the sum of d x is x1
+        self.y0, self.y1, yc = moments(yf)
+
+        def gram(a: NDArray[np.complex128], b: NDArray[np.complex128]) -> NDArray[np.complex128]:
+            return np.asarray(sums(np.conj(a) * b).sum(axis=1), dtype=np.complex128)
+
+        a11, a12, a22 = gram(u1, u1).real, gram(u1, u2), gram(u2, u2).real
+        r1, r2, syy = gram(u1, yc), gram(u2, yc), gram(yc, yc).real
+        mu = self.multi
+        # Cholesky of [[a11, a12], [conj a12, a22]] = L L^H, and the best (g, s) per group.
+        a11, a22 = np.where(mu, a11, 1.0), np.where(mu, a22, 1.0)
+        l11 = np.sqrt(a11)
+        l21 = np.conj(a12) / l11
+        l22 = np.sqrt(np.maximum(a22 - np.abs(l21) ** 2, 1e-300))
+        det = np.where(mu, a11 * a22 - np.abs(a12) ** 2, 1.0)
+        g_hat = (a22 * r1 - a12 * r2) / det
+        s_hat = (a11 * r2 - np.conj(a12) * r1) / det
+        self.l11, self.l21, self.l22 = l11, l21, l22
+        self.g_hat, self.s_hat = g_hat, s_hat
+        # What no (g, s) explains: the within-group noise, a constant of the cost.
+        explained = np.real(np.conj(g_hat) * r1 + np.conj(s_hat) * r2)
+        self.scatter = np.where(mu, np.maximum(syy - explained, 0.0), syy)
+        self.inv_d2 = inv_d2
+
+    @property
+    def size(self) -> int:
+        """Number of groups."""
+        return int(self.starts.size)
+
+
+def _group_starts(
+    freq: NDArray[np.float64],
+    dt: float,
+    features: list[tuple[float, float, float]],
+    rho: float = _GROUP_RHO,
+) -> NDArray[np.intp]:
+    """First bin of each group: wide far from the features, single bins at them.
+
+    A group spans at most ``rho`` times the distance to the nearest feature (an
+    interval ``(low_hz, high_hz, rel)`` seen ``rel * f / rho`` farther away, so ``rel``
+    sets the relative resolution inside it), to the frequency itself (1/f terms) and
+    to the frequency over which the largest delay turns the phase by a radian.
+    """
+    df = float(freq[1] - freq[0]) if freq.size > 1 else 1.0
+    distance = np.minimum(freq, 1.0 / (2.0 * math.pi * (_MAX_DELAY_SAMPLES + 2.0) * dt))
+    for low_hz, high_hz, rel in features:
+        gap = np.maximum(np.maximum(low_hz - freq, freq - high_hz), 0.0) + rel * freq / rho
+        distance = np.minimum(distance, gap)
+    width_bins = np.floor(rho * distance / df).astype(np.intp)
+    starts = []
+    i = 0
+    while i < freq.size:
+        w = int(min(width_bins[i], freq.size - i))
+        starts.append(i)
+        i += w if w >= _MIN_GROUP else 1
+    return np.asarray(starts, dtype=np.intp)
+
+
+def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float64]) -> Residual:
+    """Residual of the grouped data: the (g, s) form per group, then the projected moments."""
+    gp = groups
+    mu = gp.multi
+    m = gp.counts.astype(np.float64)
+    span = np.where(mu, gp.f_hi - gp.f_lo, 1.0)
+    edge_f = np.concatenate([gp.f_lo[mu], gp.f_hi[mu]])
+    freqs = np.concatenate([gp.f_c, edge_f])
+    z_inv = np.exp(-2j * np.pi * freqs * dt)
+    n_g, n_multi = gp.size, int(mu.sum())
+    w_form = weight[mu]
+    # Rows: sqrt(M) (mean error - transient), sqrt(D2) (slope of error - of transient).
+    w_rows = np.concatenate([weight * np.sqrt(m), (weight * np.sqrt(gp.d2))[mu]])
+    w_rows = np.concatenate([w_rows, w_rows])
+    y0, x0, dx0 = gp.y0, gp.x0, gp.x1
+    y1, x1, dx1 = gp.y1[mu], gp.x1[mu], gp.dx1[mu]
+    inv_m, inv_d2 = 1.0 / m[:, None], gp.inv_d2[mu][:, None]
+
+    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        h, den = model.response(theta, freqs)
+        g = h[:n_g]
+        s = np.zeros(n_g, dtype=np.complex128)
+        s[mu] = (h[n_g + n_multi :] - h[n_g : n_g + n_multi]) / span[mu]
+        dg, ds = g[mu] - gp.g_hat[mu], s[mu] - gp.s_hat[mu]
+        form = np.concatenate(
+            [(gp.l11[mu] * dg + np.conj(gp.l21[mu]) * ds) * w_form, gp.l22[mu] * ds * w_form]
+        )
+        mean = (y0 - g[:, None] * x0 - s[:, None] * dx0) * inv_m
+        slope = (y1 - g[mu, None] * x1 - s[mu, None] * dx1) * inv_d2
+        basis_all = z_inv[:, None] ** np.arange(den.size) / np.polyval(den[::-1], z_inv)[:, None]
+        basis_slope = (basis_all[n_g + n_multi :] - basis_all[n_g : n_g + n_multi]) / span[mu, None]
+        basis = np.concatenate([basis_all[:n_g], basis_slope])
+        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w_rows[:, None])
+        err = np.concatenate([mean, slope])
+        e = np.concatenate([err.real, err.imag]) * w_rows[:, None]
+        out = (e - q @ (q.T @ e)).ravel()
+        return np.asarray(np.concatenate([form.real, form.imag, out]), dtype=np.float64)
+
+    return residual
+
+
+def _fit_reduced(
+    model: _Model,
+    initial: ModalGuess,
+    freq: NDArray[np.float64],
+    xf: NDArray[np.complex128],
+    yf: NDArray[np.complex128],
+    dt: float,
+    long: bool,
+) -> tuple[optimize.OptimizeResult, int, float]:
+    """The fit on merged bins: full resolution at the resonance, coarse far from it.
+
+    The scan groups at a relative resolution inside the search range; each local fit
+    groups around the present resonance (and antiresonance), so the final pass has
+    single bins where the mode is. Returns as :func:`_fit_full`.
+    """
+    lo, hi = initial.search_hz or (initial.resonance_hz, initial.resonance_hz)
+    features = [(lo, hi, _SCAN_RESOLUTION)]
+    if model.feedback == "motor":
+        if initial.antiresonance_hz is not None:
+            features.append((initial.antiresonance_hz, initial.antiresonance_hz, _SCAN_RESOLUTION))
+        else:
+            features.append((lo / 2.6, hi, _SCAN_RESOLUTION))
+    n_blocks = xf.shape[1]
+    scan_blocks = min(4, n_blocks)
+    scan_groups = _Groups(
+        _group_starts(freq, dt, features), freq, xf[:, :scan_blocks], yf[:, :scan_blocks]
+    )
+    scan = _grouped(model, scan_groups, dt, np.ones(scan_groups.size))
+
+    def groups_at(theta: NDArray[np.float64]) -> _Groups:
+        p = model.params(theta)
+        points = [(p.resonance_hz, p.resonance_hz, 0.0)]
+        if model.feedback == "motor":
+            points.append((p.antiresonance_hz, p.antiresonance_hz, 0.0))
+        return _Groups(_group_starts(freq, dt, points), freq, xf, yf)
+
+    # The first local fit on the scan's grouping (fine over the whole search range).
+    first = _Groups(_group_starts(freq, dt, features), freq, xf, yf)
+    residual = _grouped(model, first, dt, np.ones(first.size))
+    # Evaluations are cheap here: every start (and its damping variants) gets a local fit.
+    result = _solve(residual, model, initial, scan, max_starts=2)
+    # Regroup at the fitted mode, then the pass weighted by the local residual level.
+    groups = groups_at(result.x)
+    # The weights of the full fit, from one full-resolution residual, averaged per group.
+    plain = _projected(model, freq, dt, xf, yf)(result.x)
+    bin_weight = _noise_weight(plain, freq.size, n_blocks)
+    weight = np.asarray(np.add.reduceat(bin_weight, groups.starts) / groups.counts)
+    result = _refine(_grouped(model, groups, dt, weight), model, initial, result.x)
+    floor = float(np.sum(weight**2 * groups.scatter))
+    return result, 2 * xf.size, floor
 
 
 def _with_warnings(fit: TwoMassFit, notes: list[str]) -> TwoMassFit:
