@@ -68,7 +68,7 @@ def _full_resolution_cost(case: _Case, fit: TwoMassFit) -> float:
     return total
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _both_fits(seed: int) -> _Case:
     rng = np.random.default_rng(seed)
     resonance_hz = float(rng.uniform(60.0, 300.0))
