@@ -23,7 +23,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
 from tuner import __version__
@@ -185,9 +185,12 @@ def _iter_complete(
     with _open_checked(path) as f:
         reader = SeekingReader(f, validate_crcs=True)
         try:
+            summary = reader.get_summary()
+            if summary is not None and summary.chunk_indexes:
+                yield from _iter_chunks(f, summary, wanted)
+                return
             topics = None
             if wanted is not None:
-                summary = reader.get_summary()
                 channels = summary.channels.values() if summary is not None else ()
                 topics = [c.topic for c in channels if wanted(c.topic)]
             for _schema, channel, message in reader.iter_messages(
@@ -201,6 +204,49 @@ def _iter_complete(
                 f"run file {path} is damaged ({type(exc).__name__}: {exc}); "
                 f"run `servotune runs recover {path}` to save what it holds"
             ) from exc
+
+
+_CHUNK_RECORD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+
+
+def _iter_chunks(
+    f: BinaryIO, summary: Any, wanted: Callable[[str], bool] | None
+) -> Iterator[tuple[Channel, Message]]:
+    """Messages chunk by chunk in file order, one chunk decompressed at a time.
+
+    (mcap's ``iter_messages(log_time_order=False)`` queues every chunk's messages
+    before yielding the first: an hour of capture blocks would all be in memory.)
+    """
+    channels = summary.channels
+    keep = {cid for cid, c in channels.items() if wanted is None or wanted(c.topic)}
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if index.message_index_offsets and not keep.intersection(index.message_index_offsets):
+            continue
+        f.seek(index.chunk_start_offset + 1 + 8)
+        chunk = Chunk.read(ReadDataStream(f))
+        stream, length = get_chunk_data_stream(chunk, validate_crc=True)
+        data = stream.read(length)
+        # Only the wanted messages become objects (a run's preview has 25 per block).
+        pos = 0
+        while pos < length:
+            opcode, size = _CHUNK_RECORD.unpack_from(data, pos)
+            body = pos + _CHUNK_RECORD.size
+            pos = body + size
+            if opcode != Opcode.MESSAGE:
+                continue
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
+            if channel_id in keep:
+                message = Message(
+                    channel_id=channel_id,
+                    log_time=log_time,
+                    data=data[body + _MESSAGE_HEAD.size : pos],
+                    publish_time=publish_time,
+                    sequence=sequence,
+                )
+                yield channels[channel_id], message
+        if pos != length:
+            raise ArchiveError("a chunk's records overrun its end")
 
 
 def _decode(message: Message, path: Path) -> Any:
@@ -241,7 +287,7 @@ def _column(values: list[Any], dtype: str | None) -> np.ndarray:
 class _CaptureBuilder:
     """Collects the blocks of one capture: binary columns, or JSON (files before 0.x)."""
 
-    def __init__(self, channel: Channel, path: Path) -> None:
+    def __init__(self, channel: Channel, path: Path, expected_blocks: int = 1) -> None:
         meta = channel.metadata
         self.path = path
         self.name = channel.topic[len(CAPTURE_PREFIX) :]
@@ -259,7 +305,13 @@ class _CaptureBuilder:
             ) from None
         self.binary = channel.message_encoding == BLOCK_ENCODING
         self.blocks: list[tuple[int, dict[str, Any]]] = []
-        self.columns: list[tuple[int, list[np.ndarray]]] = []
+        # Binary blocks are copied into preallocated columns as they arrive (their bytes
+        # go at once): ``expected_blocks`` (from the file's statistics) sizes them.
+        self.expected_blocks = max(1, expected_blocks)
+        self.arrays: list[np.ndarray] = []
+        self.filled = 0
+        self.firsts: list[int] = []  # first index and place of each block, to keep order
+        self.places: list[tuple[int, int]] = []
         if self.binary:
             try:
                 self._block_dtypes = [
@@ -274,21 +326,41 @@ class _CaptureBuilder:
             self.blocks.append((int(block["first_index"]), block))
             return
         try:
-            first, _count, columns = decode_block(message.data, self._block_dtypes)
+            first, count, columns = decode_block(message.data, self._block_dtypes)
         except ValueError as exc:
             raise ArchiveError(f"run file {self.path}, capture {self.name}: {exc}") from None
-        self.columns.append((first, columns))
+        if not self.arrays:
+            size = max(count, 1) * self.expected_blocks
+            self.arrays = [np.empty(size, dtype) for dtype in self._block_dtypes]
+        elif self.filled + count > self.arrays[0].size:
+            # More blocks than the statistics said (or a short first one): grow in place.
+            size = max(2 * self.arrays[0].size, self.filled + count)
+            for array in self.arrays:
+                array.resize(size, refcheck=False)
+        for array, column in zip(self.arrays, columns, strict=True):
+            array[self.filled : self.filled + count] = column
+        self.firsts.append(first)
+        self.places.append((self.filled, count))
+        self.filled += count
 
     def build(self) -> RunCapture:
         signals: dict[str, np.ndarray] = {}
         if self.binary:
-            self.columns.sort(key=lambda item: item[0])
+            order = np.argsort(np.asarray(self.firsts, dtype=np.int64), kind="stable")
+            in_order = bool(np.all(order == np.arange(order.size)))
             for i, signal in enumerate(self.signals):
-                parts = [columns[i] for _first, columns in self.columns]
-                signals[signal] = (
-                    np.concatenate(parts) if parts else np.empty(0, self._block_dtypes[i])
-                )
-            self.columns.clear()  # the blocks' bytes go as soon as the arrays are built
+                if not self.arrays:
+                    signals[signal] = np.empty(0, self._block_dtypes[i])
+                    continue
+                array = self.arrays[i]
+                if in_order:  # the usual case: trim the spare room, no copy
+                    array.resize(self.filled, refcheck=False)
+                else:  # blocks written out of order: one copy in first-index order
+                    array = np.concatenate(
+                        [array[a : a + n] for a, n in (self.places[k] for k in order)]
+                    )
+                signals[signal] = array
+            self.arrays = []
             return RunCapture(self.name, self.sample_period_s, signals, self.meta)
         self.blocks.sort(key=lambda item: item[0])
         for signal in self.signals:
@@ -297,6 +369,18 @@ class _CaptureBuilder:
                 values.extend(block[signal])
             signals[signal] = _column(values, self.dtypes.get(signal))
         return RunCapture(self.name, self.sample_period_s, signals, self.meta)
+
+
+def _block_counts(path: Path) -> dict[int, int]:
+    """Messages per channel id from the file's statistics (empty if it has none)."""
+    try:
+        with open(path, "rb") as f:
+            summary = SeekingReader(f, validate_crcs=False).get_summary()
+    except Exception:  # the read that follows reports a damaged file properly
+        return {}
+    if summary is None or summary.statistics is None:
+        return {}
+    return dict(summary.statistics.channel_message_counts)
 
 
 def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
@@ -322,6 +406,7 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
     def wanted(topic: str) -> bool:
         return not topic.endswith(PREVIEW_SUFFIX) and (frames or topic != TOPIC_FRAMES)
 
+    counts = _block_counts(path)
     for channel, message in _iter_complete(path, wanted):
         topic = channel.topic
         if topic == TOPIC_FRAMES:
@@ -332,7 +417,9 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
         if topic.startswith(CAPTURE_PREFIX) and "/" not in topic[len(CAPTURE_PREFIX) :]:
             builder = captures.get(topic)
             if builder is None:
-                builder = captures[topic] = _CaptureBuilder(channel, path)
+                builder = captures[topic] = _CaptureBuilder(
+                    channel, path, counts.get(channel.id, 1)
+                )
             builder.add(message)
             continue
         obj = _decode(message, path)
