@@ -20,9 +20,15 @@ def check_period(sample_period_s: float) -> float:
     return period
 
 
-def as_signal(values: ArrayLike, name: str, min_samples: int = 16) -> FloatArray:
-    """A 1-D float copy of ``values``; NaN/inf, too-short and constant signals raise."""
-    array = np.array(values, dtype=np.float64).ravel()
+def as_signal(
+    values: ArrayLike, name: str, min_samples: int = 16, *, copy: bool = True
+) -> FloatArray:
+    """A 1-D float copy of ``values``; NaN/inf, too-short and constant signals raise.
+
+    With ``copy=False`` a float64 array comes back as a view (for readers of an
+    hour-long record that must not hold it twice; they must not write to it).
+    """
+    array = (np.array if copy else np.asarray)(values, dtype=np.float64).ravel()
     if array.size < min_samples:
         raise InsufficientDataError(
             f"{name} has {array.size} samples; at least {min_samples} are needed"

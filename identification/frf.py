@@ -248,8 +248,8 @@ def estimate_frf(
         The record cannot give the resolution with at least two averages.
     """
     period = check_period(sample_period_s)
-    x = as_signal(excitation, "excitation")
-    y = as_signal(output, "output")
+    x = as_signal(excitation, "excitation", copy=False)
+    y = as_signal(output, "output", copy=False)
     n = same_length(excitation=x, output=y)
     nperseg, noverlap, n_seg = _welch_setup(n, period, resolution_hz, overlap)
     freq, sxx, (sxy,), (syy,) = _spectra(x, [y], period, nperseg, noverlap, window)
@@ -291,9 +291,9 @@ def closed_loop_frf(
         ``open_loop`` L = S_dd / S_du - 1 with the coherence of d->u.
     """
     period = check_period(sample_period_s)
-    d = as_signal(injected_nm, "injected torque")
-    u = as_signal(torque_nm, "torque demand")
-    y = as_signal(speed_rad_s, "speed")
+    d = as_signal(injected_nm, "injected torque", copy=False)
+    u = as_signal(torque_nm, "torque demand", copy=False)
+    y = as_signal(speed_rad_s, "speed", copy=False)
     n = same_length(injected=d, torque=u, speed=y)
     nperseg, noverlap, n_seg = _welch_setup(n, period, resolution_hz, overlap)
     freq, sdd, (sdu, sdy), (suu, syy) = _spectra(d, [u, y], period, nperseg, noverlap, window)

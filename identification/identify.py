@@ -117,13 +117,19 @@ def _line_spectrum(excitation: np.ndarray) -> bool:
     """Whether the excitation repeats itself within the record (a multisine, a short PRBS)."""
     x = excitation - excitation.mean()
     n = x.size
+    power = float(np.mean(x**2))
     # Zero-padded to at least 2n (no circular wrap) and to a length with small prime
     # factors: 2n itself can hold a large prime (an hour at 1 kHz: 7x slower).
     size = next_fast_len(2 * n, real=True)
     spec = np.fft.rfft(x, size)
-    acf = np.fft.irfft(np.abs(spec) ** 2, size)[: n // 2 + 1]
+    del x  # an hour's temporaries one at a time (peak memory)
+    spec_power = np.abs(spec)
+    del spec
+    spec_power *= spec_power
+    acf = np.fft.irfft(spec_power, size)[: n // 2 + 1].copy()
+    del spec_power
     overlap = n - np.arange(n // 2 + 1)
-    normalised = acf / (overlap * float(np.mean(x**2)))
+    normalised = acf / (overlap * power)
     return bool(n >= 64 and np.max(normalised[32:]) > 0.95)
 
 
@@ -267,11 +273,12 @@ def identify(
         The resonance lies too close to the Nyquist frequency to be trusted.
     """
     dt = check_period(sample_period_s)
-    u = as_signal(torque_nm, "torque demand")
-    y = as_signal(speed_rad_s, "speed")
+    # Read-only views: an hour-long record is not held twice.
+    u = as_signal(torque_nm, "torque demand", copy=False)
+    y = as_signal(speed_rad_s, "speed", copy=False)
     same_length(torque=u, speed=y)
     check_not_saturated(u, "torque demand")
-    d = None if injected_nm is None else as_signal(injected_nm, "injected torque")
+    d = None if injected_nm is None else as_signal(injected_nm, "injected torque", copy=False)
     closed = d is not None and not np.allclose(d, u, atol=1e-9 * float(np.max(np.abs(u))))
     notes: list[str] = []
     if closed:

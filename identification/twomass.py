@@ -800,14 +800,15 @@ def fit_two_mass_records(
     TwoMassFit
     """
     dt = check_period(sample_period_s)
-    u = as_signal(torque_nm, "torque demand")
-    y = as_signal(speed_rad_s, "speed")
+    # Views, not copies: an hour-long record is only read here, a few blocks of it used.
+    u = as_signal(torque_nm, "torque demand", copy=False)
+    y = as_signal(speed_rad_s, "speed", copy=False)
     same_length(torque=u, speed=y)
     notes: list[str] = []
     x = u
     loop = None
     if injected_nm is not None:
-        d = as_signal(injected_nm, "injected torque")
+        d = as_signal(injected_nm, "injected torque", copy=False)
         same_length(torque=u, injected=d)
         closed = not np.allclose(d, u, atol=1e-9 * float(np.max(np.abs(u))))
         if closed and speed_loop is not None:
@@ -818,7 +819,7 @@ def fit_two_mass_records(
                 "between samples makes the damping look higher than it is"
             )
     low, high = _fit_band(band_hz, dt)
-    xb, yb = _blocks(x - x.mean(), block_samples), _blocks(y - y.mean(), block_samples)
+    xb, yb = _blocks(x, block_samples), _blocks(y, block_samples)  # views
     if xb.shape[0] > max_blocks:
         pick = np.linspace(0, xb.shape[0] - 1, max_blocks).round().astype(int)
         xb, yb = xb[pick], yb[pick]
@@ -835,8 +836,9 @@ def fit_two_mass_records(
             f"{n} samples give only {int(keep.sum())} bins in {low:g}-{high:g} Hz; record longer"
         )
     freq = freq_all[keep]
-    xf = np.fft.rfft(xb, axis=1)[:, keep].T  # (bins, blocks)
-    yf = np.fft.rfft(yb, axis=1)[:, keep].T
+    # The record's means (not the blocks'): copies of the fitted blocks only.
+    xf = np.fft.rfft(xb - x.mean(), axis=1)[:, keep].T  # (bins, blocks)
+    yf = np.fft.rfft(yb - y.mean(), axis=1)[:, keep].T
     scale = float(np.sqrt(np.mean(np.abs(yf) ** 2)))
     xf, yf = xf / scale, yf / scale
     n_blocks = xf.shape[1]

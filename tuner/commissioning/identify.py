@@ -987,6 +987,7 @@ def identify_offline(
         node = source.node if source.node is not None else node
         recorded = analysis.loop_from_meta(cap.meta)
         records = [_centred(c, recorded["skip"]) for c in split_segments(capture, cap.meta)]
+        del source, cap, capture  # the uncentred columns go (an hour: 115 MB)
     else:
         records, recorded = _csv_records(archive, from_csv, csv or CsvOptions())
     with RunWriter.create(archive, "identify", node, list(argv)) as run:
