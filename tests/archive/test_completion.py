@@ -53,3 +53,36 @@ def test_command_names_complete_from_the_table(tmp_path: Path) -> None:
     assert _complete("servotune ru", None, tmp_path) == ["runs"]
     assert _complete("servotune re", None, tmp_path) == ["report", "reset"]
     assert "--version" in _complete("servotune --", None, tmp_path)
+
+
+_PROBE = """
+import sys
+from tuner.cli import run
+try:
+    run([])
+finally:
+    heavy = ("can", "canopen", "mcap", "scipy", "tuner.archive.reader", "drivers.cia402")
+    print("loaded:" + ",".join(m for m in heavy if m in sys.modules), file=sys.stderr)
+"""
+
+
+def test_a_run_name_completes_without_the_drive_layer_or_the_reader(tmp_path: Path) -> None:
+    # Issue 14: a TAB must answer at once; python-can, canopen, mcap and scipy took most
+    # of its 0.37 s. The answer is still right (the names in the archive).
+    archive = tmp_path / "runs"
+    with RunWriter.create(archive, "identify", 1, []) as written:
+        pass
+    for words in ("servotune runs show 2", "servotune report 2", "servotune runs export 2"):
+        env = {
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            "_SERVOTUNE_COMPLETE": "bash_complete",
+            "COMP_WORDS": words,
+            "COMP_CWORD": str(len(words.split(" ")) - 1),
+            "SERVOTUNE_ARCHIVE": str(archive),
+        }
+        proc = subprocess.run(
+            [sys.executable, "-c", _PROBE], capture_output=True, text=True, env=env, cwd=tmp_path
+        )
+        assert proc.stdout.splitlines() == [f"plain,{written.name}"], proc.stderr
+        assert "loaded:\n" in proc.stderr or proc.stderr.endswith("loaded:"), proc.stderr

@@ -103,19 +103,57 @@ written with ``durable=True``. In JSON (results, the preview) NaN and infinities
 are stored as ``null``; the binary sample blocks keep them.
 """
 
-from tuner.archive.reader import (
-    Run,
-    RunCapture,
-    RunSummary,
-    iter_frames,
-    list_runs,
-    newest_run,
-    read_run,
-    recover_run,
-    resolve_run,
-)
-from tuner.archive.writer import ArchiveWriteError, CaptureSink, CaptureStream, RunWriter
+from typing import TYPE_CHECKING, Any
+
 from tuner.errors import ArchiveError
+
+if TYPE_CHECKING:
+    from tuner.archive.reader import (
+        Run,
+        RunCapture,
+        RunSummary,
+        iter_frames,
+        list_runs,
+        newest_run,
+        read_run,
+        recover_run,
+        resolve_run,
+    )
+    from tuner.archive.writer import ArchiveWriteError, CaptureSink, CaptureStream, RunWriter
+
+#: Where each name lives. Loaded on first use (PEP 562): the reader and writer pull in
+#: numpy, mcap and python-can, which a TAB completion of a run name must not wait for.
+_LAZY = {
+    **dict.fromkeys(
+        (
+            "Run",
+            "RunCapture",
+            "RunSummary",
+            "iter_frames",
+            "list_runs",
+            "newest_run",
+            "read_run",
+            "recover_run",
+            "resolve_run",
+        ),
+        "tuner.archive.reader",
+    ),
+    **dict.fromkeys(
+        ("ArchiveWriteError", "CaptureSink", "CaptureStream", "RunWriter"), "tuner.archive.writer"
+    ),
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "ArchiveError",

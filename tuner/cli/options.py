@@ -31,24 +31,33 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import click
 
 from tuner.archive.format import ARCHIVE_ENVVAR, DEFAULT_ARCHIVE_DIR
-from tuner.commissioning.options import (
-    COMPENSATOR_MODES,
-    DEFAULT_ALLOWANCE,
-    EXCITATIONS,
-    MAX_ALLOWANCE,
-    BusOptions,
-    CsvOptions,
-    DesignOptions,
-    IdentifyOptions,
-    VerifyOptions,
-    safety_limits,
-)
 from tuner.errors import InputError
+
+if TYPE_CHECKING:
+    from types import ModuleType
+
+    from tuner.commissioning.options import BusOptions, CsvOptions, IdentifyOptions
+
+
+def _opts() -> ModuleType:
+    """tuner.commissioning.options, imported on first use: it pulls in the drive layer
+    (python-can, canopen), which a TAB completion of a run name must not wait for."""
+    import tuner.commissioning.options as module
+
+    return module
+
+
+def __getattr__(name: str) -> Any:
+    # The option types were importable from here: still are, on first use.
+    if name in ("BusOptions", "CsvOptions", "DesignOptions", "IdentifyOptions", "VerifyOptions"):
+        return getattr(_opts(), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -103,7 +112,7 @@ def node_list_option(help_text: str) -> Callable[[F], F]:
 
 def _bus_options_per_node(values: dict[str, Any]) -> list[BusOptions]:
     """One :class:`BusOptions` per ``--node`` id (the axes in the order given)."""
-    return [BusOptions(**{**values, "node": node}) for node in values["node"]]
+    return [_opts().BusOptions(**{**values, "node": node}) for node in values["node"]]
 
 
 def _group(
@@ -264,7 +273,7 @@ _IDENTIFY_NAMES = (
 
 
 def _identify_opts(values: dict[str, Any]) -> IdentifyOptions:
-    return IdentifyOptions(
+    return _opts().IdentifyOptions(
         excitation=values["excitation"],
         amplitude_nm=values["amplitude"],
         duration_s=values["duration"],
@@ -274,7 +283,9 @@ def _identify_opts(values: dict[str, Any]) -> IdentifyOptions:
         open_loop=bool(values.get("open_loop", False)),
         kp=values.get("kp"),
         ki=values.get("ki"),
-        limits=safety_limits(values["max_torque"], values["max_speed"], values["max_travel"]),
+        limits=_opts().safety_limits(
+            values["max_torque"], values["max_speed"], values["max_travel"]
+        ),
         sync_period_s=values["sync_period"],
     )
 
@@ -287,7 +298,7 @@ def identify_options(*, loop_options: bool = False) -> Callable[[F], F]:
     options = [
         click.option(
             "--excitation",
-            type=click.Choice(EXCITATIONS),
+            type=click.Choice(_opts().EXCITATIONS),
             default="prbs",
             show_default=True,
             help="Signal injected as torque.",
@@ -469,7 +480,7 @@ def csv_options(func: F) -> F:
     def make(values: dict[str, Any]) -> CsvOptions:
         if values.get("delimiter") == "\\t":  # a tab is hard to type on a command line
             values = {**values, "delimiter": "\t"}
-        return CsvOptions(**values)
+        return _opts().CsvOptions(**values)
 
     return _group(func, options, names, "csv", make)
 
@@ -479,7 +490,7 @@ def design_options(func: F) -> F:
     options = [
         click.option(
             "--compensator",
-            type=click.Choice(COMPENSATOR_MODES),
+            type=click.Choice(_opts().COMPENSATOR_MODES),
             default="auto",
             show_default=True,
             help="Compensator to design.",
@@ -493,8 +504,8 @@ def design_options(func: F) -> F:
         ),
         click.option(
             "--allowance",
-            type=click.FloatRange(0.0, MAX_ALLOWANCE),
-            default=DEFAULT_ALLOWANCE,
+            type=click.FloatRange(0.0, _opts().MAX_ALLOWANCE),
+            default=_opts().DEFAULT_ALLOWANCE,
             show_default=True,
             help="How far the resonance may move in service (fraction); the design "
             "must keep the margins over it.",
@@ -506,7 +517,7 @@ def design_options(func: F) -> F:
         ),
     ]
     names = ("compensator", "notch_damping", "allowance", "exact_fir")
-    return _group(func, options, names, "design", lambda v: DesignOptions(**v))
+    return _group(func, options, names, "design", lambda v: _opts().DesignOptions(**v))
 
 
 def verify_options(func: F) -> F:
@@ -548,11 +559,11 @@ def verify_options(func: F) -> F:
         ),
         click.option(
             "--min-drift",
-            type=click.FloatRange(0.0, MAX_ALLOWANCE),
+            type=click.FloatRange(0.0, _opts().MAX_ALLOWANCE),
             default=None,
             metavar="FRACTION",
             help="Resonance drift either way over which the margins must hold to pass "
-            f"[the design allowance, {DEFAULT_ALLOWANCE:g}].",
+            f"[the design allowance, {_opts().DEFAULT_ALLOWANCE:g}].",
         ),
         click.option(
             "--model-only",
@@ -569,7 +580,7 @@ def verify_options(func: F) -> F:
         "min_drift",
         "model_only",
     )
-    return _group(func, options, names, "verify_opts", lambda v: VerifyOptions(**v))
+    return _group(func, options, names, "verify_opts", lambda v: _opts().VerifyOptions(**v))
 
 
 def store_option(func: F) -> F:

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import click
 
-from tuner.archive import read_run, resolve_run
 from tuner.cli.options import archive_option, complete_run_names
 
 
@@ -38,6 +37,7 @@ def report(runs: tuple[str, ...], out: Path, png_dir: Path | None, archive: Path
     Needs matplotlib (pip install 'servotune[plot]').
     """
     # Imported here: plotting pulls in scipy and matplotlib, which other commands do not need.
+    from tuner.archive import read_run, resolve_run
     from tuner.report import require_matplotlib, write_report
 
     require_matplotlib()  # before reading a long run

@@ -8,9 +8,8 @@ from typing import Any
 
 import click
 
-from tuner.archive import list_runs, read_run, recover_run, resolve_run
-from tuner.archive.export import export_frames, export_samples_csv
-from tuner.archive.format import to_jsonable
+# The archive's reader (numpy, mcap, python-can) is imported in the commands' bodies:
+# a TAB completion of a run name loads this module and needs none of it.
 from tuner.cli.options import archive_option, json_option, run_argument
 from tuner.errors import InputError
 
@@ -39,6 +38,8 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
 @json_option
 def list_command(archive: Path, as_json: bool) -> int:
     """List the runs in the archive, oldest first."""
+    from tuner.archive import list_runs
+
     summaries = list_runs(archive)
     if as_json:
         click.echo(json.dumps([s.as_json() for s in summaries]))
@@ -82,6 +83,9 @@ def _short(value: Any) -> str:
 @json_option
 def show_command(run: str, archive: Path, as_json: bool) -> int:
     """Show one run's metadata, drive snapshot, captures and results."""
+    from tuner.archive import read_run, resolve_run
+    from tuner.archive.format import to_jsonable
+
     data = read_run(resolve_run(archive, run))
     captures: dict[str, dict[str, Any]] = {
         name: {
@@ -155,6 +159,9 @@ def export_command(
     run: str, samples: Path | None, capture: str | None, frames: Path | None, archive: Path
 ) -> int:
     """Export a run's samples to CSV and/or its CAN frames to a CAN log file."""
+    from tuner.archive import resolve_run
+    from tuner.archive.export import export_frames, export_samples_csv
+
     if samples is None and frames is None:
         raise InputError("runs export needs --samples FILE.csv and/or --frames FILE.log")
     if capture is not None and samples is None:
@@ -180,6 +187,8 @@ def export_command(
 @archive_option
 def recover_command(run: str, out: Path | None, archive: Path) -> int:
     """Make a valid copy of a truncated run file (a run that was killed)."""
+    from tuner.archive import read_run, recover_run, resolve_run
+
     path = resolve_run(archive, run)
     target = recover_run(path, out)
     data = read_run(target)
