@@ -1092,9 +1092,9 @@ def _fit_reduced(
             points.append((p.antiresonance_hz, p.antiresonance_hz, 0.0))
         return _Groups(_group_starts(freq, dt, points), freq, xf, yf)
 
-    # The first local fit on the scan's grouping (fine over the whole search range).
-    first = _Groups(_group_starts(freq, dt, features), freq, xf, yf)
-    residual = _grouped(model, first, dt, np.ones(first.size))
+    # The local fits from the starts on the scan's grouping and blocks (fine over the
+    # whole search range); the final pass below takes every block.
+    residual = scan
     # Evaluations are cheap here: every start (and its damping variants) gets a local fit.
     result = _solve(residual, model, initial, scan, max_starts=2)
     # Regroup at the fitted mode, then the pass weighted by the local residual level.

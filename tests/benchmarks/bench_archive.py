@@ -5,6 +5,7 @@ Run: pytest tests/benchmarks/bench_archive.py -o python_files='bench_*.py' -s
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -15,7 +16,9 @@ import pytest
 from tuner.archive import RunWriter, read_run
 
 RATE_HZ = 1000.0
-SECONDS = 180.0  # three minutes of capture, scaled to an hour for the size figure
+# Three minutes of capture by default, scaled to an hour for the size figure;
+# SERVOTUNE_BENCH_SECONDS sets another length (the README row: 600).
+SECONDS = float(os.environ.get("SERVOTUNE_BENCH_SECONDS", "180"))
 SIGNALS = ("t_s", "torque_offset_nm", "torque_demand_nm", "speed_rad_s", "load_speed_rad_s")
 
 
@@ -41,16 +44,16 @@ def test_capture_write_throughput_and_size(tmp_path: Path, preview_hz: float | N
             capture.append({s: v[k : k + 100] for s, v in arrays.items()})
     write_s = time.perf_counter() - start
     size_b = run.path.stat().st_size
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     back = read_run(run.path).captures["identify"]
-    read_s = time.perf_counter() - start
+    read_s, read_cpu_s = time.perf_counter() - start, time.process_time() - cpu
     assert back.n_samples == n
     per_hour_mb = size_b * (3600.0 / SECONDS) / 1e6
     print(
         f"\ncapture {len(arrays)} signals at {RATE_HZ:.0f} Hz, preview {preview_hz} Hz: "
         f"write {n / write_s:,.0f} samples/s "
         f"({write_s / SECONDS * 3600:.1f} s per hour of capture), "
-        f"read {n / read_s:,.0f} samples/s, "
+        f"read {n / read_s:,.0f} samples/s ({n / read_cpu_s:,.0f} on CPU time), "
         f"file {per_hour_mb:.0f} MB per hour"
     )
 
