@@ -230,6 +230,33 @@ def discrete_plant(model: TwoMassParams, loop: LoopStructure) -> StateSpace:
     return out
 
 
+@functools.lru_cache(maxsize=256)
+def _plant_schur(
+    model: TwoMassParams, loop: LoopStructure
+) -> tuple[ComplexArray, ComplexArray, ComplexArray]:
+    """``(T, c, b)``: the discrete plant's ``C (zI - A)^-1 B = c (zI - T)^-1 b``, T triangular.
+
+    The complex Schur form ``A = Z T Z^H`` (unitary Z, so as well conditioned as
+    A itself; the current loop's double pole makes A defective, which rules out
+    an eigen-decomposition) turns each frequency's 5x5 solve into a
+    back-substitution vectorised over all frequencies at once.
+    """
+    A, B, C, _ = discrete_plant(model, loop)
+    # Balanced first (a diagonal scaling, exact in binary): the states' units differ by
+    # orders of magnitude, and an unbalanced Schur form loses digits on the small entries.
+    A_bal, scale = scipy.linalg.matrix_balance(A, permute=False, separate=True)
+    d = scale[0]
+    T, Z = scipy.linalg.schur(A_bal, output="complex")
+    out = (
+        np.asarray(T, dtype=np.complex128),
+        np.asarray((C * d) @ Z, dtype=np.complex128)[0],
+        np.asarray(Z.conj().T @ (B / d[:, None]), dtype=np.complex128)[:, 0],
+    )
+    for array in out:
+        array.setflags(write=False)
+    return out
+
+
 def series(first: StateSpace, second: StateSpace) -> StateSpace:
     """State space of ``second`` after ``first`` (``y = second(first(u))``)."""
     A1, B1, C1, D1 = first
@@ -340,12 +367,19 @@ class OpenLoop:
                 else self.model.load_speed_tf
             )
             return np.asarray(lag * tf(s), dtype=np.complex128)
-        A, B, C, _ = self._plant_d
+        T, c, b = _plant_schur(self.model, self.loop)
         z = np.exp(2j * np.pi * f * self.loop.control_period_s)
-        n = A.shape[0]
-        M = z[:, None, None] * np.eye(n)[None] - A[None]
-        x = np.linalg.solve(M, np.broadcast_to(B.astype(complex), (f.size, n, 1)))
-        return np.asarray((C @ x)[:, 0, 0], dtype=np.complex128)
+        # Back-substitution of (zI - T) y = b, all frequencies at once.
+        n = T.shape[0]
+        y: list[ComplexArray] = [np.empty(0, dtype=np.complex128)] * n
+        out = np.zeros(f.shape, dtype=np.complex128)
+        for i in range(n - 1, -1, -1):
+            acc = np.full(f.shape, b[i], dtype=np.complex128)
+            for j in range(i + 1, n):
+                acc += T[i, j] * y[j]
+            y[i] = acc / (z - T[i, i])
+            out += c[i] * y[i]
+        return out
 
     def controller_response(self, freq_hz: ArrayLike) -> ComplexArray:
         """PI * compensator * delay at ``freq_hz`` (N m)/(rad/s)."""

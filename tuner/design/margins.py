@@ -51,6 +51,7 @@ Definitions
 
 from __future__ import annotations
 
+import cmath
 import functools
 import math
 from collections.abc import Callable, Sequence
@@ -58,7 +59,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.optimize
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from identification.twomass import TwoMassParams
 from tuner.design.loop import (
@@ -83,6 +84,12 @@ _BISECTION_RTOL = 1e-9
 # -tolerance * omega_p. Keeps the marginal integrator poles at low gain honest.
 _STABILITY_TOLERANCE = 1e-9
 _GRID_PER_DECADE = 3000
+# Root refinement of the crossings: brentq's tolerance (Hz), a step cap that a
+# bracketed Illinois iteration never reaches, and how many steps a bracket may
+# take to halve before it is bisected.
+_REFINE_XTOL = 1e-12
+_REFINE_MAX_STEPS = 200
+_REFINE_SLOW_STEPS = 3
 # |L| below this at a sign change of Im L is a pass through the origin (a zero of
 # a whole-sample FIR on the unit circle), not a crossing of the negative real axis.
 _ORIGIN = 1e-6
@@ -213,17 +220,123 @@ def frequency_grid(model: TwoMassParams, loop: LoopStructure) -> FloatArray:
 
 
 @functools.lru_cache(maxsize=256)
-def _plant_on_grid(model: TwoMassParams, loop: LoopStructure) -> tuple[FloatArray, ComplexArray]:
-    """The grid of :func:`frequency_grid` and the plant's response on it (read-only, cached).
+def _plant_on_grid(
+    model: TwoMassParams, loop: LoopStructure
+) -> tuple[FloatArray, ComplexArray, ComplexArray]:
+    """The grid of :func:`frequency_grid`, the plant's response and z on it (read-only, cached).
 
     The plant depends on the model and loop only, not on the gains or the
-    compensator a scan varies.
+    compensator a scan varies. ``z = exp(j 2 pi f T)`` (ones for continuous time).
     """
     f = frequency_grid(model, loop)
     plant = open_loop(model, loop, SpeedGains(kp=1.0)).plant_response(f)
-    f.setflags(write=False)
-    plant.setflags(write=False)
-    return f, plant
+    z = (
+        np.ones(f.shape, dtype=np.complex128)
+        if loop.is_continuous
+        else np.exp(2j * np.pi * f * loop.control_period_s)
+    )
+    for array in (f, plant, z):
+        array.setflags(write=False)
+    return f, plant, z
+
+
+@functools.lru_cache(maxsize=512)
+def _compensator_on_grid(
+    compensator: Compensator, model: TwoMassParams, loop: LoopStructure
+) -> ComplexArray:
+    """The compensator's response on the grid of ``model`` and ``loop`` (read-only, cached)."""
+    f, _, _ = _plant_on_grid(model, loop)
+    w = compensator.frequency_response(f, loop.control_period_s)
+    w.setflags(write=False)
+    return w
+
+
+def _loop_on_grid(ol: OpenLoop) -> tuple[FloatArray, ComplexArray]:
+    """The analysis grid (Hz) and L on it; equal to ``ol(grid)`` element for element.
+
+    The same arithmetic as :meth:`OpenLoop.controller_response` in the same
+    order, with what does not depend on the gains (z, the delay, the
+    compensator, the plant) cached: a gain scan pays a few array products.
+    """
+    model, loop = ol.model, ol.loop
+    f, plant, z = _plant_on_grid(model, loop)
+    if loop.is_continuous:
+        return f, ol.controller_response(f) * plant
+    kp, ki = ol.gains.kp, ol.gains.ki
+    T = loop.control_period_s
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pi = kp + ki * T * z / (z - 1.0) if ki else np.full(f.shape, kp, dtype=complex)
+    resp = pi * _delay_on_grid(model, loop)
+    comp = ol.compensator
+    if comp is not None:
+        try:
+            w = _compensator_on_grid(comp, model, loop)
+        except TypeError:  # an unhashable compensator: not cached
+            w = comp.frequency_response(f, T)
+        resp = resp * w
+    return f, resp * plant
+
+
+@functools.lru_cache(maxsize=256)
+def _delay_on_grid(model: TwoMassParams, loop: LoopStructure) -> ComplexArray:
+    _, _, z = _plant_on_grid(model, loop)
+    d = z ** (-loop.computation_delay_samples)
+    d.setflags(write=False)
+    return d
+
+
+def _refine_roots(
+    ol: OpenLoop,
+    lo: FloatArray,
+    hi: FloatArray,
+    g_lo: FloatArray,
+    g_hi: FloatArray,
+    phase: NDArray[np.bool_],
+) -> FloatArray:
+    """Roots of ``Im L`` (where ``phase``) or ``log |L|`` (elsewhere) in brackets, Hz.
+
+    All brackets at once: each step evaluates L at one point per open bracket
+    in a single vectorised call (Illinois regula falsi; bisection when a
+    bracket has not halved in three steps), to the tolerance of the scalar
+    brentq it replaces (``1e-12 + 4 eps |f|`` Hz). ``g_lo`` and ``g_hi`` are
+    the function at the bracket ends, of opposite signs (or zero).
+    """
+    a, b = lo.astype(float), hi.astype(float)
+    fa, fb = g_lo.astype(float), g_hi.astype(float)
+    root = np.where(fa == 0.0, a, b)
+    active = (fa != 0.0) & (fb != 0.0)
+    history = [np.abs(b - a)] * _REFINE_SLOW_STEPS
+    eps4 = 4.0 * np.finfo(float).eps
+    for _ in range(_REFINE_MAX_STEPS):
+        width = np.abs(b - a)
+        tol = _REFINE_XTOL + eps4 * np.abs(b)
+        active &= width > tol
+        if not active.any():
+            break
+        i = np.nonzero(active)[0]
+        ai, bi, fai, fbi, tol_i = a[i], b[i], fa[i], fb[i], tol[i]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = bi - fbi * (bi - ai) / (fbi - fai)
+        # As brentq: a step of at least half the tolerance, so that a secant creeping
+        # up on the root from one side (rounding noise in L) closes the bracket.
+        inward = np.sign(ai - bi)
+        c = np.where(np.abs(c - bi) < 0.5 * tol_i, bi + inward * 0.5 * tol_i, c)
+        bisect = ~((c > np.minimum(ai, bi)) & (c < np.maximum(ai, bi)))
+        bisect |= width[i] > 0.5 * history[0][i]
+        c = np.where(bisect, 0.5 * (ai + bi), c)
+        lc = ol(c)
+        with np.errstate(divide="ignore"):
+            fc = np.where(phase[i], lc.imag, np.log(np.abs(lc)))
+        root[i] = c
+        active[i[fc == 0.0]] = False
+        # The root lies between c and b when their signs differ: b becomes the kept end.
+        flip = np.signbit(fc) != np.signbit(fbi)
+        a[i] = np.where(flip, bi, ai)
+        # Illinois: the same end kept again has its value halved (not after a bisection).
+        fa[i] = np.where(flip, fbi, np.where(bisect, fai, 0.5 * fai))
+        b[i], fb[i] = c, fc
+        history = [*history[1:], np.abs(b - a)]
+    return root
 
 
 def _scalar(loop_fn: OpenLoop, f: float) -> complex:
@@ -256,32 +369,44 @@ def _summarise(phase: list[Crossing], gain: list[Crossing], stable: bool | None 
 def _model_crossings(
     ol: OpenLoop, with_gain_crossings: bool = True
 ) -> tuple[list[Crossing], list[Crossing]]:
-    """All phase and gain crossings of a model loop, refined by root finding."""
-    f, plant = _plant_on_grid(ol.model, ol.loop)
-    L = ol.controller_response(f) * plant
+    """All phase and gain crossings of a model loop, refined by root finding.
+
+    Bracketed on the analysis grid (sign changes of Im L, where L is left of
+    the origin, and of log |L|), then refined all together
+    (:func:`_refine_roots`).
+    """
+    f, L = _loop_on_grid(ol)
+    im = L.imag
+    ip = np.nonzero(np.signbit(im[:-1]) != np.signbit(im[1:]))[0]
+    ip = ip[(L[ip].real < 0.0) | (L[ip + 1].real < 0.0)]
+    if with_gain_crossings:
+        logmag = np.log(np.abs(L))
+        ig = np.nonzero(np.signbit(logmag[:-1]) != np.signbit(logmag[1:]))[0]
+    else:
+        logmag = np.empty(0)
+        ig = np.empty(0, dtype=np.intp)
+    idx = np.concatenate([ip, ig])
+    is_phase = np.arange(idx.size) < ip.size
+    g_lo = np.concatenate([im[ip], logmag[ig]])
+    g_hi = np.concatenate([im[ip + 1], logmag[ig + 1]])
+    roots = _refine_roots(ol, f[idx], f[idx + 1], g_lo, g_hi, is_phase)
+    discrete = not ol.loop.is_continuous
+    # L at the roots and, discrete, at Nyquist (where L is real) in one call.
+    values = ol(np.append(roots, ol.loop.nyquist_hz) if discrete else roots)
+    lc = values[: roots.size]
     phase: list[Crossing] = []
     gain: list[Crossing] = []
-    im = L.imag
-    for i in np.nonzero(np.signbit(im[:-1]) != np.signbit(im[1:]))[0]:
-        if L[i].real >= 0.0 and L[i + 1].real >= 0.0:
-            continue
-        fc = scipy.optimize.brentq(lambda x: _scalar(ol, x).imag, f[i], f[i + 1], xtol=1e-12)
-        lc = _scalar(ol, fc)
-        if lc.real < 0.0 and abs(lc) > _ORIGIN:
-            phase.append(Crossing(fc, -20.0 * math.log10(abs(lc))))
-    if not ol.loop.is_continuous:
-        ln = _scalar(ol, ol.loop.nyquist_hz)
+    for fc, value, is_p in zip(roots.tolist(), lc.tolist(), is_phase.tolist(), strict=True):
+        if is_p:
+            if value.real < 0.0 and abs(value) > _ORIGIN:
+                phase.append(Crossing(fc, -20.0 * math.log10(abs(value))))
+        else:
+            gain.append(Crossing(fc, _wrap_deg(180.0 + math.degrees(cmath.phase(value)))))
+    if discrete:
+        ln = complex(values[-1])
         if ln.real < 0.0:
             phase.append(Crossing(ol.loop.nyquist_hz, -20.0 * math.log10(abs(ln))))
-    if not with_gain_crossings:
-        return phase, gain
-    logmag = np.log(np.abs(L))
-    for i in np.nonzero(np.signbit(logmag[:-1]) != np.signbit(logmag[1:]))[0]:
-        fc = scipy.optimize.brentq(
-            lambda x: math.log(abs(_scalar(ol, x))), f[i], f[i + 1], xtol=1e-12
-        )
-        lc = _scalar(ol, fc)
-        gain.append(Crossing(fc, _wrap_deg(180.0 + math.degrees(np.angle(lc)))))
+    phase.sort(key=lambda c: c.freq_hz)
     return phase, gain
 
 
@@ -545,8 +670,7 @@ def bandwidth(
 ) -> Bandwidth:
     """Crossover and -3 dB closed-loop bandwidth of the speed loop (lowest such frequency)."""
     ol = open_loop(model, loop, gains, compensator)
-    f = frequency_grid(model, loop)
-    L = ol(f)
+    f, L = _loop_on_grid(ol)
     _, gain = _model_crossings(ol)
     crossover = gain[0].freq_hz if gain else math.nan
     closed = np.abs(L / (1.0 + L))
