@@ -54,8 +54,9 @@ from __future__ import annotations
 import cmath
 import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
 import scipy.optimize
@@ -242,11 +243,11 @@ def _plant_on_grid(
 
 @functools.lru_cache(maxsize=512)
 def _compensator_on_grid(
-    compensator: Compensator, model: TwoMassParams, loop: LoopStructure
+    compensator: Hashable, model: TwoMassParams, loop: LoopStructure
 ) -> ComplexArray:
     """The compensator's response on the grid of ``model`` and ``loop`` (read-only, cached)."""
     f, _, _ = _plant_on_grid(model, loop)
-    w = compensator.frequency_response(f, loop.control_period_s)
+    w = cast(Compensator, compensator).frequency_response(f, loop.control_period_s)
     w.setflags(write=False)
     return w
 
@@ -269,9 +270,12 @@ def _loop_on_grid(ol: OpenLoop) -> tuple[FloatArray, ComplexArray]:
     resp = pi * _delay_on_grid(model, loop)
     comp = ol.compensator
     if comp is not None:
-        try:
-            w = _compensator_on_grid(comp, model, loop)
-        except TypeError:  # an unhashable compensator: not cached
+        if isinstance(comp, Hashable):
+            try:
+                w = _compensator_on_grid(comp, model, loop)
+            except TypeError:  # a frozen dataclass with an unhashable field
+                w = comp.frequency_response(f, T)
+        else:
             w = comp.frequency_response(f, T)
         resp = resp * w
     return f, resp * plant
