@@ -19,6 +19,8 @@ from drivers.errors import BusError
 
 logger = logging.getLogger(__name__)
 
+_new_message = can.Message.__new__
+
 NO_BUS_MESSAGE = (
     "no CAN bus given: pass --interface and --channel (or set CAN_INTERFACE/CAN_CHANNEL "
     "or ~/.canrc), or use --sim for the virtual drive"
@@ -307,18 +309,25 @@ class InProcessBus(can.BusABC):
                     logger.exception("in-process bus: a receiver failed on a frame")
 
     def _copy(self, msg: can.Message, timestamp: float, *, is_rx: bool) -> can.Message:
-        return can.Message(
-            timestamp=timestamp,
-            arbitration_id=msg.arbitration_id,
-            is_extended_id=msg.is_extended_id,
-            is_remote_frame=msg.is_remote_frame,
-            is_error_frame=msg.is_error_frame,
-            dlc=msg.dlc,
-            data=bytes(msg.data),
-            channel=self._channel_name,
-            is_rx=is_rx,
-            check=False,
-        )
+        """A new frame with the fields ``can.Message(..., check=False)`` would give it.
+
+        Filled in slot by slot: ``Message.__init__``'s argument handling cost several
+        times the copy itself, twice per frame on a --sim run.
+        """
+        frame: can.Message = _new_message(can.Message)
+        frame.timestamp = timestamp
+        frame.arbitration_id = msg.arbitration_id
+        frame.is_extended_id = msg.is_extended_id
+        frame.is_remote_frame = remote = msg.is_remote_frame
+        frame.is_error_frame = msg.is_error_frame
+        frame.channel = self._channel_name
+        frame.is_fd = False
+        frame.is_rx = is_rx
+        frame.bitrate_switch = False
+        frame.error_state_indicator = False
+        frame.data = bytearray() if remote else bytearray(msg.data)
+        frame.dlc = msg.dlc
+        return frame
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         # Frames arrive through send(); the notifier's thread waits here until shutdown.

@@ -372,6 +372,34 @@ class Experiment:
             pos += k
             self.drive.network.send_message(pdo.cob_id, pdo.fmt.pack(*raws))
 
+    def _setpoint_sender(self) -> Callable[[list[float]], None]:
+        """:meth:`_send_setpoints` with the layout resolved once (the lockstep loop's).
+
+        Same frames: each value divided by its factor, REAL32 as float, integers
+        rounded, packed by the PDO's format, one frame per receive PDO in order.
+        """
+        send = self.drive.network.send_message
+        layout: list[tuple[int, Callable[..., bytes], list[tuple[float, bool]], int, int]] = []
+        pos = 0
+        for pdo in self._rx:
+            k = len(pdo.signals)
+            conv = [
+                (factor, param.type == "REAL32")
+                for (_, param), factor in zip(pdo.signals, pdo.factors, strict=True)
+            ]
+            layout.append((pdo.cob_id, pdo.fmt.pack, conv, pos, pos + k))
+            pos += k
+
+        def send_setpoints(values: list[float]) -> None:
+            for cob_id, pack, conv, lo, hi in layout:
+                raws = [
+                    float(v / factor) if real else round(v / factor)
+                    for (factor, real), v in zip(conv, values[lo:hi], strict=True)
+                ]
+                send(cob_id, pack(*raws))
+
+        return send_setpoints
+
     def _on_fault(self, fault: Fault) -> None:
         if fault.code != 0:
             self._faults.append(fault)
@@ -645,16 +673,21 @@ class Experiment:
         start = self._travel_start
         sync = self.drive.network.sync
         step = max(1, n // 100)
+        # Per run, not per cycle: the time-outs, and the setpoints as plain floats (the
+        # same frames as _send_setpoints(tuple(row)) of numpy floats, built faster).
+        timeout_s = scaled(LOCKSTEP_TIMEOUT_S)
+        late_s = scaled(LOCKSTEP_LATE_S)
+        stall_rest_s = scaled(LOCKSTEP_STALL_S - LOCKSTEP_TIMEOUT_S)
+        send_setpoints = self._setpoint_sender()
+        setpoint_rows = setpoints.tolist()
         for k in range(n):
-            self._send_setpoints(tuple(setpoints[k]))
+            send_setpoints(setpoint_rows[k])
             frames = {}
             done.clear()
             sync.transmit()
-            answered = done.wait(scaled(LOCKSTEP_TIMEOUT_S))
+            answered = done.wait(timeout_s)
             if not answered:
-                answered = done.wait(
-                    scaled(LOCKSTEP_LATE_S if frames else LOCKSTEP_STALL_S - LOCKSTEP_TIMEOUT_S)
-                )
+                answered = done.wait(late_s if frames else stall_rest_s)
                 if not answered and not frames:
                     if self._faults:
                         self._check(k, [0.0], ["statusword"], start)

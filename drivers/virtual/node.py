@@ -107,6 +107,9 @@ class _Pdo:
         self.valid = valid
         self.trans_type = trans_type
         self.entries: list[tuple[int, int, int]] = []  # index, subindex, bits
+        # Receive PDOs: the mapped variables, resolved once (None: not in the dictionary;
+        # looked up again, and refused, when a frame arrives).
+        self.variables: list[ODVariable | None] = []
         self.getters: list[_Getter] = []
         self.length = 0
         self.sync_count = 0
@@ -709,7 +712,12 @@ class VirtualDrive:
             index, subindex, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
             pdo.entries.append((index, subindex, bits))
             pdo.length += bits // 8
-            if not receive:
+            if receive:
+                try:
+                    pdo.variables.append(self._var(index, subindex))
+                except (KeyError, AssertionError):
+                    pdo.variables.append(None)
+            else:
                 pdo.getters.append(self._getter(index, subindex))
         return pdo
 
@@ -725,12 +733,12 @@ class VirtualDrive:
     def _write_pdo(self, pdo: _Pdo, data: bytes) -> None:
         offset = 0
         store = self.local.data_store
-        for index, sub, bits in pdo.entries:
+        for (index, sub, bits), var in zip(pdo.entries, pdo.variables, strict=True):
             n = bits // 8
             raw = data[offset : offset + n]
             offset += n
             try:
-                self._write(index, sub, self._var(index, sub), raw)
+                self._write(index, sub, var if var is not None else self._var(index, sub), raw)
             except SdoAbortedError:
                 continue  # out of range: a PDO cannot be refused, the value is ignored
             store.setdefault(index, {})[sub] = raw
