@@ -148,9 +148,14 @@ class FirCompensator:
 
     def frequency_response(self, freq_hz: ArrayLike, sample_period_s: float) -> ComplexArray:
         """``w0 + w1 ((1 - f) z^-m + f z^-(m+1))`` with ``delay_samples = m + f``."""
-        z = _z(freq_hz, sample_period_s)
+        z_inv = 1.0 / _z(freq_hz, sample_period_s)
         h = self.taps()
-        return np.asarray(np.polyval(h[::-1], 1.0 / z), dtype=np.complex128)
+        # The (at most three) nonzero taps only, z^-i by integer powers: a Horner
+        # sweep costs one array pass per sample of delay.
+        out = np.zeros(z_inv.shape, dtype=np.complex128)
+        for lag in np.nonzero(h)[0].tolist():
+            out += h[lag] * z_inv**lag
+        return out
 
     def state_space(self, sample_period_s: float) -> StateSpace:
         """Shift register of the taps."""
