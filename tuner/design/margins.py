@@ -46,8 +46,7 @@ Definitions
   (0, k*) (the stable region connected to zero gain). Found by a log scan of
   the spectral radius (discrete) or abscissa (continuous), seeded with the
   gains 1/|L| of all phase crossings (where poles can cross the stability
-  boundary), then bisection; when the scan stops at the pair around one such
-  gain, k* is that gain.
+  boundary), then bisection.
 * Crossings are bracketed on a log grid (3000 points a decade) and refined
   all together by a vectorised bracketed root finder to 1e-12 Hz.
 """
@@ -559,7 +558,6 @@ def _max_multiplier(ol: OpenLoop) -> float:
     for c in phase:
         k = 10.0 ** (c.margin / 20.0)
         grid.extend([k * (1.0 - 1e-6), k * (1.0 + 1e-6)])
-    seeds = {10.0 ** (c.margin / 20.0) for c in phase}
     previous: float | None = None
     for k in sorted(set(grid)):
         if unstable(k):
@@ -570,12 +568,6 @@ def _max_multiplier(ol: OpenLoop) -> float:
         previous = k
     else:
         return math.inf
-    # Poles reach the unit circle only where k L = -1: when the scan stopped within
-    # the 1e-6 pair around one crossing's gain, the limit is that gain (to the
-    # crossing's 1e-12), which the bisection would only approach to 1e-9.
-    inside = [k for k in seeds if k_lo < k < k_hi]
-    if len(inside) == 1 and k_hi / k_lo < 1.0 + 3e-6:
-        return inside[0]
     for _ in range(_BISECTION_STEPS):
         if k_hi / k_lo < 1.0 + _BISECTION_RTOL:
             break
