@@ -101,6 +101,10 @@ class Firmware:
         self.plant = DiscretePlant(cfg)
         self.period_s = cfg.control_period_s
         self._rng = random.Random(cfg.seed)
+        # The sensor's constants and the noise source, bound once: read 9 times a SYNC.
+        self._gauss = self._rng.gauss
+        self._noise_rad_s = cfg.noise_rad_s
+        self._quantum_rad_s = cfg.quantum_rad_s
         # Parameters (written by the node).
         self.kp = 0.5
         self.ki = 5.0
@@ -219,10 +223,10 @@ class Firmware:
 
     # -- one control period -----------------------------------------------------------------
     def _measure(self, speed: float) -> float:
-        cfg = self.cfg
-        if cfg.noise_rad_s > 0.0:
-            speed += self._rng.gauss(0.0, cfg.noise_rad_s)
-        q = cfg.quantum_rad_s
+        noise = self._noise_rad_s
+        if noise > 0.0:
+            speed += self._gauss(0.0, noise)
+        q = self._quantum_rad_s
         if q > 0.0:
             speed = q * math.floor(speed / q + 0.5)
         return speed
@@ -304,7 +308,8 @@ class Firmware:
         if fifo:
             fifo.append(u)
             u = fifo.pop(0)
-        self.plant.step(u, self.load_torque_nm)
+        plant = self.plant
+        plant.x = plant.step_state(plant.x, u, self.load_torque_nm)
         self.time_s += self.period_s
 
     # -- one SYNC cycle ----------------------------------------------------------------------

@@ -355,7 +355,9 @@ class DiscretePlant:
         self.ad: NDArray[np.float64] = phi[:6, :6]
         self.bd: NDArray[np.float64] = phi[:6, 6:]
         self.x: list[float] = [0.0] * 6
-        self._step = _make_step(self.ad, self.bd)
+        #: ``x -> ad x + bd u`` on plain floats: ``step_state(x, torque_nm, load_nm)``
+        #: returns the next state (the firmware's per-period call, one level less).
+        self.step_state: StepFunction = _make_step(self.ad, self.bd)
 
     def reset(self) -> None:
         """Put the axis at rest at angle zero."""
@@ -363,7 +365,7 @@ class DiscretePlant:
 
     def step(self, torque_nm: float, load_torque_nm: float) -> None:
         """Advance one control period with the inputs held constant."""
-        self.x = self._step(self.x, torque_nm, load_torque_nm)
+        self.x = self.step_state(self.x, torque_nm, load_torque_nm)
 
 
 StepFunction = Callable[[list[float], float, float], list[float]]
