@@ -243,7 +243,8 @@ def _plant_on_grid(
     return f, plant, z
 
 
-@functools.lru_cache(maxsize=512)
+# Each entry holds a grid's worth of complex values (about 0.2 MB): bounded.
+@functools.lru_cache(maxsize=128)
 def _compensator_on_grid(
     compensator: Hashable, model: TwoMassParams, loop: LoopStructure
 ) -> ComplexArray:
@@ -269,7 +270,8 @@ def _loop_on_grid(ol: OpenLoop) -> tuple[FloatArray, ComplexArray]:
     T = loop.control_period_s
     with np.errstate(divide="ignore", invalid="ignore"):
         pi = kp + ki * T * z / (z - 1.0) if ki else np.full(f.shape, kp, dtype=complex)
-    resp = pi * _delay_on_grid(model, loop)
+    # Without a delay the factor is 1: skipped, the product being the same bits.
+    resp = pi * _delay_on_grid(model, loop) if loop.computation_delay_samples else pi
     comp = ol.compensator
     if comp is not None:
         if isinstance(comp, Hashable):
@@ -283,8 +285,9 @@ def _loop_on_grid(ol: OpenLoop) -> tuple[FloatArray, ComplexArray]:
     return f, resp * plant
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=64)
 def _delay_on_grid(model: TwoMassParams, loop: LoopStructure) -> ComplexArray:
+    """``z^-d`` of the computation delay on the grid (read-only, cached)."""
     _, _, z = _plant_on_grid(model, loop)
     d = z ** (-loop.computation_delay_samples)
     d.setflags(write=False)
