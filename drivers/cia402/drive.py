@@ -26,6 +26,7 @@ from drivers.cia402.states import (
     CW_SWITCH_ON,
     MODE_NAMES,
     MODES,
+    POWERLESS_STATES,
     Fault,
     Identity,
     state_from_statusword,
@@ -261,6 +262,7 @@ class Drive:
         self._producer_ms: int | None = None
         self._request_heartbeat = request_heartbeat
         self._nmt_commanded = False
+        self._enabled_here = False
         self._master_watch = _MasterWatch(network, self.node_id, sync_echo)
         self.identity = self._wait_and_identify()
         # Read now so that range checks of torque parameters never need the bus.
@@ -339,14 +341,26 @@ class Drive:
     def stop_heartbeat(self, *, release_drive: bool = True) -> None:
         """Stop the host heartbeat; with ``release_drive`` first tell the drive not to watch it.
 
-        ``release_drive=False`` is what a crashed host looks like to the drive.
+        ``release_drive=False`` is what a crashed host looks like to the drive. A drive
+        this link enabled is released only once its statusword shows it without torque:
+        one whose disabling could not be confirmed (a drive too slow to answer, a lost
+        SDO) keeps watching the host, so the silence that follows disables it.
         """
+        if release_drive and self._enabled_here and not self._confirmed_powerless():
+            release_drive = False  # the experiment's stop has said it could not confirm
         if release_drive:
             with contextlib.suppress(DriveError):
                 self._release_drive()
         if self._heartbeat_task is not None:
             self._heartbeat_task.stop()
             self._heartbeat_task = None
+
+    def _confirmed_powerless(self) -> bool:
+        """True when the statusword, read now, shows a state without torque."""
+        try:
+            return self.cia402_state in POWERLESS_STATES
+        except DriveError:
+            return False
 
     def close(self) -> None:
         """Stop the heartbeat (releasing the drive's watch) and leave the bus to the caller."""
@@ -791,6 +805,7 @@ class Drive:
                 f"node {self.node_id} is in FAULT ({self.fault_text()}); reset the fault first"
             )
         self._download(self.profile.parameter("modes_of_operation"), MODES[mode])
+        self._enabled_here = True  # from now on, close() releases only a confirmed disable
         if state != "OPERATION ENABLED":
             self.controlword(CW_SHUTDOWN)
             self.wait_state("READY TO SWITCH ON")

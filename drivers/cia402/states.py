@@ -24,6 +24,10 @@ _STATES: tuple[tuple[int, int, str], ...] = (
     (0x4F, 0x0F, "FAULT REACTION ACTIVE"),
     (0x4F, 0x08, "FAULT"),
 )
+#: States in which the drive applies no torque (what a stop must end in).
+POWERLESS_STATES = frozenset(
+    {"NOT READY TO SWITCH ON", "SWITCH ON DISABLED", "READY TO SWITCH ON", "FAULT"}
+)
 CW_DISABLE_VOLTAGE = 0x0000
 CW_QUICK_STOP = 0x0002
 CW_SHUTDOWN = 0x0006

@@ -152,3 +152,47 @@ def test_another_heartbeat_consumer_that_is_alive_is_refused(tmp_path: Path) -> 
         virtual.stop()
         for bus in (other_bus, host_bus, node_bus):
             bus.shutdown()
+
+
+
+def _host_leaves(tmp_path: Path, *, disable: bool) -> VirtualDrive:
+    """A host enables the drive (and disables it, or not), then leaves; the drive runs on."""
+    channel = f"test-{uuid.uuid4().hex}"
+    node_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    virtual = VirtualDrive(node_bus, node_id=NODE, state_file=tmp_path / "state.json")
+    virtual.start()
+    with connect_drive(host_bus, node=NODE, profile="virtual") as drive:
+        drive.enable("velocity")
+        assert virtual.state.name == "OPERATION_ENABLED"
+        if disable:
+            drive.disable()
+    host_bus.shutdown()
+    return virtual
+
+
+def test_a_drive_left_enabled_keeps_watching_the_host_and_disables_itself(
+    tmp_path: Path,
+) -> None:
+    # A host that leaves without confirming the drive disabled (here: it never disables
+    # it; on a slow drive: its SDOs time out) must not switch off the drive's heartbeat
+    # watch on its way out, so that the silence after it stops the axis.
+    virtual = _host_leaves(tmp_path, disable=False)
+    try:
+        assert virtual.local.sdo[0x1016][1].raw != 0  # still watched
+        deadline = time.monotonic() + 5.0
+        while virtual.state.name != "FAULT" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert virtual.state.name == "FAULT"
+    finally:
+        virtual.stop()
+
+
+def test_a_drive_confirmed_disabled_is_released(tmp_path: Path) -> None:
+    virtual = _host_leaves(tmp_path, disable=True)
+    try:
+        assert virtual.local.sdo[0x1016][1].raw == 0
+        time.sleep(1.5)  # longer than the watch time: nobody watches, nothing trips
+        assert virtual.state.name == "SWITCH_ON_DISABLED"
+    finally:
+        virtual.stop()
