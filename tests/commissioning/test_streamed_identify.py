@@ -13,9 +13,10 @@ import numpy as np
 
 from tuner.archive import read_run
 
-#: Long enough that the kill falls inside the excitation on a fast machine too
-#: (with a travel window to match: 5 rad/s for 30 s).
-DURATION_S = 30.0
+#: Long enough that the kill falls inside the excitation on a fast machine too (the
+#: simulated drive runs ~10x faster than real time; a travel window to match: 5 rad/s
+#: for 240 s).
+DURATION_S = 240.0
 KILL_AFTER_S = 4.0
 
 
@@ -35,7 +36,7 @@ def test_kill_9_during_identify_leaves_the_first_seconds_of_the_capture(tmp_path
             "--duration",
             str(DURATION_S),
             "--max-travel",
-            "1000",
+            "2000",
             "--archive",
             str(archive),
         ],
