@@ -154,7 +154,6 @@ def test_another_heartbeat_consumer_that_is_alive_is_refused(tmp_path: Path) -> 
             bus.shutdown()
 
 
-
 def _host_leaves(tmp_path: Path, *, disable: bool) -> VirtualDrive:
     """A host enables the drive (and disables it, or not), then leaves; the drive runs on."""
     channel = f"test-{uuid.uuid4().hex}"
