@@ -38,6 +38,10 @@ from identification.twomass import TwoMassFit, _Model
 #: Fewest and most segments a record is cut into.
 MIN_SEGMENTS = 4
 MAX_SEGMENTS = 8
+#: Longest segment re-fitted, samples: a long record's segments are cut to this from
+#: their start, so the cost stops growing with the record (the spread is then that of
+#: shorter segments: wider, never narrower, than the whole record's).
+MAX_SEGMENT_SAMPLES = 2**17
 #: A segment spans at least this many periods of the resonance ...
 MIN_PERIODS = 20
 #: ... and gives at least this many DFT bins in the local band.
@@ -266,13 +270,14 @@ def segment_spread(
     k = segments or _segment_count(y.size, dt, fit, band, n_transient)
     if k < MIN_SEGMENTS:
         return None
-    length = y.size // k
+    stride = y.size // k
+    length = min(stride, MAX_SEGMENT_SAMPLES)
     found = [
         _local_estimate(
             model,
             theta0,
-            x[i * length : (i + 1) * length],
-            y[i * length : (i + 1) * length],
+            x[i * stride : i * stride + length],
+            y[i * stride : i * stride + length],
             dt,
             band,
         )
