@@ -17,7 +17,8 @@ failures by message.
 
 Run: ``SERVOTUNE_BENCH_N=20 pytest tests/benchmarks/bench_random_plants.py
 -o python_files='bench_*.py' -s`` (default N 200, ``SERVOTUNE_BENCH_SEED``
-changes the draw; one run at a time on a shared machine).
+changes the draw, ``SERVOTUNE_BENCH_ONLY=36,168`` or ``1-100`` runs only those plants
+of the draw; one run at a time on a shared machine).
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ from tuner.design.margins import max_stable_gain_multiplier
 
 N_PLANTS = int(os.environ.get("SERVOTUNE_BENCH_N", "200"))
 SEED = int(os.environ.get("SERVOTUNE_BENCH_SEED", "10"))
+#: Plant numbers to run, e.g. "36,168" or "1-100" (default all): every plant is still drawn,
+#: so a plant's number names the same plant as in a full run of the same seed.
+ONLY = os.environ.get("SERVOTUNE_BENCH_ONLY", "")
 #: Control periods drawn, s (each divides the virtual drive's 1 ms SYNC period).
 CONTROL_PERIODS_S = (62.5e-6, 125e-6, 250e-6)
 #: Ratio Ki/Kp of the delivered gains, 1/s (the shipped plants' 10).
@@ -145,8 +149,11 @@ def test_random_plants_identify_at_defaults(tmp_path: Path) -> None:
     failures: Counter[str] = Counter()
     failed_plants: list[str] = []
     wall: list[float] = []
+    selected = _selection(ONLY, N_PLANTS)
     for i in range(N_PLANTS):
         plant = draw(rng, i + 1)
+        if i + 1 not in selected:
+            continue
         path = tmp_path / f"plant-{i + 1}.toml"
         path.write_text(plant.toml())
         archive = tmp_path / "runs"
@@ -186,8 +193,9 @@ def test_random_plants_identify_at_defaults(tmp_path: Path) -> None:
         else:
             far_off += 1
     n_ok = len(errors)
-    print(f"\nrandom plants: {N_PLANTS} (seed {SEED}), identify --sim at its defaults")
-    print(f"  success (exit 0)          {n_ok}/{N_PLANTS} = {100.0 * n_ok / N_PLANTS:.1f} %")
+    n_run = len(selected)
+    print(f"\nrandom plants: {n_run} of {N_PLANTS} (seed {SEED}), identify --sim at its defaults")
+    print(f"  success (exit 0)          {n_ok}/{n_run} = {100.0 * n_ok / n_run:.1f} %")
     if errors:
         p95 = float(np.percentile(errors, 95))
         print(f"  resonance error median    {100.0 * statistics.median(errors):.3f} %")
@@ -200,7 +208,18 @@ def test_random_plants_identify_at_defaults(tmp_path: Path) -> None:
         print(f"  failed {count:3d}: {message}")
     for line in failed_plants:
         print(line)
-    assert n_ok + sum(failures.values()) == N_PLANTS
+    assert n_ok + sum(failures.values()) == n_run
+
+
+def _selection(text: str, n_plants: int) -> set[int]:
+    """Plant numbers from ``"3,7,10-20"`` (1-based, inclusive ranges); all when empty."""
+    if not text.strip():
+        return set(range(1, n_plants + 1))
+    chosen: set[int] = set()
+    for part in text.split(","):
+        lo, _, hi = part.strip().partition("-")
+        chosen.update(range(int(lo), int(hi or lo) + 1))
+    return {n for n in chosen if 1 <= n <= n_plants}
 
 
 def _zeta(plant: Plant) -> float:
