@@ -158,6 +158,7 @@ EXPECTED_KEYS: dict[str, list[str]] = {
         "drift",
         "model_only",
         "reasons",
+        "model_mismatch_tolerance_db",
     ],
     "verify.checks": [
         "gain_margin",

@@ -81,11 +81,16 @@ class MeasuredOpenLoop:
         The hold-corrected open loop with coherence (:func:`frf_dict`).
     plant_frf : dict
         The plant estimated from the same record.
+    gain_margin_std_db : float
+        Standard deviation of the measured gain margin from the record's own
+        statistics (coherence and number of averages at the phase crossover), dB;
+        NaN when no crossing was measured.
     """
 
     margins: Margins
     frf: dict[str, list[float]]
     plant_frf: dict[str, list[float]]
+    gain_margin_std_db: float = math.nan
 
 
 def measured_open_loop(capture: Capture, skip: int = 0) -> MeasuredOpenLoop:
@@ -113,7 +118,39 @@ def measured_open_loop(capture: Capture, skip: int = 0) -> MeasuredOpenLoop:
         margins=Margins.of(m),
         frf=frf_dict(ol.freq_hz, loop, ol.coherence),
         plant_frf=frf_dict(est.plant.freq_hz, est.plant.response, est.plant.coherence),
+        gain_margin_std_db=gain_margin_std_db(ol, m.gm_freq_hz),
     )
+
+
+def gain_margin_std_db(open_loop: Frf, crossing_hz: float) -> float:
+    """Standard deviation of a gain margin read from ``open_loop`` at ``crossing_hz``, dB.
+
+    The H1 estimate's relative standard deviation (coherence and number of
+    averages) of the two bins around the crossing, the larger one, to first order
+    in dB (capped at a relative 1). A large margin is a small loop gain measured as
+    the difference S_dd/S_du - 1 of two nearly equal numbers, so its relative
+    scatter is that of S_du times |1 + L| / |L|.
+    """
+    if not math.isfinite(crossing_hz) or open_loop.freq_hz.size < 2:
+        return math.nan
+    i = int(np.clip(np.searchsorted(open_loop.freq_hz, crossing_hz), 1, open_loop.freq_hz.size - 1))
+    rel = float(np.max(open_loop.relative_std[i - 1 : i + 1]))
+    if not math.isfinite(rel):
+        return math.nan
+    return 20.0 / math.log(10.0) * min(rel, 1.0)
+
+
+def mismatch_tolerance_db(allowed_db: float, measured_std_db: float) -> float:
+    """The gain-margin disagreement a verdict accepts, dB.
+
+    ``allowed_db`` (``--max-model-mismatch``) is the model error the tool accepts;
+    the measurement's own 95 % scatter (1.96 ``measured_std_db``) adds to it in
+    quadrature, so that a margin measured no better than +-3 dB is not called a
+    model error at 2.1 dB.
+    """
+    if not math.isfinite(measured_std_db):
+        return allowed_db
+    return math.hypot(allowed_db, 1.96 * measured_std_db)
 
 
 def _fill(x: np.ndarray, ok: np.ndarray) -> np.ndarray:

@@ -605,6 +605,9 @@ class VerifyResult(Record):
     model came from. ``drift`` is the resonance drift the loop tolerates,
     ``model_only`` whether margins that were not measured were taken from the model
     alone (``--model-only``), ``reasons`` one sentence for every failed check.
+    ``model_mismatch_tolerance_db`` is the gain-margin disagreement accepted between
+    model and measurement, dB: ``--max-model-mismatch`` combined with the measured
+    margin's own 95 % scatter.
     """
 
     node: int
@@ -639,6 +642,7 @@ class VerifyResult(Record):
     drift: Drift | None = None
     model_only: bool = False
     reasons: tuple[str, ...] = ()
+    model_mismatch_tolerance_db: float = math.nan
 
 
 @dataclass(frozen=True, kw_only=True)

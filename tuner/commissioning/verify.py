@@ -171,9 +171,12 @@ def run_verify(
 
     # A speed sensor coarser than the loop's response near the phase crossing makes
     # the measured margin read low: that is the sensor's limit, not a model error.
-    agree = analysis.margins_agree(
-        predicted.gain_margin_db, measured.gain_margin_db, opts.max_model_mismatch_db
+    # The measured margin's own scatter widens the model error allowed: a large
+    # margin is a small loop gain, measured no better than the record allows.
+    tolerance_db = analysis.mismatch_tolerance_db(
+        opts.max_model_mismatch_db, loop_measured.gain_margin_std_db
     )
+    agree = analysis.margins_agree(predicted.gain_margin_db, measured.gain_margin_db, tolerance_db)
     warnings: list[str] = []
     quantum = analysis.speed_quantum(loop_capture.speed_rad_s[n_settle:])
     f_gm = predicted.gain_margin_hz
@@ -195,7 +198,7 @@ def run_verify(
             )
     drift = drift_range(model, loop, gains, comp, opts.min_gm_db, opts.min_pm_deg)
     checks, reasons, notes = verdict(
-        model_m, measured, drift, agree, step.residual_oscillation, opts
+        model_m, measured, drift, agree, step.residual_oscillation, opts, tolerance_db
     )
     warnings.extend(notes)
     result = VerifyResult(
@@ -213,6 +216,7 @@ def run_verify(
         model_as_measured=predicted,
         resolution_limited=resolution_limited,
         speed_quantum_rad_s=quantum,
+        model_mismatch_tolerance_db=tolerance_db,
         warnings=tuple(warnings),
         max_stable_gain=StableGain(uncompensated=g_none, compensated=g_comp),
         gain_multiplier=k_max,
@@ -287,6 +291,7 @@ def verdict(
     agree: bool,
     residual: float,
     opts: VerifyOptions,
+    tolerance_db: float | None = None,
 ) -> tuple[VerifyChecks, list[str], list[str]]:
     """The checks of a verification, one sentence for every failed one, and notes.
 
@@ -367,9 +372,15 @@ def verdict(
     if not agree and opts.model_only and not math.isfinite(measured.gain_margin_db):
         agree = True  # nothing measured to disagree with; the notes say so
     if not agree:
+        allowed = opts.max_model_mismatch_db
+        tol = allowed if tolerance_db is None else tolerance_db
+        widened = (
+            f" ({allowed:g} dB allowed, widened by the measurement's own scatter)"
+            if tol > allowed + 0.05
+            else ""
+        )
         reasons.append(
-            f"model and measurement disagree by more than {opts.max_model_mismatch_db:g} dB "
-            "in gain margin"
+            f"model and measurement disagree by more than {tol:.3g} dB in gain margin{widened}"
         )
     residual_ok = bool(residual <= opts.max_residual)
     if not residual_ok:
