@@ -540,8 +540,10 @@ class VirtualDrive:
                 _log_failure("heartbeat watchdog round failed", exc)
                 if failures >= WATCHDOG_MAX_FAILURES:
                     # Watching no longer works: a drive that cannot watch its host stops.
-                    with contextlib.suppress(Exception), self._lock:
-                        self._fault(ERR_INTERNAL_SOFTWARE)
+                    with contextlib.suppress(Exception):
+                        with self._lock:
+                            self._fault(ERR_INTERNAL_SOFTWARE, emcy=False)
+                        self._send_emcy(ERR_INTERNAL_SOFTWARE)
                     failures = 0
 
     def _watch_once(self) -> None:
@@ -550,17 +552,31 @@ class VirtualDrive:
             return
         if time.monotonic() - last > self._hb_time_s:
             with self._lock:
-                if self._hb_last == last:  # no heartbeat arrived meanwhile
+                tripped = self._hb_last == last  # no heartbeat arrived meanwhile
+                if tripped:
                     self._hb_last = None  # monitoring restarts with the next heartbeat
-                    self._fault(ERR_HEARTBEAT)
+                    self._fault(ERR_HEARTBEAT, emcy=False)
+            # The EMCY goes out after the node's lock is released: a host thread may hold
+            # the in-process bus's delivery lock while it waits for the node's (an RPDO),
+            # and sending under the node's lock would wait for it the other way round.
+            if tripped:
+                self._send_emcy(ERR_HEARTBEAT)
 
     # -- faults ----------------------------------------------------------------------------------
-    def _fault(self, code: int) -> None:
-        """Torque off and FAULT first, then the EMCY (whose send may fail)."""
+    def _fault(self, code: int, *, emcy: bool = True) -> None:
+        """Torque off and FAULT first, then the EMCY (whose send may fail).
+
+        ``emcy=False`` leaves the EMCY to the caller (:meth:`_send_emcy`), for a thread
+        that holds the node's lock but not the bus's: it sends it once it has let go.
+        """
         self.fw.trip_code = None
         self.fw.set_operation(0)
         self.cia402.fault()
         self._error_code = code
+        if emcy:
+            self._send_emcy(code)
+
+    def _send_emcy(self, code: int) -> None:
         try:
             self._emcy(code)
         except Exception as exc:  # the state is what counts; the host reads 0x603F
