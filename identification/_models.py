@@ -120,6 +120,20 @@ def _compensator_ss(loop: SpeedLoop) -> tuple[FloatArray, FloatArray, FloatArray
     return ac, bc[:, 0], cc[0], float(dc[0, 0])
 
 
+def _companion(num: FloatArray, den: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(A, B, C) of the controllable canonical form of ``num / den`` (``den`` monic, the
+    numerator of no higher degree): what ``scipy.signal.tf2ss`` returns, without its
+    normalisation, which cost a fit a tenth of its time (the model is built per evaluation)."""
+    k = den.size
+    b = np.concatenate([np.zeros(k - num.size), num])
+    a = np.zeros((k - 1, k - 1))
+    a[0] = -den[1:]
+    a[1:, :-1] = np.eye(k - 2)
+    b_in = np.zeros(k - 1)
+    b_in[0] = 1.0
+    return a, b_in, b[1:] - b[0] * den[1:]
+
+
 def lifted_response(
     num: FloatArray,
     den: FloatArray,
@@ -136,15 +150,14 @@ def lifted_response(
     den : ndarray of float
         Discrete closed-loop denominator (in z), for the transient term.
     """
-    a, b, c, _ = sps.tf2ss(num, den)
+    a, b_in, c = _companion(num, den)
     n = a.shape[0]
     h = loop.control_period_s
     sub = max(1, round(sample_period_s / h))
     aug = np.zeros((n + 1, n + 1))
-    aug[:n, :n], aug[:n, n] = a * h, b[:, 0] * h
+    aug[:n, :n], aug[:n, n] = a * h, b_in * h
     e = expm(aug)
     ad, bd = e[:n, :n], e[:n, n]
-    c = c[0]
     kp, ki_t = loop.kp_nm_s_rad, loop.ki_nm_rad * h
     ac, bc, cc, dc = _compensator_ss(loop)
     q = ac.shape[0]

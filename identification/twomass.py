@@ -861,6 +861,21 @@ def fit_two_mass_records(
     return fit
 
 
+class _Powers:
+    """``z_inv[:, None] ** arange(k)``, computed once per ``k``: the transient basis of every
+    evaluation of a fit (complex powers of every bin cost more than the rest of it)."""
+
+    def __init__(self, z_inv: NDArray[np.complex128]) -> None:
+        self.z_inv = z_inv
+        self.cache: dict[int, NDArray[np.complex128]] = {}
+
+    def __call__(self, k: int) -> NDArray[np.complex128]:
+        found = self.cache.get(k)
+        if found is None:
+            found = self.cache[k] = self.z_inv[:, None] ** np.arange(k)
+        return found
+
+
 def _projected(
     model: _Model,
     freq: NDArray[np.float64],
@@ -872,13 +887,14 @@ def _projected(
     """Residual on every bin and block, the transient projected out (weights per bin)."""
     z_inv = np.exp(-2j * np.pi * freq * dt)
     w = np.ones(2 * freq.size) if weight is None else np.concatenate([weight, weight])
+    powers = _Powers(z_inv)
 
     def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
         g, den = model.response(theta, freq)
         err = ys - g[:, None] * xs
         # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
         a = np.polyval(den[::-1], z_inv)
-        basis = z_inv[:, None] ** np.arange(den.size) / a[:, None]
+        basis = powers(den.size) / a[:, None]
         q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w[:, None])
         e = np.concatenate([err.real, err.imag]) * w[:, None]
         return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
@@ -1024,6 +1040,7 @@ def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float
     edge_f = np.concatenate([gp.f_lo[mu], gp.f_hi[mu]])
     freqs = np.concatenate([gp.f_c, edge_f])
     z_inv = np.exp(-2j * np.pi * freqs * dt)
+    powers = _Powers(z_inv)
     n_g, n_multi = gp.size, int(mu.sum())
     w_form = weight[mu]
     # Rows: sqrt(M) (mean error - transient), sqrt(D2) (slope of error - of transient).
@@ -1044,7 +1061,7 @@ def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float
         )
         mean = (y0 - g[:, None] * x0 - s[:, None] * dx0) * inv_m
         slope = (y1 - g[mu, None] * x1 - s[mu, None] * dx1) * inv_d2
-        basis_all = z_inv[:, None] ** np.arange(den.size) / np.polyval(den[::-1], z_inv)[:, None]
+        basis_all = powers(den.size) / np.polyval(den[::-1], z_inv)[:, None]
         basis_slope = (basis_all[n_g + n_multi :] - basis_all[n_g : n_g + n_multi]) / span[mu, None]
         basis = np.concatenate([basis_all[:n_g], basis_slope])
         q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w_rows[:, None])

@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, stats
 
 from identification._signals import as_signal
-from identification.twomass import TwoMassFit, _Model
+from identification.twomass import TwoMassFit, _Model, _Powers
 
 #: Fewest and most segments a record is cut into.
 MIN_SEGMENTS = 4
@@ -184,6 +184,7 @@ def _local_estimate(
     scale = float(np.sqrt(np.mean(np.abs(yf) ** 2))) or 1.0
     xf, yf = xf / scale, yf / scale
     z_inv = np.exp(-2j * np.pi * freq * dt)
+    powers = _Powers(z_inv)
     target = np.concatenate([yf.real, yf.imag])
     # A first-order tilt of the gain over the band takes up lags the model lacks there.
     tilt = freq / f0 - 1.0
@@ -194,7 +195,7 @@ def _local_estimate(
         g, den = model.response(theta, freq)
         g = g * xf
         a = np.polyval(den[::-1], z_inv)
-        transient = z_inv[:, None] ** np.arange(den.size) / a[:, None]
+        transient = powers(den.size) / a[:, None]
         # Complex gain and tilt, and the real-coefficient transient: all linear.
         cols = np.concatenate(
             [np.stack([g, 1j * g, tilt * g, 1j * tilt * g], axis=1), transient], axis=1
@@ -258,11 +259,12 @@ def segment_spread(
         ``None`` when fewer than four segments resolve the mode.
     """
     dt = float(sample_period_s)
-    u = as_signal(torque_nm, "torque demand")
-    y = as_signal(speed_rad_s, "speed")
+    # Read-only views: an hour-long record is not held twice (the segments are copied).
+    u = as_signal(torque_nm, "torque demand", copy=False)
+    y = as_signal(speed_rad_s, "speed", copy=False)
     x = u
     if fit.speed_loop is not None and injected_nm is not None:
-        x = as_signal(injected_nm, "injected torque")
+        x = as_signal(injected_nm, "injected torque", copy=False)
     model = _Model(fit.feedback, dt, fit.lag_pole_rad_s, fit.resonance_ratio, fit.speed_loop)
     theta0 = _theta(model, fit)
     n_transient = model.response(theta0, np.array([fit.resonance_hz]))[1].size
