@@ -119,24 +119,67 @@ class Identification:
         return self.model.t_osc_ci_s
 
 
+#: Template of the periodicity check of a long record, samples: its correlation with the
+#: record's first half is computed block by block (the exact autocorrelation of an hour
+#: took an FFT of twice its length, 145 MB and most of a second).
+LINE_SPECTRUM_WINDOW = 2**16
+#: A normalised correlation above this at a lag of 32 samples or more is a repeat.
+LINE_SPECTRUM_MIN_CORRELATION = 0.95
+
+
 def _line_spectrum(excitation: np.ndarray) -> bool:
-    """Whether the excitation repeats itself within the record (a multisine, a short PRBS)."""
+    """Whether the excitation repeats itself within the record (a multisine, a short PRBS).
+
+    A repeat is a lag from 32 samples to half the record at which the record matches
+    itself (normalised correlation above 0.95). Up to four windows long the whole
+    autocorrelation is taken; a longer record compares its first
+    :data:`LINE_SPECTRUM_WINDOW` samples with every stretch of its first half.
+    """
+    n = excitation.size
+    if n < 64:
+        return False
+    if n <= 4 * LINE_SPECTRUM_WINDOW:
+        return _repeats_exact(excitation)
+    mean = float(np.mean(excitation))
+    width = LINE_SPECTRUM_WINDOW
+    template = excitation[:width] - mean
+    template_energy = float(template @ template)
+    if template_energy <= 0.0:
+        return False
+    size = 4 * width
+    template_f = np.conj(np.fft.rfft(template, size))
+    hop = size - width
+    last_lag = n // 2
+    for start in range(0, last_lag + 1, hop):
+        block = excitation[start : start + size] - mean
+        # Lag k of this block: sum_i template[i] block[k + i], for k + width <= len(block).
+        lags = block.size - width + 1
+        corr = np.fft.irfft(np.fft.rfft(block, size) * template_f, size)[:lags]
+        energy = np.concatenate([[0.0], np.cumsum(block * block)])
+        stretch = energy[width : width + lags] - energy[:lags]
+        lag = start + np.arange(lags)
+        use = (lag >= 32) & (lag <= last_lag) & (stretch > 0.0)
+        if not use.any():
+            continue
+        rho = corr[use] / np.sqrt(template_energy * stretch[use])
+        if float(np.max(rho)) > LINE_SPECTRUM_MIN_CORRELATION:
+            return True
+    return False
+
+
+def _repeats_exact(excitation: np.ndarray) -> bool:
+    """:func:`_line_spectrum` on the whole autocorrelation (records of a few windows)."""
     x = excitation - excitation.mean()
     n = x.size
     power = float(np.mean(x**2))
     # Zero-padded to at least 2n (no circular wrap) and to a length with small prime
-    # factors: 2n itself can hold a large prime (an hour at 1 kHz: 7x slower).
+    # factors: 2n itself can hold a large prime.
     size = next_fast_len(2 * n, real=True)
-    spec = np.fft.rfft(x, size)
-    del x  # an hour's temporaries one at a time (peak memory)
-    spec_power = np.abs(spec)
-    del spec
-    spec_power *= spec_power
-    acf = np.fft.irfft(spec_power, size)[: n // 2 + 1].copy()
-    del spec_power
+    spec_power = np.abs(np.fft.rfft(x, size)) ** 2
+    acf = np.fft.irfft(spec_power, size)[: n // 2 + 1]
     overlap = n - np.arange(n // 2 + 1)
     normalised = acf / (overlap * power)
-    return bool(n >= 64 and np.max(normalised[32:]) > 0.95)
+    return bool(np.max(normalised[32:]) > LINE_SPECTRUM_MIN_CORRELATION)
 
 
 def _convincing(model: TwoMassFit) -> bool:

@@ -77,3 +77,27 @@ def test_blocks_follow_the_documented_little_endian_layout(tmp_path: Path) -> No
     for name, values in columns.items():
         np.testing.assert_array_equal(back[name], values)
         assert back[name].dtype == values.dtype
+
+
+def test_a_reader_given_signals_keeps_only_those_columns(tmp_path: Path) -> None:
+    n = 2345  # five blocks, the last partial
+    columns = {
+        "t_s": np.arange(n) * 1e-3,
+        "speed_rad_s": np.sin(np.arange(n) * 0.01),
+        "statusword": np.arange(n, dtype=np.uint16),
+        "lost": np.arange(n) % 7 == 0,
+    }
+    with RunWriter.create(tmp_path, "identify", 1, []) as run:
+        run.write_capture("identify", columns, 1e-3, meta={"excitation": "prbs"})
+        run.write_capture("step", {"speed_rad_s": np.ones(10)}, 1e-3)
+    back = read_run(run.path, signals={"speed_rad_s", "lost", "not_there"})
+    ident = back.captures["identify"]
+    assert set(ident.signals) == {"speed_rad_s", "lost"}
+    assert ident.n_samples == n and ident.meta == {"excitation": "prbs"}
+    np.testing.assert_array_equal(ident.signals["speed_rad_s"], columns["speed_rad_s"])
+    np.testing.assert_array_equal(ident.signals["lost"], columns["lost"])
+    assert ident.signals["lost"].dtype == np.bool_
+    np.testing.assert_array_equal(back.captures["step"].signals["speed_rad_s"], np.ones(10))
+    # Files of the JSON era too.
+    old = read_run(OLD_RUN, signals={"statusword"}).captures["identify"]
+    assert set(old.signals) == {"statusword"} and old.n_samples == 1200

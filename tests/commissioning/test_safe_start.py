@@ -126,7 +126,12 @@ def test_a_30_s_excitation_is_split_into_segments_inside_the_travel_window(
         start += length
     again = cli("identify", "--from-run", str(summary.path), "--json")
     assert again.code == 0, again.err
-    assert again.json()["resonance_hz"] == pytest.approx(out["resonance_hz"], rel=0.005)
+    # The run file's columns, split into their segments and centred, are what the live
+    # identification analysed: the same figures.
+    redo = again.json()
+    for key in ("resonance_hz", "damping", "antiresonance_hz"):
+        assert redo[key] == pytest.approx(out[key], rel=1e-9), key
+    assert redo["resonance_ci_hz"] == pytest.approx(out["resonance_ci_hz"], rel=1e-9)
 
 
 def test_a_plan_that_cannot_fit_is_refused_before_the_drive_is_enabled(

@@ -139,3 +139,24 @@ def test_a_periodic_excitation_is_flagged_for_its_damping_interval() -> None:
     )
     assert result.resonance_hz == pytest.approx(100.0, rel=0.003)
     assert any("periodic excitation" in w for w in result.warnings)
+
+
+def test_a_long_record_is_checked_for_repeats_without_the_whole_autocorrelation() -> None:
+    from identification.excitation import prbs
+    from identification.identify import LINE_SPECTRUM_WINDOW, _line_spectrum, _repeats_exact
+
+    rng = np.random.default_rng(5)
+    # Longer than four windows: the windowed check. A period longer than the window,
+    # one shorter, and records that never repeat.
+    long_period = np.tile(prbs(1.0, DT, order=17, seed=1).samples, 3)
+    short_period = np.tile(prbs(1.0, DT, order=13, seed=1).samples, 40)
+    one_and_a_bit = prbs(1.0, DT, order=18, seed=2).samples
+    partial = np.concatenate([one_and_a_bit, one_and_a_bit[:100_000]])  # repeat at lag > n/2
+    noise = rng.normal(size=300_000)
+    for x in (long_period, short_period, partial, noise):
+        assert x.size > 4 * LINE_SPECTRUM_WINDOW
+    assert _line_spectrum(long_period) and _line_spectrum(short_period)
+    assert not _line_spectrum(partial) and not _line_spectrum(noise)
+    # The same answers as the whole autocorrelation.
+    for x in (long_period, short_period, partial, noise):
+        assert _line_spectrum(x) == _repeats_exact(x)

@@ -12,7 +12,7 @@ import mmap
 import os
 import struct
 import time
-from collections.abc import Callable, Generator, Iterator, Mapping
+from collections.abc import Callable, Collection, Generator, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -287,7 +287,13 @@ def _column(values: list[Any], dtype: str | None) -> np.ndarray:
 class _CaptureBuilder:
     """Collects the blocks of one capture: binary columns, or JSON (files before 0.x)."""
 
-    def __init__(self, channel: Channel, path: Path, expected_blocks: int = 1) -> None:
+    def __init__(
+        self,
+        channel: Channel,
+        path: Path,
+        expected_blocks: int = 1,
+        signals: Collection[str] | None = None,
+    ) -> None:
         meta = channel.metadata
         self.path = path
         self.name = channel.topic[len(CAPTURE_PREFIX) :]
@@ -303,6 +309,9 @@ class _CaptureBuilder:
                 f"run file {path} is damaged (capture {self.name}: {exc}); "
                 f"run `servotune runs recover {path}` to save what it holds"
             ) from None
+        # The columns kept (every block is still decoded and checked): an hour's unused
+        # columns would hold hundreds of MB.
+        self.kept = [i for i, s in enumerate(self.signals) if signals is None or s in signals]
         self.binary = channel.message_encoding == BLOCK_ENCODING
         self.blocks: list[tuple[int, dict[str, Any]]] = []
         # Binary blocks are copied into preallocated columns as they arrive (their bytes
@@ -329,9 +338,10 @@ class _CaptureBuilder:
             first, count, columns = decode_block(message.data, self._block_dtypes)
         except ValueError as exc:
             raise ArchiveError(f"run file {self.path}, capture {self.name}: {exc}") from None
+        columns = [columns[i] for i in self.kept]
         if not self.arrays:
             size = max(count, 1) * self.expected_blocks
-            self.arrays = [np.empty(size, dtype) for dtype in self._block_dtypes]
+            self.arrays = [np.empty(size, self._block_dtypes[i]) for i in self.kept]
         elif self.filled + count > self.arrays[0].size:
             # More blocks than the statistics said (or a short first one): grow in place.
             size = max(2 * self.arrays[0].size, self.filled + count)
@@ -348,11 +358,12 @@ class _CaptureBuilder:
         if self.binary:
             order = np.argsort(np.asarray(self.firsts, dtype=np.int64), kind="stable")
             in_order = bool(np.all(order == np.arange(order.size)))
-            for i, signal in enumerate(self.signals):
+            for j, i in enumerate(self.kept):
+                signal = self.signals[i]
                 if not self.arrays:
                     signals[signal] = np.empty(0, self._block_dtypes[i])
                     continue
-                array = self.arrays[i]
+                array = self.arrays[j]
                 if in_order:  # the usual case: trim the spare room, no copy
                     array.resize(self.filled, refcheck=False)
                 else:  # blocks written out of order: one copy in first-index order
@@ -363,7 +374,7 @@ class _CaptureBuilder:
             self.arrays = []
             return RunCapture(self.name, self.sample_period_s, signals, self.meta)
         self.blocks.sort(key=lambda item: item[0])
-        for signal in self.signals:
+        for signal in (self.signals[i] for i in self.kept):
             values: list[Any] = []
             for _first, block in self.blocks:
                 values.extend(block[signal])
@@ -383,7 +394,12 @@ def _block_counts(path: Path) -> dict[int, int]:
     return dict(summary.statistics.channel_message_counts)
 
 
-def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
+def read_run(
+    path: str | os.PathLike[str],
+    *,
+    frames: bool = False,
+    signals: Collection[str] | None = None,
+) -> Run:
     """Read a complete run file.
 
     Parameters
@@ -393,6 +409,9 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
     frames : bool
         Also load the CAN frames into ``Run.frames`` (a long run holds millions;
         :func:`iter_frames` streams them instead).
+    signals : collection of str, optional
+        Only these columns of the captures (default: every column); a capture's
+        ``signals`` then holds those of them it has.
 
     Raises
     ------
@@ -418,7 +437,7 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
             builder = captures.get(topic)
             if builder is None:
                 builder = captures[topic] = _CaptureBuilder(
-                    channel, path, counts.get(channel.id, 1)
+                    channel, path, counts.get(channel.id, 1), signals
                 )
             builder.add(message)
             continue

@@ -291,20 +291,116 @@ def capture_from_csv(
     )
 
 
-def _records(records: list[Capture], skip: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+#: The capture columns an identification reads (``identify --from-run`` loads only these):
+#: the injected offset (closed loop) or target torque (torque mode), torque demand, speed.
+IDENTIFY_COLUMNS = ("torque_offset_nm", "target_torque_nm", "torque_demand_nm", "speed_rad_s")
+
+
+@dataclass(frozen=True)
+class RecordSignals:
+    """The excitation, torque and speed an identification analyses, joined over records.
+
+    Attributes
+    ----------
+    injected_nm : ndarray, shape (n,)
+        Injected torque offset d (closed loop) or target torque (torque mode), N m.
+    torque_nm : ndarray, shape (n,)
+        Torque demand u, N m.
+    speed_rad_s : ndarray, shape (n,)
+        Measured speed y, rad/s.
+    sample_period_s : float
+        Sample period, s.
+    """
+
+    injected_nm: np.ndarray
+    torque_nm: np.ndarray
+    speed_rad_s: np.ndarray
+    sample_period_s: float
+
+
+def record_signals(
+    columns: Mapping[str, np.ndarray],
+    mode: str,
+    sample_period_s: float,
+    *,
+    skip: int = 0,
+    segments: list[int] | None = None,
+    centred: bool = False,
+) -> RecordSignals:
+    """The analysed signals of capture columns, written once into the joined arrays.
+
+    Parameters
+    ----------
+    columns : mapping of str to ndarray, each shape (n,)
+        At least the :data:`IDENTIFY_COLUMNS` the mode needs.
+    mode : {"velocity", "torque"}
+        Torque mode takes the target torque as the excitation.
+    sample_period_s : float
+        Sample period, s.
+    skip : int
+        Settling samples dropped at the start of each segment.
+    segments : list of int, optional
+        Lengths of the segments the capture was run in (their sum is n); default one.
+    centred : bool
+        Take each segment's torque demand and speed less their means after ``skip``:
+        segments held at opposite speeds are joined for the analysis, and each join
+        would otherwise be a jump of twice the speed, broadband power nobody injected.
+
+    Returns
+    -------
+    RecordSignals
+        Lost samples (non-finite in any signal) hold the previous value (0 at a start).
+    """
+    first = "target_torque_nm" if mode == "torque" else "torque_offset_nm"
+    names = (first, "torque_demand_nm", "speed_rad_s")
+    n = len(columns["speed_rad_s"])
+    lengths = segments if segments and sum(segments) == n else [n]
+    bounds = []
+    start = 0
+    for length in lengths:
+        bounds.append((start + min(skip, length), start + length))
+        start += length
+    total = sum(b - a for a, b in bounds)
+    out = [np.empty(total) for _ in names]
+    at = 0
+    for a, b in bounds:
+        parts = [np.asarray(columns[k][a:b], dtype=float) for k in names]
+        ok = np.isfinite(parts[0]) & np.isfinite(parts[1]) & np.isfinite(parts[2])
+        for i, (target, part) in enumerate(zip(out, parts, strict=True)):
+            # The means are those of the whole segment after ``skip`` (as the live path).
+            seg = target[at : at + b - a]
+            if centred and i > 0:
+                np.subtract(part, finite_mean(part), out=seg)
+            else:
+                seg[...] = part
+            if not ok.all():
+                seg[...] = _fill(seg, ok)
+        at += b - a
+    return RecordSignals(out[0], out[1], out[2], float(sample_period_s))
+
+
+def finite_mean(values: np.ndarray) -> float:
+    """Mean of the finite samples of ``values`` (0 without any)."""
+    ok = np.isfinite(values)
+    if ok.all():
+        return float(np.mean(values))
+    return float(np.mean(values[ok])) if ok.any() else 0.0
+
+
+def _records(records: list[Capture], skip: int) -> RecordSignals:
     periods = {round(r.sample_period_s, 12) for r in records}
     if len(periods) != 1:
         raise IdentificationError(f"records have different sample periods: {sorted(periods)} s")
-    parts = []
-    for rec in records:
-        part = slice(skip, rec.t_s.size)
-        d, u, y = rec.torque_offset_nm[part], rec.torque_demand_nm[part], rec.speed_rad_s[part]
-        if rec.mode == "torque":
-            d = rec.target_torque_nm[part]
-        ok = np.isfinite(d) & np.isfinite(u) & np.isfinite(y)
-        parts.append([_fill(x, ok) for x in (d, u, y)])
-    d, u, y = (np.concatenate([p[i] for p in parts]) for i in range(3))
-    return d, u, y, records[0].sample_period_s
+    parts = [
+        record_signals(rec.to_dict(), rec.mode, rec.sample_period_s, skip=skip) for rec in records
+    ]
+    if len(parts) == 1:
+        return parts[0]
+    d, u, y = (
+        np.concatenate([getattr(p, k) for p in parts])
+        for k in ("injected_nm", "torque_nm", "speed_rad_s")
+    )
+    return RecordSignals(d, u, y, records[0].sample_period_s)
 
 
 def compensator_coefficients(
@@ -372,7 +468,7 @@ def loop_from_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def identify_records(
-    records: list[Capture],
+    records: list[Capture] | RecordSignals,
     *,
     skip: int = 0,
     feedback: str = "motor",
@@ -390,8 +486,9 @@ def identify_records(
 
     Parameters
     ----------
-    records : list of Capture
-        Excitation experiments (the first ``skip`` samples of each are settling).
+    records : list of Capture, or RecordSignals
+        Excitation experiments (the first ``skip`` samples of each are settling), or
+        their signals already extracted (:func:`record_signals`; ``skip`` is then unused).
     feedback : {"motor", "load"}
         Which speed the records hold.
     band_hz : (float, float), optional
@@ -420,7 +517,9 @@ def identify_records(
     InputError
         The identified resonance lies outside ``band_hz``.
     """
-    d, u, y, period = _records(records, skip)
+    signals = records if isinstance(records, RecordSignals) else _records(records, skip)
+    d, u, y = signals.injected_nm, signals.torque_nm, signals.speed_rad_s
+    period = signals.sample_period_s
     speed_loop = None
     if loop is not None and gains is not None and not open_loop:
         num, den = coefficients or compensator_coefficients(compensator)

@@ -862,7 +862,7 @@ def _problem(
 
 
 def _centred(capture: Capture, skip: int) -> Capture:
-    """The capture with its speed and torque demand less their means after ``skip``.
+    """The capture with its speeds and torque demand less their means after ``skip``.
 
     Segments held at opposite speeds are joined for the analysis: without this
     each join would be a jump of twice the speed, broadband power nobody injected.
@@ -871,29 +871,8 @@ def _centred(capture: Capture, skip: int) -> Capture:
     for key in ("speed_rad_s", "torque_demand_nm", "load_speed_rad_s", "target_velocity_rad_s"):
         values = data.get(key)
         if isinstance(values, np.ndarray) and values.size > skip:
-            tail = values[skip:]
-            ok = np.isfinite(tail)
-            if ok.any():
-                data[key] = values - float(np.mean(tail[ok]))
+            data[key] = values - analysis.finite_mean(values[skip:])
     return Capture.from_dict(data)
-
-
-def split_segments(capture: Capture, meta: dict[str, Any]) -> list[Capture]:
-    """An identification capture as the segments it was run in (``segment_samples`` meta)."""
-    lengths = meta.get("segment_samples")
-    if not isinstance(lengths, list) or len(lengths) < 2 or sum(lengths) != capture.t_s.size:
-        return [capture]
-    data = capture.to_dict()
-    out: list[Capture] = []
-    start = 0
-    for length in lengths:
-        part = {
-            k: (v[start : start + int(length)] if isinstance(v, np.ndarray) else v)
-            for k, v in data.items()
-        }
-        out.append(Capture.from_dict(part))
-        start += int(length)
-    return out
 
 
 #: Shortest stretch after a step edge the ring-down fit takes, s.
@@ -1003,21 +982,28 @@ def identify_offline(
     if bool(from_run) == bool(from_csv):
         raise InputError("give --from-run or --from-csv, not both")
     if from_run:
-        source = read_run(resolve_run(archive, from_run))
+        # Only the columns the analysis reads: an hour's eleven would hold 320 MB.
+        source = read_run(resolve_run(archive, from_run), signals=analysis.IDENTIFY_COLUMNS)
         cap = source.captures.get(_analysed_capture(source.results.get("safe_start")))
         if cap is None:
             raise InputError(f"run {source.name} holds no identification capture")
-        capture = Capture.from_dict(
-            {
-                **cap.signals,
-                "sample_period_s": cap.sample_period_s,
-                "mode": "torque" if cap.meta.get("open_loop") else "velocity",
-            }
-        )
+        mode = "torque" if cap.meta.get("open_loop") else "velocity"
+        injected = "target_torque_nm" if mode == "torque" else "torque_offset_nm"
+        missing = [k for k in (injected, "torque_demand_nm", "speed_rad_s") if k not in cap.signals]
+        if missing:
+            raise InputError(f"capture {cap.name} of run {source.name} lacks {', '.join(missing)}")
         node = source.node if source.node is not None else node
         recorded = analysis.loop_from_meta(cap.meta)
-        records = [_centred(c, recorded["skip"]) for c in split_segments(capture, cap.meta)]
-        del source, cap, capture  # the uncentred columns go (an hour: 115 MB)
+        lengths = cap.meta.get("segment_samples")
+        records: list[Capture] | analysis.RecordSignals = analysis.record_signals(
+            cap.signals,
+            mode,
+            cap.sample_period_s,
+            skip=recorded["skip"],
+            segments=[int(v) for v in lengths] if isinstance(lengths, list) else None,
+            centred=True,
+        )
+        del source, cap  # the read columns go (an hour: 115 MB)
     else:
         records, recorded = _csv_records(archive, from_csv, csv or CsvOptions())
     with RunWriter.create(archive, "identify", node, list(argv)) as run:
