@@ -22,7 +22,7 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, Message, MessageIndex, Schema
 from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
@@ -223,30 +223,70 @@ def _iter_chunks(
     for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
         if index.message_index_offsets and not keep.intersection(index.message_index_offsets):
             continue
+        starts = _message_starts(f, index, keep)
         f.seek(index.chunk_start_offset + 1 + 8)
         chunk = Chunk.read(ReadDataStream(f))
         stream, length = get_chunk_data_stream(chunk, validate_crc=True)
         data = stream.read(length)
-        # Only the wanted messages become objects (a run's preview has 25 per block).
+        if starts is not None:
+            # The chunk's message indexes say where the wanted messages are: the others
+            # (a capture's preview has 25 per block) are not even stepped over.
+            for pos in starts:
+                yield _message_at(data, pos, length, channels)
+            continue
+        # Only the wanted messages become objects.
         pos = 0
         while pos < length:
             opcode, size = _CHUNK_RECORD.unpack_from(data, pos)
-            body = pos + _CHUNK_RECORD.size
-            pos = body + size
-            if opcode != Opcode.MESSAGE:
-                continue
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
-            if channel_id in keep:
-                message = Message(
-                    channel_id=channel_id,
-                    log_time=log_time,
-                    data=data[body + _MESSAGE_HEAD.size : pos],
-                    publish_time=publish_time,
-                    sequence=sequence,
-                )
-                yield channels[channel_id], message
+            if opcode == Opcode.MESSAGE:
+                (channel_id,) = _CHANNEL_ID.unpack_from(data, pos + _CHUNK_RECORD.size)
+                if channel_id in keep:
+                    yield _message_at(data, pos, length, channels)
+            pos += _CHUNK_RECORD.size + size
         if pos != length:
             raise ArchiveError("a chunk's records overrun its end")
+
+
+_CHANNEL_ID = struct.Struct("<H")
+
+
+def _message_starts(f: BinaryIO, index: Any, keep: set[int]) -> list[int] | None:
+    """Offsets of the wanted channels' messages in a chunk's records, in file order,
+    from its message indexes (``None`` when the chunk has none: step through it)."""
+    if not index.message_index_offsets:
+        return None
+    starts: list[int] = []
+    for channel_id, offset in index.message_index_offsets.items():
+        if channel_id not in keep:
+            continue
+        f.seek(offset)
+        opcode, _size = _CHUNK_RECORD.unpack(f.read(_CHUNK_RECORD.size))
+        if opcode != Opcode.MESSAGE_INDEX:
+            raise ArchiveError("a chunk's message index is not where the summary says")
+        message_index = MessageIndex.read(ReadDataStream(f))
+        starts.extend(at for _log_time, at in message_index.records)
+    starts.sort()
+    return starts
+
+
+def _message_at(
+    data: bytes, pos: int, length: int, channels: Mapping[int, Channel]
+) -> tuple[Channel, Message]:
+    """The message record at ``pos`` of a chunk's ``length`` bytes of records."""
+    opcode, size = _CHUNK_RECORD.unpack_from(data, pos)
+    body = pos + _CHUNK_RECORD.size
+    end = body + size
+    if opcode != Opcode.MESSAGE or end > length:
+        raise ArchiveError("a chunk's message index points at no message")
+    channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
+    message = Message(
+        channel_id=channel_id,
+        log_time=log_time,
+        data=data[body + _MESSAGE_HEAD.size : end],
+        publish_time=publish_time,
+        sequence=sequence,
+    )
+    return channels[channel_id], message
 
 
 def _decode(message: Message, path: Path) -> Any:
