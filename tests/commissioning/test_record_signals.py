@@ -56,6 +56,33 @@ def test_the_columns_of_a_segmented_capture_give_the_signals_of_its_segments(mod
     assert float(np.mean(plain.speed_rad_s[: lengths[0] - skip])) == pytest.approx(5.0, abs=0.2)
 
 
+@pytest.mark.parametrize("skip", [0, 40])
+def test_in_place_the_columns_become_the_signals(skip: int) -> None:
+    lengths = [700, 900]
+    parts = [_capture(lengths[0], 4, 3.0), _capture(lengths[1], 5, -3.0)]
+
+    def joined() -> dict[str, np.ndarray]:
+        return {
+            k: np.concatenate([getattr(c, k) for c in parts]) for k in analysis.IDENTIFY_COLUMNS
+        }
+
+    want = analysis.record_signals(
+        joined(), "velocity", 1e-3, skip=skip, segments=lengths, centred=True
+    )
+    columns = joined()
+    got = analysis.record_signals(
+        columns, "velocity", 1e-3, skip=skip, segments=lengths, centred=True, in_place=True
+    )
+    for name, column in (("torque_nm", "torque_demand_nm"), ("speed_rad_s", "speed_rad_s")):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+        assert np.shares_memory(getattr(got, name), columns[column])  # no second copy
+    np.testing.assert_array_equal(got.injected_nm, want.injected_nm)
+    # Columns of another dtype are not overwritten: the signals are new arrays.
+    as_float32 = {k: v.astype(np.float32) for k, v in joined().items()}
+    other = analysis.record_signals(as_float32, "velocity", 1e-3, skip=skip, in_place=True)
+    assert not np.shares_memory(other.speed_rad_s, as_float32["speed_rad_s"])
+
+
 def test_segment_lengths_that_do_not_add_up_are_one_record() -> None:
     cap = _capture(500, 3, 1.0)
     columns = cap.to_dict()

@@ -326,6 +326,7 @@ def record_signals(
     skip: int = 0,
     segments: list[int] | None = None,
     centred: bool = False,
+    in_place: bool = False,
 ) -> RecordSignals:
     """The analysed signals of capture columns, written once into the joined arrays.
 
@@ -345,6 +346,9 @@ def record_signals(
         Take each segment's torque demand and speed less their means after ``skip``:
         segments held at opposite speeds are joined for the analysis, and each join
         would otherwise be a jump of twice the speed, broadband power nobody injected.
+    in_place : bool
+        Write the signals over the columns' own float64 arrays (the caller gives them
+        up): an hour is then not held twice.
 
     Returns
     -------
@@ -361,19 +365,26 @@ def record_signals(
         bounds.append((start + min(skip, length), start + length))
         start += length
     total = sum(b - a for a, b in bounds)
-    out = [np.empty(total) for _ in names]
+    arrays = [columns[k] for k in names]
+    own = in_place and all(
+        isinstance(x, np.ndarray) and x.dtype == np.float64 and x.flags.writeable for x in arrays
+    )
+    # In place, each segment moves to the front (never past its own start): numpy handles
+    # the overlap of a ufunc's input and output.
+    out = [x[:total] for x in arrays] if own else [np.empty(total) for _ in names]
     at = 0
     for a, b in bounds:
-        parts = [np.asarray(columns[k][a:b], dtype=float) for k in names]
+        parts = [np.asarray(x[a:b], dtype=float) for x in arrays]
         ok = np.isfinite(parts[0]) & np.isfinite(parts[1]) & np.isfinite(parts[2])
+        lost = not ok.all()
         for i, (target, part) in enumerate(zip(out, parts, strict=True)):
             # The means are those of the whole segment after ``skip`` (as the live path).
             seg = target[at : at + b - a]
             if centred and i > 0:
                 np.subtract(part, finite_mean(part), out=seg)
-            else:
+            elif not (own and at == a):  # in place at its own start it is there already
                 seg[...] = part
-            if not ok.all():
+            if lost:
                 seg[...] = _fill(seg, ok)
         at += b - a
     return RecordSignals(out[0], out[1], out[2], float(sample_period_s))

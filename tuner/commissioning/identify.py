@@ -995,6 +995,8 @@ def identify_offline(
         node = source.node if source.node is not None else node
         recorded = analysis.loop_from_meta(cap.meta)
         lengths = cap.meta.get("segment_samples")
+        unused = "torque_offset_nm" if mode == "torque" else "target_torque_nm"
+        cap.signals.pop(unused, None)
         records: list[Capture] | analysis.RecordSignals = analysis.record_signals(
             cap.signals,
             mode,
@@ -1002,8 +1004,9 @@ def identify_offline(
             skip=recorded["skip"],
             segments=[int(v) for v in lengths] if isinstance(lengths, list) else None,
             centred=True,
+            in_place=True,
         )
-        del source, cap  # the read columns go (an hour: 115 MB)
+        del source, cap  # the signals hold what is left of the columns
     else:
         records, recorded = _csv_records(archive, from_csv, csv or CsvOptions())
     with RunWriter.create(archive, "identify", node, list(argv)) as run:
