@@ -142,8 +142,12 @@ def test_identify_from_run_on_one_hour_of_data(tmp_path: Path) -> None:
     cap = read_run(path).captures["identify"]
     read_s = time.perf_counter() - start
     start = time.perf_counter()
+    cpu_start = time.process_time()
     welch_hz = _plain_welch_peak_hz(cap.signals, cap.sample_period_s)
     welch_s = time.perf_counter() - start
+    welch_cpu_s = time.process_time() - cpu_start
+    # CPU time (user + sys) of the command: on a shared machine its wall time is the load's.
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.run(
         [
@@ -162,15 +166,19 @@ def test_identify_from_run_on_one_hour_of_data(tmp_path: Path) -> None:
         timeout=900,
     )
     wall_s = time.perf_counter() - start
-    peak_rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1e3
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    peak_rss_mb = after.ru_maxrss / 1e3
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     print(
         f"\nidentify --from-run, 1 h of 1 kHz data ({size_mb:.0f} MB run file): "
-        f"{wall_s:.1f} s wall, {peak_rss_mb:.0f} MB peak RSS (largest child so far); "
-        f"resonance {out['resonance_hz']:.3f} Hz. Baseline, a plain scipy Welch H1 + peak: "
-        f"{welch_s:.2f} s ({welch_hz:.2f} Hz): {wall_s / welch_s:.1f}x of it "
-        f"(issue 14: within 2x); reading the run file in-process {read_s:.2f} s"
+        f"{cpu_s:.1f} s CPU, {wall_s:.1f} s wall, {peak_rss_mb:.0f} MB peak RSS (largest "
+        f"child so far); resonance {out['resonance_hz']:.3f} Hz, 95 % "
+        f"{out['resonance_ci_hz'][0]:.2f}-{out['resonance_ci_hz'][1]:.2f} Hz. Baseline, a "
+        f"plain scipy Welch H1 + peak: {welch_cpu_s:.2f} s CPU, {welch_s:.2f} s wall "
+        f"({welch_hz:.2f} Hz): {cpu_s / welch_cpu_s:.1f}x of it on CPU (issue 14: within "
+        f"2x); reading the run file in-process {read_s:.2f} s"
     )
     # The analysis alone, in this process, with its peak memory.
     capture = Capture.from_dict(
