@@ -12,7 +12,7 @@ import mmap
 import os
 import struct
 import time
-from collections.abc import Callable, Generator, Iterator, Mapping
+from collections.abc import Callable, Collection, Generator, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -22,7 +22,7 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, Message, MessageIndex, Schema
 from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
@@ -223,30 +223,70 @@ def _iter_chunks(
     for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
         if index.message_index_offsets and not keep.intersection(index.message_index_offsets):
             continue
+        starts = _message_starts(f, index, keep)
         f.seek(index.chunk_start_offset + 1 + 8)
         chunk = Chunk.read(ReadDataStream(f))
         stream, length = get_chunk_data_stream(chunk, validate_crc=True)
         data = stream.read(length)
-        # Only the wanted messages become objects (a run's preview has 25 per block).
+        if starts is not None:
+            # The chunk's message indexes say where the wanted messages are: the others
+            # (a capture's preview has 25 per block) are not even stepped over.
+            for pos in starts:
+                yield _message_at(data, pos, length, channels)
+            continue
+        # Only the wanted messages become objects.
         pos = 0
         while pos < length:
             opcode, size = _CHUNK_RECORD.unpack_from(data, pos)
-            body = pos + _CHUNK_RECORD.size
-            pos = body + size
-            if opcode != Opcode.MESSAGE:
-                continue
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
-            if channel_id in keep:
-                message = Message(
-                    channel_id=channel_id,
-                    log_time=log_time,
-                    data=data[body + _MESSAGE_HEAD.size : pos],
-                    publish_time=publish_time,
-                    sequence=sequence,
-                )
-                yield channels[channel_id], message
+            if opcode == Opcode.MESSAGE:
+                (channel_id,) = _CHANNEL_ID.unpack_from(data, pos + _CHUNK_RECORD.size)
+                if channel_id in keep:
+                    yield _message_at(data, pos, length, channels)
+            pos += _CHUNK_RECORD.size + size
         if pos != length:
             raise ArchiveError("a chunk's records overrun its end")
+
+
+_CHANNEL_ID = struct.Struct("<H")
+
+
+def _message_starts(f: BinaryIO, index: Any, keep: set[int]) -> list[int] | None:
+    """Offsets of the wanted channels' messages in a chunk's records, in file order,
+    from its message indexes (``None`` when the chunk has none: step through it)."""
+    if not index.message_index_offsets:
+        return None
+    starts: list[int] = []
+    for channel_id, offset in index.message_index_offsets.items():
+        if channel_id not in keep:
+            continue
+        f.seek(offset)
+        opcode, _size = _CHUNK_RECORD.unpack(f.read(_CHUNK_RECORD.size))
+        if opcode != Opcode.MESSAGE_INDEX:
+            raise ArchiveError("a chunk's message index is not where the summary says")
+        message_index = MessageIndex.read(ReadDataStream(f))
+        starts.extend(at for _log_time, at in message_index.records)
+    starts.sort()
+    return starts
+
+
+def _message_at(
+    data: bytes, pos: int, length: int, channels: Mapping[int, Channel]
+) -> tuple[Channel, Message]:
+    """The message record at ``pos`` of a chunk's ``length`` bytes of records."""
+    opcode, size = _CHUNK_RECORD.unpack_from(data, pos)
+    body = pos + _CHUNK_RECORD.size
+    end = body + size
+    if opcode != Opcode.MESSAGE or end > length:
+        raise ArchiveError("a chunk's message index points at no message")
+    channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
+    message = Message(
+        channel_id=channel_id,
+        log_time=log_time,
+        data=data[body + _MESSAGE_HEAD.size : end],
+        publish_time=publish_time,
+        sequence=sequence,
+    )
+    return channels[channel_id], message
 
 
 def _decode(message: Message, path: Path) -> Any:
@@ -287,7 +327,13 @@ def _column(values: list[Any], dtype: str | None) -> np.ndarray:
 class _CaptureBuilder:
     """Collects the blocks of one capture: binary columns, or JSON (files before 0.x)."""
 
-    def __init__(self, channel: Channel, path: Path, expected_blocks: int = 1) -> None:
+    def __init__(
+        self,
+        channel: Channel,
+        path: Path,
+        expected_blocks: int = 1,
+        signals: Collection[str] | None = None,
+    ) -> None:
         meta = channel.metadata
         self.path = path
         self.name = channel.topic[len(CAPTURE_PREFIX) :]
@@ -303,6 +349,9 @@ class _CaptureBuilder:
                 f"run file {path} is damaged (capture {self.name}: {exc}); "
                 f"run `servotune runs recover {path}` to save what it holds"
             ) from None
+        # The columns kept (every block is still decoded and checked): an hour's unused
+        # columns would hold hundreds of MB.
+        self.kept = [i for i, s in enumerate(self.signals) if signals is None or s in signals]
         self.binary = channel.message_encoding == BLOCK_ENCODING
         self.blocks: list[tuple[int, dict[str, Any]]] = []
         # Binary blocks are copied into preallocated columns as they arrive (their bytes
@@ -329,9 +378,10 @@ class _CaptureBuilder:
             first, count, columns = decode_block(message.data, self._block_dtypes)
         except ValueError as exc:
             raise ArchiveError(f"run file {self.path}, capture {self.name}: {exc}") from None
+        columns = [columns[i] for i in self.kept]
         if not self.arrays:
             size = max(count, 1) * self.expected_blocks
-            self.arrays = [np.empty(size, dtype) for dtype in self._block_dtypes]
+            self.arrays = [np.empty(size, self._block_dtypes[i]) for i in self.kept]
         elif self.filled + count > self.arrays[0].size:
             # More blocks than the statistics said (or a short first one): grow in place.
             size = max(2 * self.arrays[0].size, self.filled + count)
@@ -348,11 +398,12 @@ class _CaptureBuilder:
         if self.binary:
             order = np.argsort(np.asarray(self.firsts, dtype=np.int64), kind="stable")
             in_order = bool(np.all(order == np.arange(order.size)))
-            for i, signal in enumerate(self.signals):
+            for j, i in enumerate(self.kept):
+                signal = self.signals[i]
                 if not self.arrays:
                     signals[signal] = np.empty(0, self._block_dtypes[i])
                     continue
-                array = self.arrays[i]
+                array = self.arrays[j]
                 if in_order:  # the usual case: trim the spare room, no copy
                     array.resize(self.filled, refcheck=False)
                 else:  # blocks written out of order: one copy in first-index order
@@ -363,7 +414,7 @@ class _CaptureBuilder:
             self.arrays = []
             return RunCapture(self.name, self.sample_period_s, signals, self.meta)
         self.blocks.sort(key=lambda item: item[0])
-        for signal in self.signals:
+        for signal in (self.signals[i] for i in self.kept):
             values: list[Any] = []
             for _first, block in self.blocks:
                 values.extend(block[signal])
@@ -383,7 +434,12 @@ def _block_counts(path: Path) -> dict[int, int]:
     return dict(summary.statistics.channel_message_counts)
 
 
-def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
+def read_run(
+    path: str | os.PathLike[str],
+    *,
+    frames: bool = False,
+    signals: Collection[str] | None = None,
+) -> Run:
     """Read a complete run file.
 
     Parameters
@@ -393,6 +449,9 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
     frames : bool
         Also load the CAN frames into ``Run.frames`` (a long run holds millions;
         :func:`iter_frames` streams them instead).
+    signals : collection of str, optional
+        Only these columns of the captures (default: every column); a capture's
+        ``signals`` then holds those of them it has.
 
     Raises
     ------
@@ -418,7 +477,7 @@ def read_run(path: str | os.PathLike[str], *, frames: bool = False) -> Run:
             builder = captures.get(topic)
             if builder is None:
                 builder = captures[topic] = _CaptureBuilder(
-                    channel, path, counts.get(channel.id, 1)
+                    channel, path, counts.get(channel.id, 1), signals
                 )
             builder.add(message)
             continue
