@@ -329,9 +329,112 @@ class Firmware:
     def finish_cycle(self, periods: int) -> None:
         """Run the control periods of [t_k, t_k+1) (``periods`` of them)."""
         self._apply()
-        for _ in range(periods - 1):
+        done = 1
+        if periods > 1 and self.operation != 0 and not self._biquads and not self._delay_fifo:
+            done += self._run_enabled(periods - 1)
+        for _ in range(periods - done):
             self._control()
             self._apply()
+
+    def _run_enabled(self, n: int) -> int:
+        """``n`` periods of :meth:`_control` then :meth:`_apply`, fused into one loop.
+
+        The hot path of an enabled drive without torque-reference biquads or
+        computation delay: the same arithmetic in the same order as those two (the
+        same numbers to the last bit), on local variables, because a period's Python
+        calls and attribute look-ups cost more than its arithmetic (an emulated VM
+        must run 10 of them a SYNC in real time).
+
+        Returns
+        -------
+        int
+            The periods run: ``n``, or fewer after a trip (that period included),
+            after which the caller goes on with the general path.
+        """
+        plant = self.plant
+        step, x, load_nm = plant.step_state, plant.x, self.load_torque_nm
+        gauss, noise, quantum = self._gauss, self._noise_rad_s, self._quantum_rad_s
+        floor = math.floor
+        fed_back = 3 if self.feedback_load else 2
+        op = self.operation
+        limit = min(self.max_torque_nm, self.cfg.torque_limit_nm)
+        diverged = DIVERGED_LIMITS * limit
+        speed_loop = self.mode == MODE_CSV or op == 2
+        ref = self.target_velocity_rad_s if op == 1 else 0.0
+        kp, ki_t = self.kp, self.ki * self.period_s  # _control's (ki T) e, same rounding
+        acc, e_prev, xin = self._acc_nm, self._e_prev, self._comp_in
+        target_nm, offset_nm = self.target_torque_nm, self.torque_offset_nm
+        ctype = self.comp_type
+        buf, n_len, pos = self._fir_buf, self._fir_len, self._fir_pos
+        fir_n, frac, w0, w1 = self._fir_n, self._fir_frac, self.fir_w0, self.fir_w1
+        k1, k2, k3, k4, k5 = self._k
+        nx1, nx2, ny1, ny2 = self._nx1, self._nx2, self._ny1, self._ny2
+        period, t = self.period_s, self.time_s
+        sat, limit_active = self._sat_s, self.limit_active
+        max_speed, meas, y = self.max_speed_rad_s, self.speed_meas_rad_s, self.demand_nm
+        trip = 0
+        i = 0
+        while i < n:
+            meas = x[fed_back]
+            if noise > 0.0:
+                meas += gauss(0.0, noise)
+            if quantum > 0.0:
+                meas = quantum * floor(meas / quantum + 0.5)
+            if speed_loop:
+                e = ref - meas
+                acc = acc + kp * (e - e_prev) + ki_t * e
+                e_prev = e
+                acc = limit if acc > limit else (-limit if acc < -limit else acc)
+                xin = acc
+            else:
+                xin = target_nm
+            if ctype == COMP_FIR:
+                pos = (pos + 1) % n_len
+                buf[pos] = xin
+                j = pos - fir_n
+                xd = (1.0 - frac) * buf[j % n_len] + frac * buf[(j - 1) % n_len]
+                y = w0 * xin + w1 * xd
+            elif ctype != COMP_NONE:
+                y = k1 * ny1 - k2 * ny2 + k3 * xin - k4 * nx1 + k5 * nx2
+                nx2, nx1 = nx1, xin
+                ny2, ny1 = ny1, y
+            else:
+                y = xin
+            if not abs(y) <= diverged:  # also catches NaN
+                trip = ERR_PARAMETER
+                break
+            y += offset_nm
+            if y > limit or y < -limit:
+                y = limit if y > 0.0 else -limit
+                limit_active = True
+                sat += period
+                if sat > TORQUE_LIMIT_TRIP_S:
+                    trip = ERR_TORQUE_LIMIT
+                    break
+            else:
+                limit_active = False
+                if sat > 0.0:
+                    sat = max(0.0, sat - period)
+            if abs(meas) > max_speed:
+                trip = ERR_OVERSPEED
+                break
+            x = step(x, y, load_nm)
+            t += period
+            i += 1
+        plant.x, self.time_s = x, t
+        self.speed_meas_rad_s, self._comp_in = meas, xin
+        self._acc_nm, self._e_prev, self._fir_pos = acc, e_prev, pos
+        self._nx1, self._nx2, self._ny1, self._ny2 = nx1, nx2, ny1, ny2
+        self._sat_s, self.limit_active = sat, limit_active
+        if not trip:
+            self.demand_nm = y
+            return n
+        # The tripping period as _control ends it, then its _apply (torque off).
+        self._trip(trip)
+        if trip == ERR_PARAMETER:
+            self.compensator_changed()  # no inf/NaN left in the filter state
+        self._apply()
+        return i + 1
 
     @property
     def position_rad(self) -> float:

@@ -10,8 +10,13 @@ import pytest
 
 from drivers.virtual.firmware import (
     COMP_FIR,
+    COMP_NONE,
     COMP_NOTCH_FREQ,
     COMP_NOTCH_K,
+    ERR_OVERSPEED,
+    ERR_PARAMETER,
+    ERR_TORQUE_LIMIT,
+    MODE_CSV,
     MODE_CST,
     Firmware,
     notch_coefficients,
@@ -113,3 +118,81 @@ def test_computation_delay_shifts_the_response_by_whole_periods() -> None:
         speeds.append(trace)
     assert speeds[1][3:] == pytest.approx(speeds[0][:-3], rel=1e-12)
     assert speeds[1][:3] == [0.0, 0.0, 0.0]
+
+
+def _one_period_at_a_time(fw: Firmware, periods: int) -> None:
+    """The cycle as the general path runs it: control, then apply, period by period."""
+    fw._apply()
+    for _ in range(periods - 1):
+        fw._control()
+        fw._apply()
+
+
+def _observed(fw: Firmware) -> tuple[object, ...]:
+    return (
+        tuple(fw.plant.x),
+        fw.demand_nm,
+        fw.speed_meas_rad_s,
+        fw.time_s,
+        fw.trip_code,
+        fw.operation,
+        fw.limit_active,
+    )
+
+
+@pytest.mark.parametrize(
+    ("case", "mode", "comp"),
+    [
+        ("speed step", MODE_CSV, COMP_NONE),
+        ("speed step", MODE_CSV, COMP_FIR),
+        ("speed step", MODE_CSV, COMP_NOTCH_K),
+        ("speed step", MODE_CSV, COMP_NOTCH_FREQ),
+        ("torque", MODE_CST, COMP_FIR),
+        ("quick stop", MODE_CST, COMP_NOTCH_FREQ),
+        ("torque limit trip", MODE_CST, COMP_NONE),
+        ("overspeed trip", MODE_CST, COMP_FIR),
+        ("diverging notch", MODE_CST, COMP_NOTCH_K),
+    ],
+)
+def test_a_sync_cycle_is_bit_for_bit_the_periods_run_one_at_a_time(
+    case: str, mode: int, comp: int
+) -> None:
+    # finish_cycle runs an enabled drive's periods in one fused loop (the emulated VM's hot
+    # path): the axis must not tell, to the last bit, with the sensor's noise and quantum.
+    runs = []
+    for fused in (True, False):
+        fw = Firmware(dataclasses.replace(default_plant(), noise_rad_s=0.3))
+        fw.mode = mode
+        fw.comp_type, fw.fir_delay_s = comp, 9.4 * fw.period_s
+        fw.notch_frequency_hz, fw.notch_zeta_z, fw.notch_zeta_p = 157.6, 0.01, 0.5
+        fw.notch_k = notch_coefficients(140.0, 0.02, 0.4, fw.period_s)
+        if case == "diverging notch":
+            fw.notch_k = (2.1, 1.2, 1.0, 0.0, 0.0)  # poles outside the unit circle
+        fw.compensator_changed()
+        fw.torque_offset_nm = 0.1
+        if case == "torque limit trip":
+            fw.load_torque_nm = 24.0  # holds the axis against the limit (no overspeed first)
+        fw.set_operation(1)
+        trace = []
+        for k in range(150):
+            fw.target_velocity_rad_s = 20.0 if k >= 3 else 0.0
+            fw.target_torque_nm = {"torque limit trip": 50.0, "overspeed trip": 20.0}.get(
+                case, 2.0 * math.sin(0.3 * k)
+            )
+            if case == "quick stop" and k == 20:
+                fw.set_operation(2)
+            fw.begin_cycle()
+            if fused:
+                fw.finish_cycle(8)
+            else:
+                _one_period_at_a_time(fw, 8)
+            trace.append(_observed(fw))
+        runs.append(trace)
+    assert runs[0] == runs[1]
+    trips = {
+        "torque limit trip": ERR_TORQUE_LIMIT,
+        "overspeed trip": ERR_OVERSPEED,
+        "diverging notch": ERR_PARAMETER,
+    }
+    assert runs[0][-1][4] == trips.get(case)  # the case did what it is named after
+    assert len({row[0] for row in runs[0]}) > 100  # and the axis moved all along
