@@ -34,9 +34,11 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-@pytest.fixture
-def sim_on_socketcan(tmp_path: Path) -> Iterator[str]:
+@pytest.fixture(scope="module")
+def sim_on_socketcan(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    # One drive process for the module: in the emulated VM each start is 30-45 s of imports.
     assert CHANNEL is not None
+    tmp_path = tmp_path_factory.mktemp("sim")
     proc = subprocess.Popen(
         [
             sys.executable,

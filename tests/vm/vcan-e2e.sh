@@ -24,11 +24,12 @@ step() { # step NAME CMD...: run, time it, remember the first failure
 
 candump -L "$channel" >"$work/candump.log" &
 candump_pid=$!
-# Software emulation cannot keep a 1 kHz SYNC (it loses about 1 % of the cycles, the
-# commands' limit): the belt drive (40 Hz resonance) at a 4 ms communication cycle
-# (125 Hz Nyquist) keeps the identification meaningful; the drive's own control loop
-# still runs at 125 us.
-plant="${SERVOTUNE_E2E_PLANT:-drivers/virtual/plants/belt.toml}"
+# Software emulation cannot keep a 1 kHz SYNC, nor step the plant at 125 us in real time:
+# the belt drive (40 Hz resonance) with a 1 ms drive control period (tests/vm/belt-1ms.toml:
+# 4 plant steps a SYNC, not 32) at a 4 ms communication cycle (125 Hz Nyquist) keeps the
+# identification meaningful (on the host it identifies 40 Hz, apply writes a notch, verify
+# passes) at about a third of the drive's work per simulated second.
+plant="${SERVOTUNE_E2E_PLANT:-tests/vm/belt-1ms.toml}"
 cycle_s="${SERVOTUNE_E2E_CYCLE_S:-0.004}"
 # Emulated processes stall for tenths of a second, and the emulated drive answers its
 # SYNCs up to a second late when the guest gets less than its two CPUs: every host
@@ -53,22 +54,14 @@ if ! grep -q "servotune sim: node" "$work/sim.log"; then
   exit 1
 fi
 
-# The SYNC period, written over the bus and stored, as one would set a real drive's 0x1006.
-step cycle python - "$channel" "$cycle_s" <<'PY'
-import sys
-
-from drivers.cia402 import open_drive
-
-with open_drive(interface="socketcan", channel=sys.argv[1], node=1, profile="virtual") as drive:
-    drive.write("cycle_period_s", float(sys.argv[2]))
-    drive.store_parameters()
-    print(f"SYNC period {drive.sample_period_s * 1e3:g} ms, stored")
-PY
-
 export SERVOTUNE_ARCHIVE="$runs"
-step identify servotune identify "${bus[@]}" --profile virtual --yes --duration "${SERVOTUNE_E2E_DURATION_S:-8}"
+# The SYNC period of each experiment on the command line (the drive's 0x1006, set for the
+# experiment and restored after): no process of its own to write it (each costs 30-45 s of
+# imports here).
+step identify servotune identify "${bus[@]}" --profile virtual --yes --sync-period "$cycle_s" \
+  --duration "${SERVOTUNE_E2E_DURATION_S:-8}"
 step apply servotune apply "${bus[@]}" --profile virtual --store
-step verify servotune verify "${bus[@]}" --profile virtual --yes
+step verify servotune verify "${bus[@]}" --profile virtual --yes --sync-period "$cycle_s"
 step status servotune status "${bus[@]}" --profile virtual
 
 kill -INT "$sim_pid"
