@@ -16,8 +16,8 @@ from drivers.virtual.firmware import (
     ERR_OVERSPEED,
     ERR_PARAMETER,
     ERR_TORQUE_LIMIT,
-    MODE_CSV,
     MODE_CST,
+    MODE_CSV,
     Firmware,
     notch_coefficients,
 )
