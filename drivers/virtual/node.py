@@ -90,6 +90,12 @@ QUICK_STOP_SPEED_RAD_S = 0.5
 QUICK_STOP_STANDSTILL_S = 0.05
 QUICK_STOP_MAX_S = 1.0
 WATCHDOG_PERIOD_S = 0.005
+#: The heartbeat watch looks every this fraction of the consumer time (at least every
+#: WATCHDOG_PERIOD_S, at most every WATCHDOG_IDLE_S): a loss is seen at most 2 % late, and
+#: a long consumer time (SERVOTUNE_TIME_SCALE) costs no 200 wake-ups a second, which an
+#: emulated machine's drive needs for its SYNCs.
+WATCHDOG_FRACTION = 0.02
+WATCHDOG_IDLE_S = 0.1
 #: CiA 301 EMCY "internal software": a drive thread could not go on.
 ERR_INTERNAL_SOFTWARE = 0x6100
 #: Consecutive failed watchdog rounds after which the watchdog faults the drive.
@@ -531,7 +537,7 @@ class VirtualDrive:
     def _watch(self) -> None:
         """Heartbeat consumer thread: survives every exception (it is the host-loss guard)."""
         failures = 0
-        while not self._stop_event.wait(WATCHDOG_PERIOD_S):
+        while not self._stop_event.wait(self._watch_period_s()):
             try:
                 self._watch_once()
                 failures = 0
@@ -543,6 +549,12 @@ class VirtualDrive:
                     with contextlib.suppress(Exception), self._lock:
                         self._fault(ERR_INTERNAL_SOFTWARE)
                     failures = 0
+
+    def _watch_period_s(self) -> float:
+        """How long the heartbeat watch sleeps between looks, s."""
+        if self._hb_cob_id < 0:
+            return WATCHDOG_IDLE_S  # nothing watched: a consumer set later waits this long
+        return min(WATCHDOG_IDLE_S, max(WATCHDOG_PERIOD_S, WATCHDOG_FRACTION * self._hb_time_s))
 
     def _watch_once(self) -> None:
         last = self._hb_last
