@@ -24,13 +24,15 @@ step() { # step NAME CMD...: run, time it, remember the first failure
 
 candump -L "$channel" >"$work/candump.log" &
 candump_pid=$!
-# Software emulation cannot keep a 1 kHz SYNC, nor step the plant at 125 us in real time:
-# the belt drive (40 Hz resonance) with a 1 ms drive control period (tests/vm/belt-1ms.toml:
-# 4 plant steps a SYNC, not 32) at a 4 ms communication cycle (125 Hz Nyquist) keeps the
-# identification meaningful (on the host it identifies 40 Hz, apply writes a notch, verify
-# passes) at about a third of the drive's work per simulated second.
+# Software emulation cannot keep a 1 kHz SYNC, nor step the plant at 125 us in real time.
+# In the guest each SYNC costs the drive some 3.5 ms of CPU on a loaded machine (2 cores,
+# load 11), 3.4 ms of it fixed (frames, syscalls) and 0.07 ms a plant step: the belt drive
+# (40 Hz resonance) with a 1 ms control period (tests/vm/belt-1ms.toml) at a 6 ms
+# communication cycle (83 Hz Nyquist). On the host that identifies 39.8 Hz (by the fit; the
+# Welch FRF has no peak bin), apply writes a notch, verify passes; at 8 ms identify finds
+# no resonance below its 56 Hz band edge, at 4 ms the loaded guest's drive falls behind.
 plant="${SERVOTUNE_E2E_PLANT:-tests/vm/belt-1ms.toml}"
-cycle_s="${SERVOTUNE_E2E_CYCLE_S:-0.004}"
+cycle_s="${SERVOTUNE_E2E_CYCLE_S:-0.006}"
 # Emulated processes stall for tenths of a second, and the emulated drive answers its
 # SYNCs up to a second late when the guest gets less than its two CPUs: every host
 # time-out 10 times longer (drivers/timing.py; the most it accepts), so a stall is not
