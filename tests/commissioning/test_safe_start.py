@@ -16,9 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.errors import ExperimentError, SdoError
 from drivers.virtual.plant import load_plant
 from identification.twomass import TwoMassParams
 from tuner.archive import list_runs, read_run
+from tuner.commissioning.identify import sync_period
 from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.design.margins import max_stable_gain_multiplier
 
@@ -188,3 +190,32 @@ def test_step_excitation_identifies_and_rings_down(
     injected = cap.signals["target_torque_nm" if loop == "open" else "torque_offset_nm"]
     assert np.count_nonzero(np.diff(injected)) > 10  # a train of edges, not one step
     assert np.nanmax(np.abs(cap.signals["speed_rad_s"])) < 60.0
+
+
+class _SlowToAnswer:
+    """A drive link whose SDO answers stop once its experiment fell behind the SYNC."""
+
+    sample_period_s = 0.001
+
+    def __init__(self) -> None:
+        self.writes: list[tuple[str, float]] = []
+
+    def write(self, name: str, value: float) -> None:
+        self.writes.append((name, value))
+        if len(self.writes) > 1:
+            raise SdoError("no response from node 1 (writing cycle_period_s 0x1006:00)")
+
+
+def test_a_failed_restore_of_the_sync_period_does_not_hide_why_the_run_stopped() -> None:
+    # The emulated VM's drive: behind the SYNC, its SDO answers queue behind the backlog.
+    drive = _SlowToAnswer()
+    with (
+        pytest.raises(ExperimentError, match="fell behind the SYNC"),
+        sync_period(drive, 0.004, 0.001),  # type: ignore[arg-type]
+    ):
+        raise ExperimentError("node 1 fell behind the SYNC at cycle 280")
+    assert drive.writes == [("cycle_period_s", 0.004), ("cycle_period_s", 0.001)]
+    # With nothing else wrong, a failed restore is the error.
+    drive = _SlowToAnswer()
+    with pytest.raises(SdoError, match="no response"), sync_period(drive, 0.004, 0.001):  # type: ignore[arg-type]
+        pass

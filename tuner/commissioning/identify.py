@@ -171,8 +171,13 @@ def _sync_period(drive: Drive, period_s: float) -> Iterator[None]:
     drive.write("cycle_period_s", period_s)
     try:
         yield
-    finally:
-        drive.write("cycle_period_s", before_s)
+    except BaseException:
+        # The block's error is the news: a restore that fails behind it (a drive whose SDO
+        # answers wait behind a SYNC backlog) must not replace it.
+        with contextlib.suppress(DriveError):
+            drive.write("cycle_period_s", before_s)
+        raise
+    drive.write("cycle_period_s", before_s)
 
 
 def suggested_sync_period(
