@@ -24,7 +24,9 @@ import canopen
 import pytest
 
 from drivers.bus import InProcessBus
+from drivers.virtual.firmware import Firmware
 from drivers.virtual.node import EDS_PATH, VirtualDrive
+from drivers.virtual.plant import load_plant
 from tests.processes import free_port, stop, wait_port
 
 NODE_ID = 1
@@ -215,3 +217,37 @@ def test_realtime_across_processes() -> None:
         if sim is not None:
             stop(sim)
         stop(server)
+
+
+def _cycle_cost_s(plant_path: str, periods: int, fused: bool, cycles: int = 2000) -> float:
+    """CPU seconds a SYNC of the enabled firmware costs (speed loop at 2 rad/s)."""
+    fw = Firmware(load_plant(plant_path))
+    fw.set_operation(1)
+    fw.target_velocity_rad_s = 2.0
+    start = time.process_time()
+    for _ in range(cycles):
+        fw.begin_cycle()
+        if fused:
+            fw.finish_cycle(periods)
+        else:  # the period-by-period path finish_cycle takes without the fused loop
+            fw._apply()
+            for _ in range(periods - 1):
+                fw._control()
+                fw._apply()
+    return (time.process_time() - start) / cycles
+
+
+@pytest.mark.parametrize(
+    ("plant_path", "periods"),
+    [("tests/vm/belt-1ms.toml", 6), ("drivers/virtual/plants/belt.toml", 32)],
+    ids=["belt-1ms-6ms-sync", "belt-4ms-sync"],
+)
+def test_firmware_cycle_cost(plant_path: str, periods: int) -> None:
+    # The best of 7 each, alternated: a loaded machine's noise is all on the slow side.
+    general = min(_cycle_cost_s(plant_path, periods, fused=False) for _ in range(7))
+    fused = min(_cycle_cost_s(plant_path, periods, fused=True) for _ in range(7))
+    print(
+        f"\nfirmware, {plant_path}, {periods} control periods a SYNC: {fused * 1e6:.0f} us "
+        f"CPU a SYNC fused, {general * 1e6:.0f} us period by period ({general / fused:.2f}x)"
+    )
+    assert fused < general
