@@ -101,6 +101,9 @@ ERR_INTERNAL_SOFTWARE = 0x6100
 #: Consecutive failed watchdog rounds after which the watchdog faults the drive.
 WATCHDOG_MAX_FAILURES = 3
 NOTIFIER_CYCLE_S = 0.05  # how long stop() may wait for the receive thread
+#: Linux's ``struct can_frame`` of a data frame with an 11-bit id: id, length, 2 pad bytes,
+#: the DLC again (len8_dlc), 8 data bytes: python-can's build_can_frame's 16 bytes.
+_CAN_FRAME = struct.Struct("=IB2xB8s")
 
 _Getter = Callable[[], bytes]
 
@@ -170,6 +173,7 @@ class VirtualDrive:
         self._stored_memory: dict[str, str] = {}
         self._lock = threading.RLock()
         self._network: canopen.Network | None = None
+        self._send_tpdo: Callable[[int, bytes], None] = lambda cob_id, data: None
         self._watchdog: threading.Thread | None = None
         #: Why the bus failed under the node (``None`` while it works).
         self.bus_error: Exception | None = None
@@ -352,6 +356,7 @@ class VirtualDrive:
         if callable(attach) and network.notifier is not None:
             attach(network.notifier)
         self._network = network
+        self._send_tpdo = self._tpdo_sender(network)
         self._boot()
         self._stop_event.clear()
         self._watchdog = threading.Thread(
@@ -359,6 +364,25 @@ class VirtualDrive:
         )
         self._watchdog.start()
         return self
+
+    def _tpdo_sender(self, network: canopen.Network) -> Callable[[int, bytes], None]:
+        """How the synchronous TPDOs go out: ``send(cob_id, data)``.
+
+        On SocketCAN straight into the bus's raw socket: python-can's send builds each
+        frame in Python, with a logger look-up, and canopen's adds a lock and a check
+        around it; in the emulated VM those two TPDOs cost more than the rest of a SYNC.
+        Every other bus goes through canopen.
+        """
+        sock = getattr(self.bus, "socket", None)
+        if type(self.bus).__name__ != "SocketcanBus" or sock is None:
+            return network.send_message
+        pack, send = _CAN_FRAME.pack, sock.send
+
+        def send_raw(cob_id: int, data: bytes) -> None:
+            n = len(data)
+            send(pack(cob_id, n, n, data))
+
+        return send_raw
 
     def _boot(self) -> None:
         assert self._network is not None
@@ -504,7 +528,7 @@ class VirtualDrive:
                 self._fault(fw.trip_code)
             self.sync_count += 1
             if self.local.nmt._state == NMT_OPERATIONAL and self._network is not None:
-                send = self._network.send_message
+                send = self._send_tpdo
                 for pdo in self._tpdos:
                     pdo.sync_count += 1
                     if pdo.sync_count >= pdo.trans_type:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import struct
 import time
 from collections.abc import Callable
@@ -11,6 +12,7 @@ import can
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from drivers.virtual.node import VirtualDrive
 from drivers.virtual.plant import default_plant
 from tests.virtual.conftest import (
     NODE_ID,
@@ -348,3 +350,41 @@ def test_tpdo_transmission_type_n_sends_on_every_nth_sync(bench: Bench) -> None:
     host.drain()
     assert sum(m.arbitration_id == TPDO1 for m in host.frames) == 9
     assert sum(m.arbitration_id == TPDO2 for m in host.frames) == 3
+
+
+class SocketcanBus(can.BusABC):
+    """Stands in for python-can's SocketCAN bus (the drive tells it by its name)."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        super().__init__(channel="vcan-stub")
+        self.socket = sock
+        self.sent: list[can.Message] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        time.sleep(min(timeout if timeout is not None else 0.01, 0.01))
+        return None, False
+
+
+def test_on_socketcan_the_tpdos_are_the_frames_python_can_would_send() -> None:
+    # The TPDOs of a SYNC go straight into the raw socket (the VM's hot path): the kernel
+    # must get the very struct can_frame python-can's own send builds.
+    from can.interfaces.socketcan.socketcan import build_can_frame
+
+    ours, kernel = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    bus = SocketcanBus(ours)
+    with ours, kernel, VirtualDrive(bus, node_id=1) as drive:
+        drive._on_nmt_command(0, b"\x01\x01", 0.0)  # NMT start: TPDOs on SYNC
+        drive.on_message(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        kernel.settimeout(1.0)
+        frames = [kernel.recv(64) for _ in drive._tpdos]
+        assert not [m for m in bus.sent if m.arbitration_id in (TPDO1, TPDO2)]
+    bus.shutdown()
+    assert {int.from_bytes(f[:4], "little") for f in frames} == {TPDO1, TPDO2}
+    for frame in frames:
+        cob_id, length = int.from_bytes(frame[:4], "little"), frame[4]
+        assert length == next(p.length for p in drive._tpdos if p.cob_id == cob_id)
+        msg = can.Message(arbitration_id=cob_id, data=frame[8 : 8 + length], is_extended_id=False)
+        assert frame == build_can_frame(msg)
