@@ -90,11 +90,20 @@ QUICK_STOP_SPEED_RAD_S = 0.5
 QUICK_STOP_STANDSTILL_S = 0.05
 QUICK_STOP_MAX_S = 1.0
 WATCHDOG_PERIOD_S = 0.005
+#: The heartbeat watch looks every this fraction of the consumer time (at least every
+#: WATCHDOG_PERIOD_S, at most every WATCHDOG_IDLE_S): a loss is seen at most 2 % late, and
+#: a long consumer time (SERVOTUNE_TIME_SCALE) costs no 200 wake-ups a second, which an
+#: emulated machine's drive needs for its SYNCs.
+WATCHDOG_FRACTION = 0.02
+WATCHDOG_IDLE_S = 0.1
 #: CiA 301 EMCY "internal software": a drive thread could not go on.
 ERR_INTERNAL_SOFTWARE = 0x6100
 #: Consecutive failed watchdog rounds after which the watchdog faults the drive.
 WATCHDOG_MAX_FAILURES = 3
 NOTIFIER_CYCLE_S = 0.05  # how long stop() may wait for the receive thread
+#: Linux's ``struct can_frame`` of a data frame with an 11-bit id: id, length, 2 pad bytes,
+#: the DLC again (len8_dlc), 8 data bytes: python-can's build_can_frame's 16 bytes.
+_CAN_FRAME = struct.Struct("=IB2xB8s")
 
 _Getter = Callable[[], bytes]
 
@@ -164,6 +173,7 @@ class VirtualDrive:
         self._stored_memory: dict[str, str] = {}
         self._lock = threading.RLock()
         self._network: canopen.Network | None = None
+        self._send_tpdo: Callable[[int, bytes], None] = lambda cob_id, data: None
         self._watchdog: threading.Thread | None = None
         #: Why the bus failed under the node (``None`` while it works).
         self.bus_error: Exception | None = None
@@ -346,6 +356,7 @@ class VirtualDrive:
         if callable(attach) and network.notifier is not None:
             attach(network.notifier)
         self._network = network
+        self._send_tpdo = self._tpdo_sender(network)
         self._boot()
         self._stop_event.clear()
         self._watchdog = threading.Thread(
@@ -353,6 +364,25 @@ class VirtualDrive:
         )
         self._watchdog.start()
         return self
+
+    def _tpdo_sender(self, network: canopen.Network) -> Callable[[int, bytes], None]:
+        """How the synchronous TPDOs go out: ``send(cob_id, data)``.
+
+        On SocketCAN straight into the bus's raw socket: python-can's send builds each
+        frame in Python, with a logger look-up, and canopen's adds a lock and a check
+        around it; in the emulated VM those two TPDOs cost more than the rest of a SYNC.
+        Every other bus goes through canopen.
+        """
+        sock = getattr(self.bus, "socket", None)
+        if type(self.bus).__name__ != "SocketcanBus" or sock is None:
+            return network.send_message
+        pack, send = _CAN_FRAME.pack, sock.send
+
+        def send_raw(cob_id: int, data: bytes) -> None:
+            n = len(data)
+            send(pack(cob_id, n, n, data))
+
+        return send_raw
 
     def _boot(self) -> None:
         assert self._network is not None
@@ -498,7 +528,7 @@ class VirtualDrive:
                 self._fault(fw.trip_code)
             self.sync_count += 1
             if self.local.nmt._state == NMT_OPERATIONAL and self._network is not None:
-                send = self._network.send_message
+                send = self._send_tpdo
                 for pdo in self._tpdos:
                     pdo.sync_count += 1
                     if pdo.sync_count >= pdo.trans_type:
@@ -531,7 +561,7 @@ class VirtualDrive:
     def _watch(self) -> None:
         """Heartbeat consumer thread: survives every exception (it is the host-loss guard)."""
         failures = 0
-        while not self._stop_event.wait(WATCHDOG_PERIOD_S):
+        while not self._stop_event.wait(self._watch_period_s()):
             try:
                 self._watch_once()
                 failures = 0
@@ -545,6 +575,12 @@ class VirtualDrive:
                             self._fault(ERR_INTERNAL_SOFTWARE, emcy=False)
                         self._send_emcy(ERR_INTERNAL_SOFTWARE)
                     failures = 0
+
+    def _watch_period_s(self) -> float:
+        """How long the heartbeat watch sleeps between looks, s."""
+        if self._hb_cob_id < 0:
+            return WATCHDOG_IDLE_S  # nothing watched: a consumer set later waits this long
+        return min(WATCHDOG_IDLE_S, max(WATCHDOG_PERIOD_S, WATCHDOG_FRACTION * self._hb_time_s))
 
     def _watch_once(self) -> None:
         last = self._hb_last
