@@ -2,8 +2,9 @@
 
 Plants written here, each a failure the issue lists: the paper's bench with the
 sensor on the load at the EDS default gains (14 x its stability limit), a
-440 Hz resonance captured at 1 kHz, 30 s of excitation at the default speed
-(62.8 rad of travel at most), and the step excitation closed and open loop.
+440 Hz resonance captured at 1 kHz (re-planned at a shorter SYNC period), 30 s
+of excitation at the default speed (62.8 rad of travel at most), and the step
+excitation closed and open loop.
 The stability limit a test compares with is computed here, independently of
 the tool, from the plant file's own numbers (tuner.design's discrete loop).
 """
@@ -19,6 +20,8 @@ import pytest
 from drivers.virtual.plant import load_plant
 from identification.twomass import TwoMassParams
 from tuner.archive import list_runs, read_run
+from tuner.cli.identify import show_identify
+from tuner.commissioning.results import IdentifyResult
 from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.design.margins import max_stable_gain_multiplier
 
@@ -149,26 +152,53 @@ def test_a_band_above_the_capture_rate_names_the_sync_period(cli: CliRunner) -> 
     assert "multiple of the drive's control period" in one_error_line(bad.err)
 
 
-def test_440_hz_at_1_khz_says_which_sync_period_and_that_period_works(
+def test_440_hz_at_1_khz_is_captured_again_at_a_shorter_sync_period(
+    cli: CliRunner, archive: Path, resonance_440: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # At its defaults the tool re-plans itself: the resonance found in the 1 kHz capture
+    # is too near its Nyquist frequency, so the excitation runs again at the longest SYNC
+    # period (a multiple of the 125 us control period) that resolves it, 0.625 ms.
+    r = cli("identify", "--sim", "--sim-plant", str(resonance_440), "--json")
+    assert r.code == 0, r.err
+    out = r.json()
+    assert out["sample_period_s"] == pytest.approx(0.000625)
+    assert out["resonance_hz"] == pytest.approx(440.0, rel=0.01)
+    lo, hi = out["resonance_ci_hz"]
+    assert lo <= 440.0 <= hi
+    attempts = out["experiment"]["attempts"]
+    assert attempts[-1]["outcome"] == "ok"
+    assert attempts[-1]["sync_period_s"] == pytest.approx(0.000625)
+    (replan,) = [a for a in attempts if "captured again" in a["outcome"]]
+    assert replan["sync_period_s"] == pytest.approx(0.001)
+    assert "0.625 ms" in replan["outcome"] and "440 Hz" in replan["outcome"]
+    assert "SYNC period of 0.625 ms" in out["experiment"]["reason"]
+    (summary,) = list_runs(archive)
+    run = read_run(summary.path)
+    # Every attempt's capture is evidence at its own rate; the drive's SYNC is restored.
+    last = run.captures[f"identify_{len(attempts)}"]
+    assert last.sample_period_s == pytest.approx(0.000625)
+    assert run.captures["identify"].sample_period_s == pytest.approx(0.001)
+    assert run.results["safe_start"]["attempts"] == attempts
+    assert run.parameters["after"]["cycle_period_s"] == pytest.approx(0.001)
+    # The printed summary says it.
+    capsys.readouterr()
+    show_identify(IdentifyResult.from_dict(run.results["identify"]))
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "SYNC period 0.625 ms, re-planned from 1 ms" in printed
+    # Offline analysis of the run takes the capture that was analysed (the last).
+    again = cli("identify", "--from-run", str(summary.path), "--json")
+    assert again.code == 0, again.err
+    assert again.json()["sample_period_s"] == pytest.approx(0.000625)
+    assert again.json()["resonance_hz"] == pytest.approx(out["resonance_hz"], rel=0.005)
+
+
+def test_a_given_sync_period_is_obeyed_and_the_refusal_names_a_shorter_one(
     cli: CliRunner, resonance_440: Path
 ) -> None:
-    r = cli("identify", "--sim", "--sim-plant", str(resonance_440))
+    r = cli("identify", "--sim", "--sim-plant", str(resonance_440), "--sync-period", "0.001")
     assert r.code == 2, r.err
     line = one_error_line(r.err)
     assert "--sync-period 0.000625" in line
-    ok = cli(
-        "identify",
-        "--sim",
-        "--sim-plant",
-        str(resonance_440),
-        "--sync-period",
-        "0.000625",
-        "--json",
-    )
-    assert ok.code == 0, ok.err
-    out = ok.json()
-    assert out["sample_period_s"] == pytest.approx(0.000625)
-    assert out["resonance_hz"] == pytest.approx(440.0, rel=0.01)
 
 
 @pytest.mark.parametrize("loop", ["closed", "open"])

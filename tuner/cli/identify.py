@@ -75,6 +75,16 @@ def show_identify(r: IdentifyResult) -> None:
                 + f" ({r.experiment.reason})",
             )
         )
+        periods = [a.sync_period_s for a in r.experiment.attempts if a.sync_period_s is not None]
+        if periods and abs(periods[0] - r.sample_period_s) > 1e-9 * r.sample_period_s:
+            rows.append(
+                (
+                    "SYNC period",
+                    f"{r.sample_period_s * 1e3:.4g} ms, re-planned from {periods[0] * 1e3:.4g} ms "
+                    "(the resonance was too near the capture's Nyquist frequency; the drive's "
+                    "own period restored after)",
+                )
+            )
         if r.experiment.segments > 1:
             rows.append(
                 ("segments", f"{r.experiment.segments} in alternating direction (travel window)")

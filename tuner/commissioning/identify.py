@@ -502,6 +502,8 @@ def _run_identify(
     stated = opts.kp is not None
     run.write_parameters("before", snapshot(drive))
     forced = opts.open_loop or opts.loop_gain is not None or stated
+    # A capture re-planned at a shorter SYNC period: the drive's own is restored at the end.
+    resync = contextlib.ExitStack()
     # Until the end the drive holds the gains of the experiment last run (every
     # quick stop brakes with them: the present ones may not be stable); then restored.
     try:
@@ -520,8 +522,14 @@ def _run_identify(
         factor = choice.factor
         captures: list[Capture] = []
         gains: SpeedGains | None = None
-        for number in range(1, MAX_ATTEMPTS + 1):
+        found: IdentifyResult | None = None
+        tries = 0  # excitations judged on the loop: a SYNC re-plan does not count
+        replanned: list[str] = []  # the summary's sentence of each SYNC re-plan
+        lowered: list[float] = []  # the loop gains the safe start retried away from
+        for number in itertools.count(1):
             gains = present.scaled(factor) if present is not None else None
+            gain = None if gains is None else factor
+            period_s = drive.sample_period_s
             # A soft loop's quick stop may end before the axis is at rest (it then
             # coasts): braked in torque mode, so that the next enable is allowed.
             _brake(
@@ -541,6 +549,7 @@ def _run_identify(
                 loop=loop,
                 compensator=active,
             )
+            cause: BaseException | None = None
             try:
                 captures, problem = _excite(
                     drive,
@@ -558,50 +567,89 @@ def _run_identify(
                 if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
                     raise
                 stopped = " ".join(str(exc).split())
-                attempts.append(Attempt(None if gains is None else factor, f"stopped: {stopped}"))
-                if forced or gains is None:
-                    _record_attempts(run, choice, attempts, plan)
-                    raise InputError(
-                        f"identify refused the capture: the experiment was stopped "
-                        f"({stopped}); {_what_to_do(opts, gains)}"
-                    ) from exc
-                factor /= RETRY_DIVISOR
-                continue
+                problem = f"stopped: {stopped}"
+                refusal = f"the experiment was stopped ({stopped}); {_what_to_do(opts, gains)}"
+                cause = exc
+            else:
+                if problem is not None:
+                    saturated = problem.startswith("the torque demand was at the clamp")
+                    refusal = f"{problem}; {_what_to_do(opts, gains, saturated)}"
+                else:
+                    try:
+                        found = _identify_live(
+                            captures, n_settle, feedback, opts, gains, loop, active
+                        )
+                    except NyquistLimitError as exc:
+                        shorter = _shorter_sync_period(exc, opts, loop, period_s, len(replanned))
+                        if shorter is None:
+                            attempts.append(Attempt(gain, str(exc).split(";")[0], period_s))
+                            _record_attempts(run, choice, attempts, plan)
+                            raise NyquistLimitError(_nyquist_message(exc, loop)) from None
+                        frequency_hz, next_s = shorter
+                        outcome = (
+                            f"the resonance near {frequency_hz:.4g} Hz is above "
+                            f"{NYQUIST_FRACTION:g} of the {1.0 / period_s:.4g} Hz SYNC rate: "
+                            f"captured again at a SYNC period of {next_s * 1e3:.4g} ms"
+                        )
+                        attempts.append(Attempt(gain, outcome, period_s))
+                        replanned.append(outcome)
+                        # Restored with the gains at the end (the drive is disabled here).
+                        resync.enter_context(_sync_period(drive, next_s))
+                        plan = plan_experiment(drive, opts)
+                        n_settle = plan.settle_samples
+                        continue
+                    unstable = (
+                        None
+                        if gains is None or opts.open_loop
+                        else _unstable_model_limit(found, gains, loop, active, feedback)
+                    )
+                    if unstable is not None:
+                        found = None
+                        problem = (
+                            f"the model fitted to it puts the stability limit at {unstable:.3g} "
+                            "x the gains the experiment ran at"
+                        )
+                        refusal = f"{problem}; {_what_to_do(opts, gains)}"
             if problem is None:
-                attempts.append(Attempt(None if gains is None else factor, "ok"))
+                attempts.append(Attempt(gain, "ok", period_s))
                 break
-            attempts.append(Attempt(None if gains is None else factor, problem))
-            saturated = problem.startswith("the torque demand was at the clamp")
+            attempts.append(Attempt(gain, problem, period_s))
+            tries += 1
             # Unforced, a saturated loop is retried too: the loop's own oscillation saturates.
             if forced or gains is None:
                 _record_attempts(run, choice, attempts, plan)
-                raise InputError(
-                    f"identify refused the capture: {problem}; "
-                    f"{_what_to_do(opts, gains, saturated)}"
+                raise InputError(f"identify refused the capture: {refusal}") from cause
+            if tries >= MAX_ATTEMPTS:
+                _record_attempts(run, choice, attempts, plan)
+                tried = ", ".join(
+                    f"{a.loop_gain:.3g}"
+                    for a in attempts
+                    if a.loop_gain is not None and a.outcome not in replanned
                 )
+                clamped = "at the clamp" in attempts[-1].outcome
+                advice = (
+                    "give a lower --amplitude or a higher --max-torque, or --open-loop"
+                    if clamped
+                    else "give --open-loop, or a lower --loop-gain, or lower the drive's "
+                    "speed-loop gains"
+                )
+                raise InputError(
+                    f"identify gave up after {tries} attempts at {tried} x the present "
+                    f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): "
+                    f"{advice}"
+                ) from cause
+            lowered.append(factor)
             factor /= RETRY_DIVISOR
-        else:
-            _record_attempts(run, choice, attempts, plan)
-            tried = ", ".join(f"{a.loop_gain:.3g}" for a in attempts if a.loop_gain is not None)
-            clamped = "at the clamp" in attempts[-1].outcome
-            advice = (
-                "give a lower --amplitude or a higher --max-torque, or --open-loop"
-                if clamped
-                else "give --open-loop, or a lower --loop-gain, or lower the drive's "
-                "speed-loop gains"
-            )
-            raise InputError(
-                f"identify gave up after {len(attempts)} attempts at {tried} x the present "
-                f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): {advice}"
-            )
-        if len(attempts) > 1:
-            reason = (
-                f"{choice.reason}; the experiment was stopped or grew at "
-                + ", ".join(f"{a.loop_gain:.3g}" for a in attempts[:-1] if a.loop_gain is not None)
+        assert found is not None  # the loop ends with a fit or raises
+        reason = choice.reason
+        if lowered:
+            reason += (
+                "; the experiment was stopped, grew or gave an unstable model at "
+                + ", ".join(f"{g:.3g}" for g in lowered)
                 + f" x, so it ran at {factor:.3g} x"
             )
-        else:
-            reason = choice.reason
+        for sentence in replanned:
+            reason += f"; {sentence}"
         experiment = ExperimentLoop(
             loop_gain=None if present is None else factor,
             limit=choice.limit,
@@ -612,28 +660,6 @@ def _run_identify(
         run.write_result("safe_start", experiment.as_dict())
         records = [_centred(c, n_settle) for c in captures]
         step = opts.excitation == "step"
-        try:
-            found = analysis.identify_records(
-                records,
-                skip=n_settle,
-                feedback=feedback,
-                band_hz=opts.band_hz,
-                open_loop=opts.open_loop,
-                excitation=None if step else opts.excitation,
-                gains=gains,
-                loop=loop,
-                compensator=active,
-            )
-        except NyquistLimitError as exc:
-            frequency_hz = _frequency_in(str(exc))
-            advice = (
-                _sync_advice(frequency_hz, loop.control_period_s)
-                if frequency_hz is not None
-                else "give a shorter --sync-period"
-            )
-            raise NyquistLimitError(f"{str(exc).split(';')[0]}; {advice}") from None
-        if gains is not None and not opts.open_loop:
-            _refuse_unstable_model(found, gains, loop, active, feedback, opts)
         warnings = [*notes.warnings, *found.warnings]
         ringdown, has_ringdown = found.ringdown, found.has_ringdown
         if step and opts.open_loop:
@@ -660,8 +686,11 @@ def _run_identify(
             ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
             has_ringdown = True
     finally:
-        if present is not None and not stated:
-            drive.write_many({"speed_kp": present.kp, "speed_ki": present.ki})
+        try:
+            if present is not None and not stated:
+                drive.write_many({"speed_kp": present.kp, "speed_ki": present.ki})
+        finally:
+            resync.close()
     result = replace(
         found,
         warnings=tuple(warnings),
@@ -681,32 +710,92 @@ def _run_identify(
     return result
 
 
-def _refuse_unstable_model(
+def _identify_live(
+    captures: list[Capture],
+    skip: int,
+    feedback: str,
+    opts: IdentifyOptions,
+    gains: SpeedGains | None,
+    loop: LoopStructure,
+    active: Compensator,
+) -> IdentifyResult:
+    """The identification of one live excitation's captures (its segments centred).
+
+    Raises :class:`NyquistLimitError` for a resonance too near the capture's Nyquist
+    frequency (the caller re-plans the SYNC period or refuses).
+    """
+    return analysis.identify_records(
+        [_centred(c, skip) for c in captures],
+        skip=skip,
+        feedback=feedback,
+        band_hz=opts.band_hz,
+        open_loop=opts.open_loop,
+        excitation=None if opts.excitation == "step" else opts.excitation,
+        gains=gains,
+        loop=loop,
+        compensator=active,
+    )
+
+
+#: SYNC re-plans of one identification at most (each to a shorter period).
+MAX_REPLANS = 2
+
+
+def _shorter_sync_period(
+    exc: NyquistLimitError,
+    opts: IdentifyOptions,
+    loop: LoopStructure,
+    period_s: float,
+    replans: int,
+) -> tuple[float, float] | None:
+    """The resonance (Hz) and the shorter SYNC period (s) to capture it again at.
+
+    ``None`` when the tool may not or cannot re-plan: ``--sync-period`` was given
+    (obeyed, not overridden), :data:`MAX_REPLANS` are spent, the message names no
+    frequency, or no multiple of the control period is shorter and resolves it.
+    """
+    frequency_hz = _frequency_in(str(exc))
+    if opts.sync_period_s is not None or replans >= MAX_REPLANS or frequency_hz is None:
+        return None
+    shorter_s = suggested_sync_period(frequency_hz, loop.control_period_s)
+    if shorter_s is None or shorter_s >= period_s * (1.0 - 1e-9):
+        return None
+    return frequency_hz, shorter_s
+
+
+def _nyquist_message(exc: NyquistLimitError, loop: LoopStructure) -> str:
+    """The refusal of a resonance too near Nyquist, with the ``--sync-period`` that resolves it."""
+    frequency_hz = _frequency_in(str(exc))
+    advice = (
+        _sync_advice(frequency_hz, loop.control_period_s)
+        if frequency_hz is not None
+        else "give a shorter --sync-period"
+    )
+    return f"{str(exc).split(';')[0]}; {advice}"
+
+
+def _unstable_model_limit(
     found: IdentifyResult,
     gains: SpeedGains,
     loop: LoopStructure,
     active: Compensator,
     feedback: str,
-    opts: IdentifyOptions,
-) -> None:
-    """Refuse a capture whose own model says the loop ran unstable during it.
+) -> float | None:
+    """The stability limit (multiplier on ``gains``) of a fitted model that is below 1.
 
     The growth check on the capture cannot tell a loop slightly above its limit from a
     lightly damped mode building up over a short record; the fitted model can: its
     closed loop at the experiment's gains must be stable, or nothing fitted to that
     capture (a linear, time-invariant model of an unstable loop) is to be trusted.
+    ``None``: the model's loop is stable at ``gains`` (or its limit cannot be computed).
     """
     try:
         model = found.model.params()
         structure = replace(loop, feedback="load" if feedback == "load" else "motor")
         limit = max_stable_gain_multiplier(model, structure, gains, active)
     except (TuningError, IdentificationError, ValueError, ArithmeticError):
-        return
-    if math.isfinite(limit) and limit < 1.0:
-        raise InputError(
-            f"identify refused the capture: the model fitted to it puts the stability limit "
-            f"at {limit:.3g} x the gains the experiment ran at; {_what_to_do(opts, gains)}"
-        )
+        return None
+    return limit if math.isfinite(limit) and limit < 1.0 else None
 
 
 def _record_attempts(

@@ -173,11 +173,13 @@ class Attempt(Record):
     """One excitation attempt of a live identification.
 
     ``loop_gain`` is the multiplier on the present speed-loop gains it ran at
-    (``None``: open loop), ``outcome`` ``"ok"`` or what stopped or spoiled it.
+    (``None``: open loop), ``outcome`` ``"ok"`` or what stopped or spoiled it,
+    ``sync_period_s`` the SYNC (capture) period it ran at, s (``None`` in older runs).
     """
 
     loop_gain: float | None
     outcome: str
+    sync_period_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -348,6 +350,9 @@ def _experiment_loop(data: Any) -> ExperimentLoop | None:
                 Attempt(
                     loop_gain=None if a.get("loop_gain") is None else float(a["loop_gain"]),
                     outcome=str(a.get("outcome", "")),
+                    sync_period_s=(
+                        None if a.get("sync_period_s") is None else float(a["sync_period_s"])
+                    ),
                 )
                 for a in data.get("attempts", [])
             ),
