@@ -413,9 +413,16 @@ def fit_ringdown(
     se_wn = math.sqrt(max(float(g_wn @ c2 @ g_wn), 0.0))
     se_zeta = math.sqrt(max(float(g_zeta @ c2 @ g_zeta), 0.0))
     f_n = omega_n / (2 * math.pi)
-    f_ci = (f_n * math.exp(-_Z95 * se_wn), f_n * math.exp(_Z95 * se_wn))
+    f_ci = _log_interval(f_n, se_wn)
+    if f_ci[1] == math.inf:
+        # A flat record (a mode damped out within a period, or below the speed's
+        # quantum) leaves the fitted frequency free: no ring-down was seen.
+        raise NoResonanceError(
+            f"no decaying oscillation near {f0:.3g} Hz could be pinned down: the fit leaves "
+            "its frequency undetermined"
+        )
     zeta = sigma / omega_n
-    zeta_ci = (zeta * math.exp(-_Z95 * se_zeta), zeta * math.exp(_Z95 * se_zeta))
+    zeta_ci = _log_interval(zeta, se_zeta)
     amplitude = math.hypot(float(popt[2]), float(popt[3]))
     rms = math.sqrt(cost / x.size) / amplitude if amplitude > 0 else math.inf
     notes = []
@@ -441,6 +448,22 @@ def fit_ringdown(
         rms_residual=rms,
         warnings=tuple(notes),
     )
+
+
+#: Largest half-width of a log-normal interval, in logs; beyond it nothing is known.
+_MAX_LOG_HALF_WIDTH = 300.0
+
+
+def _log_interval(value: float, se_log: float) -> tuple[float, float]:
+    """95 % interval of a positive estimate with standard error ``se_log`` of its log.
+
+    ``(0, inf)`` when the half-width exceeds :data:`_MAX_LOG_HALF_WIDTH` (a fit that
+    says nothing of the value; its exponential would overflow a float).
+    """
+    half = _Z95 * se_log
+    if not math.isfinite(half) or half > _MAX_LOG_HALF_WIDTH:
+        return (0.0, math.inf)
+    return (value * math.exp(-half), value * math.exp(half))
 
 
 def cross_check(

@@ -109,3 +109,25 @@ def test_cross_check_flags_disjoint_intervals_only() -> None:
     assert cross_check(156.0, (155.9, 156.1), 0.0056, (0.005, 0.0062), r) == []
     notes = cross_check(150.0, (149.9, 150.1), 0.02, (0.018, 0.022), r)
     assert len(notes) == 2 and "resonance disagrees" in notes[0]
+
+
+#: The speed of a ring-down after a torque pulse, in quanta of 0.05475 rad/s above 10
+#: (1 kHz): a 215 Hz mode with damping ratio 0.19 (random plant #36 of the benchmark,
+#: seed 10) is damped out within a period, so only the quantiser's flicker remains.
+FLAT_RINGDOWN_QUANTA = (
+    "032334334333333333443333333334333333344334433333243344343334333333343333343343333333"
+    "343443333334333333334333333333333334333323333333333333233333343443433334433333333333"
+    "344344333333334333333333333433333434343333333333343333333333333333434333333333343333"
+    "333334333334343343333434433333333334344343343433433333333343333433334334333333333433"
+    "334333333434333333333333433233333334232334333333343334333333333333343333333334333333"
+    "33343343333343333333333334333333343333344333333333333333333333333333433343334333"
+)
+
+
+def test_a_ringdown_that_shows_no_oscillation_is_refused_not_overflowed() -> None:
+    # The fit's frequency was free: its log-normal interval overflowed math.exp
+    # ("math range error" reached the user). Nothing was seen: NoResonanceError.
+    speed = 0.05475 * (10.0 + np.array([int(c) for c in FLAT_RINGDOWN_QUANTA], dtype=float))
+    assert speed.size == 500
+    with pytest.raises(NoResonanceError, match="undetermined"):
+        fit_ringdown(speed, 0.001, band_hz=(150.0, 280.0))
