@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from tuner.archive import list_runs, read_run
+from tuner.commissioning import identify as identify_mod
 
 from .conftest import PLANTS, CliRunner
 
@@ -97,3 +98,30 @@ def test_a_stable_capture_is_still_accepted(cli: CliRunner, hot_load_plant: Path
     assert r.json()["resonance_hz"] == pytest.approx(157.6, rel=0.03)
     shipped = cli("identify", "--sim", "--sim-plant", str(PLANTS / "paper-load.toml"), "--json")
     assert shipped.code == 0, shipped.err
+
+
+def test_at_the_defaults_a_capture_refused_by_its_model_is_retried_lower(
+    cli: CliRunner, archive: Path, hot_load_plant: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The probe misjudges the limit (a low or sharp mode it cannot resolve, as on the
+    # benchmark's plants #24 and #51): it sends the experiment to 0.18 x, 3 % above the
+    # limit, where only the fitted model shows the loop was unstable. Unforced, the safe
+    # start then lowers the gain (a third) and identifies, every attempt in the run file.
+    def misjudged(*args: object, **kwargs: object) -> identify_mod.LoopGainChoice:
+        return identify_mod.LoopGainChoice(0.18, 0.36, "the probe (misjudged here)")
+
+    monkeypatch.setattr(identify_mod, "choose_loop_gain", misjudged)
+    r = cli("identify", "--sim", "--sim-plant", str(hot_load_plant), "--json")
+    assert r.code == 0, r.err
+    out = r.json()
+    assert out["resonance_hz"] == pytest.approx(157.6, rel=0.03)
+    attempts = out["experiment"]["attempts"]
+    assert [a["loop_gain"] for a in attempts] == pytest.approx([0.18, 0.06])
+    assert "puts the stability limit at 0.9" in attempts[0]["outcome"]
+    assert attempts[1]["outcome"] == "ok"
+    assert out["experiment"]["loop_gain"] == pytest.approx(0.06)
+    assert "gave an unstable model at 0.18 x" in out["experiment"]["reason"]
+    (summary,) = list_runs(archive)
+    run = read_run(summary.path)
+    assert run.results["safe_start"]["attempts"] == attempts
+    assert {"identify", "identify_2"} <= set(run.captures)

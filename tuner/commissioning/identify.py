@@ -526,120 +526,128 @@ def _run_identify(
         tries = 0  # excitations judged on the loop: a SYNC re-plan does not count
         replanned: list[str] = []  # the summary's sentence of each SYNC re-plan
         lowered: list[float] = []  # the loop gains the safe start retried away from
-        for number in itertools.count(1):
-            gains = present.scaled(factor) if present is not None else None
-            gain = None if gains is None else factor
-            period_s = drive.sample_period_s
-            # A soft loop's quick stop may end before the axis is at rest (it then
-            # coasts): braked in torque mode, so that the next enable is allowed.
-            _brake(
-                drive,
-                opts,
-                plan,
-                None if gains is None or number == 1 or stated else gains.scaled(0.1),
-            )
-            name = "identify" if number == 1 else f"identify_{number}"
-            meta = analysis.loop_meta(
-                excitation=opts.excitation,
-                amplitude_nm=amplitude,
-                open_loop=opts.open_loop,
-                settle_samples=n_settle,
-                feedback=feedback,
-                gains=gains,
-                loop=loop,
-                compensator=active,
-            )
-            cause: BaseException | None = None
-            try:
-                captures, problem = _excite(
+        try:
+            for number in itertools.count(1):
+                gains = present.scaled(factor) if present is not None else None
+                gain = None if gains is None else factor
+                period_s = drive.sample_period_s
+                # A soft loop's quick stop may end before the axis is at rest (it then
+                # coasts): braked in torque mode, so that the next enable is allowed.
+                _brake(
                     drive,
-                    run,
                     opts,
                     plan,
-                    gains,
-                    present,
-                    name,
-                    meta,
-                    progress,
-                    write_gains=not stated,
+                    None if gains is None or number == 1 or stated else gains.scaled(0.1),
                 )
-            except (RunawayError, DriveFaultError) as exc:
-                if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
-                    raise
-                stopped = " ".join(str(exc).split())
-                problem = f"stopped: {stopped}"
-                refusal = f"the experiment was stopped ({stopped}); {_what_to_do(opts, gains)}"
-                cause = exc
-            else:
-                if problem is not None:
-                    saturated = problem.startswith("the torque demand was at the clamp")
-                    refusal = f"{problem}; {_what_to_do(opts, gains, saturated)}"
-                else:
-                    try:
-                        found = _identify_live(
-                            captures, n_settle, feedback, opts, gains, loop, active
-                        )
-                    except NyquistLimitError as exc:
-                        shorter = _shorter_sync_period(exc, opts, loop, period_s, len(replanned))
-                        if shorter is None:
-                            attempts.append(Attempt(gain, str(exc).split(";")[0], period_s))
-                            _record_attempts(run, choice, attempts, plan)
-                            raise NyquistLimitError(_nyquist_message(exc, loop)) from None
-                        frequency_hz, next_s = shorter
-                        outcome = (
-                            f"the resonance near {frequency_hz:.4g} Hz is above "
-                            f"{NYQUIST_FRACTION:g} of the {1.0 / period_s:.4g} Hz SYNC rate: "
-                            f"captured again at a SYNC period of {next_s * 1e3:.4g} ms"
-                        )
-                        attempts.append(Attempt(gain, outcome, period_s))
-                        replanned.append(outcome)
-                        # Restored with the gains at the end (the drive is disabled here).
-                        resync.enter_context(_sync_period(drive, next_s))
-                        plan = plan_experiment(drive, opts)
-                        n_settle = plan.settle_samples
-                        continue
-                    unstable = (
-                        None
-                        if gains is None or opts.open_loop
-                        else _unstable_model_limit(found, gains, loop, active, feedback)
+                name = "identify" if number == 1 else f"identify_{number}"
+                meta = analysis.loop_meta(
+                    excitation=opts.excitation,
+                    amplitude_nm=amplitude,
+                    open_loop=opts.open_loop,
+                    settle_samples=n_settle,
+                    feedback=feedback,
+                    gains=gains,
+                    loop=loop,
+                    compensator=active,
+                )
+                cause: BaseException | None = None
+                try:
+                    captures, problem = _excite(
+                        drive,
+                        run,
+                        opts,
+                        plan,
+                        gains,
+                        present,
+                        name,
+                        meta,
+                        progress,
+                        write_gains=not stated,
                     )
-                    if unstable is not None:
-                        found = None
-                        problem = (
-                            f"the model fitted to it puts the stability limit at {unstable:.3g} "
-                            "x the gains the experiment ran at"
+                except (RunawayError, DriveFaultError) as exc:
+                    if isinstance(exc, DriveFaultError) and not _loop_trip(drive):
+                        raise
+                    stopped = " ".join(str(exc).split())
+                    problem = f"stopped: {stopped}"
+                    refusal = f"the experiment was stopped ({stopped}); {_what_to_do(opts, gains)}"
+                    cause = exc
+                else:
+                    if problem is not None:
+                        saturated = problem.startswith("the torque demand was at the clamp")
+                        refusal = f"{problem}; {_what_to_do(opts, gains, saturated)}"
+                    else:
+                        try:
+                            found = _identify_live(
+                                captures, n_settle, feedback, opts, gains, loop, active
+                            )
+                        except NyquistLimitError as exc:
+                            shorter = _shorter_sync_period(
+                                exc, opts, loop, period_s, len(replanned)
+                            )
+                            if shorter is None:
+                                attempts.append(Attempt(gain, str(exc).split(";")[0], period_s))
+                                _record_attempts(run, choice, attempts, plan)
+                                raise NyquistLimitError(_nyquist_message(exc, loop)) from None
+                            frequency_hz, next_s = shorter
+                            outcome = (
+                                f"the resonance near {frequency_hz:.4g} Hz is above "
+                                f"{NYQUIST_FRACTION:g} of the {1.0 / period_s:.4g} Hz SYNC rate: "
+                                f"captured again at a SYNC period of {next_s * 1e3:.4g} ms"
+                            )
+                            attempts.append(Attempt(gain, outcome, period_s))
+                            replanned.append(outcome)
+                            # Restored with the gains at the end (the drive is disabled here).
+                            resync.enter_context(_sync_period(drive, next_s))
+                            plan = plan_experiment(drive, opts)
+                            n_settle = plan.settle_samples
+                            continue
+                        unstable = (
+                            None
+                            if gains is None or opts.open_loop
+                            else _unstable_model_limit(found, gains, loop, active, feedback)
                         )
-                        refusal = f"{problem}; {_what_to_do(opts, gains)}"
-            if problem is None:
-                attempts.append(Attempt(gain, "ok", period_s))
-                break
-            attempts.append(Attempt(gain, problem, period_s))
-            tries += 1
-            # Unforced, a saturated loop is retried too: the loop's own oscillation saturates.
-            if forced or gains is None:
+                        if unstable is not None:
+                            found = None
+                            problem = (
+                                "the model fitted to it puts the stability limit at "
+                                f"{unstable:.3g} x the gains the experiment ran at"
+                            )
+                            refusal = f"{problem}; {_what_to_do(opts, gains)}"
+                if problem is None:
+                    attempts.append(Attempt(gain, "ok", period_s))
+                    break
+                attempts.append(Attempt(gain, problem, period_s))
+                tries += 1
+                # Unforced, a saturated loop is retried too: the loop's own oscillation saturates.
+                if forced or gains is None:
+                    _record_attempts(run, choice, attempts, plan)
+                    raise InputError(f"identify refused the capture: {refusal}") from cause
+                if tries >= MAX_ATTEMPTS:
+                    _record_attempts(run, choice, attempts, plan)
+                    tried = ", ".join(
+                        f"{a.loop_gain:.3g}"
+                        for a in attempts
+                        if a.loop_gain is not None and a.outcome not in replanned
+                    )
+                    clamped = "at the clamp" in attempts[-1].outcome
+                    advice = (
+                        "give a lower --amplitude or a higher --max-torque, or --open-loop"
+                        if clamped
+                        else "give --open-loop, or a lower --loop-gain, or lower the drive's "
+                        "speed-loop gains"
+                    )
+                    raise InputError(
+                        f"identify gave up after {tries} attempts at {tried} x the present "
+                        f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): "
+                        f"{advice}"
+                    ) from cause
+                lowered.append(factor)
+                factor /= RETRY_DIVISOR
+        except DriveError:
+            # The drive or the bus failed between attempts: those made are evidence.
+            if attempts:
                 _record_attempts(run, choice, attempts, plan)
-                raise InputError(f"identify refused the capture: {refusal}") from cause
-            if tries >= MAX_ATTEMPTS:
-                _record_attempts(run, choice, attempts, plan)
-                tried = ", ".join(
-                    f"{a.loop_gain:.3g}"
-                    for a in attempts
-                    if a.loop_gain is not None and a.outcome not in replanned
-                )
-                clamped = "at the clamp" in attempts[-1].outcome
-                advice = (
-                    "give a lower --amplitude or a higher --max-torque, or --open-loop"
-                    if clamped
-                    else "give --open-loop, or a lower --loop-gain, or lower the drive's "
-                    "speed-loop gains"
-                )
-                raise InputError(
-                    f"identify gave up after {tries} attempts at {tried} x the present "
-                    f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): "
-                    f"{advice}"
-                ) from cause
-            lowered.append(factor)
-            factor /= RETRY_DIVISOR
+            raise
         assert found is not None  # the loop ends with a fit or raises
         reason = choice.reason
         if lowered:
