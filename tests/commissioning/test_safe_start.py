@@ -21,6 +21,7 @@ from drivers.virtual.plant import load_plant
 from identification.twomass import TwoMassParams
 from tuner.archive import list_runs, read_run
 from tuner.cli.identify import show_identify
+from tuner.commissioning.identify import suggested_sync_period
 from tuner.commissioning.results import IdentifyResult
 from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.design.margins import max_stable_gain_multiplier
@@ -218,3 +219,12 @@ def test_step_excitation_identifies_and_rings_down(
     injected = cap.signals["target_torque_nm" if loop == "open" else "torque_offset_nm"]
     assert np.count_nonzero(np.diff(injected)) > 10  # a train of edges, not one step
     assert np.nanmax(np.abs(cap.signals["speed_rad_s"])) < 60.0
+
+
+def test_a_suggested_sync_period_is_a_whole_number_of_microseconds() -> None:
+    # 0x1006 holds microseconds: 11 x 62.5 us = 687.5 us was refused by the drive
+    # (an SDO abort, benchmark plant #76 at 437.6 Hz); 10 x 62.5 us is the longest that fits.
+    assert suggested_sync_period(437.6, 62.5e-6) == pytest.approx(0.000625)
+    assert suggested_sync_period(440.0, 125e-6) == pytest.approx(0.000625)
+    assert suggested_sync_period(437.4, 250e-6) == pytest.approx(0.0005)
+    assert suggested_sync_period(1e6, 62.5e-6) is None

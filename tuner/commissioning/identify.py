@@ -162,6 +162,11 @@ def sync_period(
             f"--sync-period {period_s:g} s is not a multiple of the drive's control period "
             f"({control_period_s * 1e6:g} us)"
         )
+    if not _whole_microseconds(period_s):
+        raise InputError(
+            f"--sync-period {period_s:g} s is not a whole number of microseconds (the unit "
+            "of the drive's SYNC period, 0x1006)"
+        )
     return _sync_period(drive, period_s)
 
 
@@ -181,11 +186,20 @@ def suggested_sync_period(
     """Longest SYNC period, s, that resolves ``frequency_hz`` with a quarter to spare.
 
     A multiple of the control period with ``1.25 * frequency_hz`` at most
-    ``fraction`` of the sample rate; ``None`` when not even one control period does.
+    ``fraction`` of the sample rate, and a whole number of microseconds (the unit of
+    0x1006: 11 x 62.5 us is not one); ``None`` when no such period does.
     """
     longest_s = fraction / (1.25 * frequency_hz)
-    n = math.floor(longest_s / control_period_s + 1e-9)
-    return n * control_period_s if n >= 1 else None
+    for n in range(math.floor(longest_s / control_period_s + 1e-9), 0, -1):
+        if _whole_microseconds(n * control_period_s):
+            return n * control_period_s
+    return None
+
+
+def _whole_microseconds(period_s: float) -> bool:
+    """True when ``period_s`` is a whole number of microseconds (what 0x1006 holds)."""
+    period_us = period_s * 1e6
+    return abs(period_us - round(period_us)) < 1e-6 * max(1.0, period_us)
 
 
 def _sync_advice(frequency_hz: float, control_period_s: float) -> str:
