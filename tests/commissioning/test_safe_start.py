@@ -21,8 +21,8 @@ from drivers.virtual.plant import load_plant
 from identification.twomass import TwoMassParams
 from tuner.archive import list_runs, read_run
 from tuner.cli.identify import show_identify
-from tuner.commissioning.identify import suggested_sync_period
-from tuner.commissioning.results import IdentifyResult
+from tuner.commissioning.identify import ringdown_pulse_nm, suggested_sync_period
+from tuner.commissioning.results import IdentifyResult, Model
 from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.design.margins import max_stable_gain_multiplier
 
@@ -228,3 +228,22 @@ def test_a_suggested_sync_period_is_a_whole_number_of_microseconds() -> None:
     assert suggested_sync_period(440.0, 125e-6) == pytest.approx(0.000625)
     assert suggested_sync_period(437.4, 250e-6) == pytest.approx(0.0005)
     assert suggested_sync_period(1e6, 62.5e-6) is None
+
+
+def test_the_ringdown_pulse_is_planned_inside_the_speed_window() -> None:
+    # A low, lightly damped mode with a light motor (9 Hz, Jl/Jm 2, motor sensor): the
+    # half-period pulse at 10 % of rated torque (2.4 N m for 56 ms) would swing the motor
+    # to ~110 rad/s and trip the +-60 rad/s window. Planned from the model: at most 30.
+    model = Model(jm=0.002, jl=0.004, ks=4.3, kv=5e-4)
+    period_s = 0.001
+    pulse_nm = ringdown_pulse_nm(2.4, 9.0, model, "motor", period_s, 60.0)
+    width_s = round(0.5 / (9.0 * period_s)) * period_s
+    rigid_rad_s = pulse_nm * width_s / (model.jm + model.jl)
+    assert 0.1 < pulse_nm < 2.4
+    assert rigid_rad_s * (1.0 + 2.0 * model.jl / model.jm) == pytest.approx(30.0)
+    # The paper's stiff bench (157.6 Hz): its 0.57 N m pulse is far inside; kept.
+    paper = Model(jm=0.00062, jl=0.00084, ks=350.0, kv=0.004)
+    assert ringdown_pulse_nm(0.57, 157.6, paper, "motor", period_s, 60.0) == 0.57
+    # No usable model: the pulse is left alone.
+    broken = Model(jm=math.nan, jl=0.004, ks=4.3, kv=5e-4)
+    assert ringdown_pulse_nm(2.4, 9.0, broken, "motor", period_s, 60.0) == 2.4

@@ -56,6 +56,7 @@ from tuner.commissioning.results import (
     ExperimentLoop,
     Gains,
     IdentifyResult,
+    Model,
     Ringdown,
 )
 from tuner.design.loop import Compensator, LoopStructure, SpeedGains
@@ -700,12 +701,40 @@ def _run_identify(
                 )
             pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
             brake_to_rest(drive, opts.limits, 0.5 * limit)
-            ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
+            ringdown = _ringdown_check(
+                drive,
+                run,
+                opts,
+                found.resonance_hz,
+                ringdown_pulse_nm(
+                    pulse_nm,
+                    found.resonance_hz,
+                    found.model,
+                    feedback,
+                    drive.sample_period_s,
+                    opts.limits.speed_rad_s,
+                ),
+                warnings,
+            )
             has_ringdown = True
         elif not opts.open_loop:
             pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
             brake_to_rest(drive, opts.limits, 0.5 * limit)
-            ringdown = _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
+            ringdown = _ringdown_check(
+                drive,
+                run,
+                opts,
+                found.resonance_hz,
+                ringdown_pulse_nm(
+                    pulse_nm,
+                    found.resonance_hz,
+                    found.model,
+                    feedback,
+                    drive.sample_period_s,
+                    opts.limits.speed_rad_s,
+                ),
+                warnings,
+            )
             has_ringdown = True
     finally:
         try:
@@ -1229,6 +1258,36 @@ def newest_identification(archive: Path, node: int, source: str | None) -> Ident
 RINGDOWN_PULSE_FRACTION = 0.1
 #: Ring-down and FRF resonances further apart than this raise a warning.
 RINGDOWN_TOLERANCE = 0.03
+
+
+#: Largest speed the ring-down's pulse may give the measured side, fraction of the window.
+RINGDOWN_SPEED_FRACTION = 0.5
+
+
+def ringdown_pulse_nm(
+    torque_nm: float,
+    resonance_hz: float,
+    model: Model,
+    feedback: str,
+    sample_period_s: float,
+    speed_window_rad_s: float,
+) -> float:
+    """Height of the ring-down's torque pulse, N m: ``torque_nm``, lowered to stay in the window.
+
+    Planned from the identified model before the axis moves: the pulse of half a
+    resonance period (``width`` s) gives the rigid body ``tau * width / (jm + jl)``
+    (rad/s); the measured side swings about that by up to twice it, on the motor side
+    ``jl / jm`` times more (a low, lightly damped mode: wide pulses, large swings). The
+    pulse keeps that peak within :data:`RINGDOWN_SPEED_FRACTION` of the speed window.
+    An unusable model (non-finite or non-positive inertias) leaves ``torque_nm``.
+    """
+    width_s = max(1, round(0.5 / (resonance_hz * sample_period_s))) * sample_period_s
+    jm, jl = model.jm, model.jl
+    if not (math.isfinite(jm) and math.isfinite(jl) and jm > 0.0 and jl > 0.0):
+        return torque_nm
+    swing = 1.0 + 2.0 * jl / jm if feedback == "motor" else 2.0
+    allowed_nm = RINGDOWN_SPEED_FRACTION * speed_window_rad_s * (jm + jl) / (width_s * swing)
+    return min(torque_nm, allowed_nm)
 
 
 def _ringdown_check(
