@@ -2,8 +2,9 @@
 
 Plants written here, each a failure the issue lists: the paper's bench with the
 sensor on the load at the EDS default gains (14 x its stability limit), a
-440 Hz resonance captured at 1 kHz, 30 s of excitation at the default speed
-(62.8 rad of travel at most), and the step excitation closed and open loop.
+440 Hz resonance captured at 1 kHz (re-planned at a shorter SYNC period), 30 s
+of excitation at the default speed (62.8 rad of travel at most), and the step
+excitation closed and open loop.
 The stability limit a test compares with is computed here, independently of
 the tool, from the plant file's own numbers (tuner.design's discrete loop).
 """
@@ -20,7 +21,9 @@ from drivers.errors import ExperimentError, SdoError
 from drivers.virtual.plant import load_plant
 from identification.twomass import TwoMassParams
 from tuner.archive import list_runs, read_run
-from tuner.commissioning.identify import sync_period
+from tuner.cli.identify import show_identify
+from tuner.commissioning.identify import ringdown_pulse_nm, suggested_sync_period, sync_period
+from tuner.commissioning.results import IdentifyResult, Model
 from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.design.margins import max_stable_gain_multiplier
 
@@ -156,26 +159,53 @@ def test_a_band_above_the_capture_rate_names_the_sync_period(cli: CliRunner) -> 
     assert "multiple of the drive's control period" in one_error_line(bad.err)
 
 
-def test_440_hz_at_1_khz_says_which_sync_period_and_that_period_works(
+def test_440_hz_at_1_khz_is_captured_again_at_a_shorter_sync_period(
+    cli: CliRunner, archive: Path, resonance_440: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # At its defaults the tool re-plans itself: the resonance found in the 1 kHz capture
+    # is too near its Nyquist frequency, so the excitation runs again at the longest SYNC
+    # period (a multiple of the 125 us control period) that resolves it, 0.625 ms.
+    r = cli("identify", "--sim", "--sim-plant", str(resonance_440), "--json")
+    assert r.code == 0, r.err
+    out = r.json()
+    assert out["sample_period_s"] == pytest.approx(0.000625)
+    assert out["resonance_hz"] == pytest.approx(440.0, rel=0.01)
+    lo, hi = out["resonance_ci_hz"]
+    assert lo <= 440.0 <= hi
+    attempts = out["experiment"]["attempts"]
+    assert attempts[-1]["outcome"] == "ok"
+    assert attempts[-1]["sync_period_s"] == pytest.approx(0.000625)
+    (replan,) = [a for a in attempts if "captured again" in a["outcome"]]
+    assert replan["sync_period_s"] == pytest.approx(0.001)
+    assert "0.625 ms" in replan["outcome"] and "440 Hz" in replan["outcome"]
+    assert "SYNC period of 0.625 ms" in out["experiment"]["reason"]
+    (summary,) = list_runs(archive)
+    run = read_run(summary.path)
+    # Every attempt's capture is evidence at its own rate; the drive's SYNC is restored.
+    last = run.captures[f"identify_{len(attempts)}"]
+    assert last.sample_period_s == pytest.approx(0.000625)
+    assert run.captures["identify"].sample_period_s == pytest.approx(0.001)
+    assert run.results["safe_start"]["attempts"] == attempts
+    assert run.parameters["after"]["cycle_period_s"] == pytest.approx(0.001)
+    # The printed summary says it.
+    capsys.readouterr()
+    show_identify(IdentifyResult.from_dict(run.results["identify"]))
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "SYNC period 0.625 ms, re-planned from 1 ms" in printed
+    # Offline analysis of the run takes the capture that was analysed (the last).
+    again = cli("identify", "--from-run", str(summary.path), "--json")
+    assert again.code == 0, again.err
+    assert again.json()["sample_period_s"] == pytest.approx(0.000625)
+    assert again.json()["resonance_hz"] == pytest.approx(out["resonance_hz"], rel=0.005)
+
+
+def test_a_given_sync_period_is_obeyed_and_the_refusal_names_a_shorter_one(
     cli: CliRunner, resonance_440: Path
 ) -> None:
-    r = cli("identify", "--sim", "--sim-plant", str(resonance_440))
+    r = cli("identify", "--sim", "--sim-plant", str(resonance_440), "--sync-period", "0.001")
     assert r.code == 2, r.err
     line = one_error_line(r.err)
     assert "--sync-period 0.000625" in line
-    ok = cli(
-        "identify",
-        "--sim",
-        "--sim-plant",
-        str(resonance_440),
-        "--sync-period",
-        "0.000625",
-        "--json",
-    )
-    assert ok.code == 0, ok.err
-    out = ok.json()
-    assert out["sample_period_s"] == pytest.approx(0.000625)
-    assert out["resonance_hz"] == pytest.approx(440.0, rel=0.01)
 
 
 @pytest.mark.parametrize("loop", ["closed", "open"])
@@ -224,3 +254,31 @@ def test_a_failed_restore_of_the_sync_period_does_not_hide_why_the_run_stopped()
     drive = _SlowToAnswer()
     with pytest.raises(SdoError, match="no response"), sync_period(drive, 0.004, 0.001):  # type: ignore[arg-type]
         pass
+
+
+def test_a_suggested_sync_period_is_a_whole_number_of_microseconds() -> None:
+    # 0x1006 holds microseconds: 11 x 62.5 us = 687.5 us was refused by the drive
+    # (an SDO abort, benchmark plant #76 at 437.6 Hz); 10 x 62.5 us is the longest that fits.
+    assert suggested_sync_period(437.6, 62.5e-6) == pytest.approx(0.000625)
+    assert suggested_sync_period(440.0, 125e-6) == pytest.approx(0.000625)
+    assert suggested_sync_period(437.4, 250e-6) == pytest.approx(0.0005)
+    assert suggested_sync_period(1e6, 62.5e-6) is None
+
+
+def test_the_ringdown_pulse_is_planned_inside_the_speed_window() -> None:
+    # A low, lightly damped mode with a light motor (9 Hz, Jl/Jm 2, motor sensor): the
+    # half-period pulse at 10 % of rated torque (2.4 N m for 56 ms) would swing the motor
+    # to ~110 rad/s and trip the +-60 rad/s window. Planned from the model: at most 30.
+    model = Model(jm=0.002, jl=0.004, ks=4.3, kv=5e-4)
+    period_s = 0.001
+    pulse_nm = ringdown_pulse_nm(2.4, 9.0, model, "motor", period_s, 60.0)
+    width_s = round(0.5 / (9.0 * period_s)) * period_s
+    rigid_rad_s = pulse_nm * width_s / (model.jm + model.jl)
+    assert 0.1 < pulse_nm < 2.4
+    assert rigid_rad_s * (1.0 + 2.0 * model.jl / model.jm) == pytest.approx(30.0)
+    # The paper's stiff bench (157.6 Hz): its 0.57 N m pulse is far inside; kept.
+    paper = Model(jm=0.00062, jl=0.00084, ks=350.0, kv=0.004)
+    assert ringdown_pulse_nm(0.57, 157.6, paper, "motor", period_s, 60.0) == 0.57
+    # No usable model: the pulse is left alone.
+    broken = Model(jm=math.nan, jl=0.004, ks=4.3, kv=5e-4)
+    assert ringdown_pulse_nm(2.4, 9.0, broken, "motor", period_s, 60.0) == 2.4
