@@ -329,9 +329,122 @@ class Firmware:
     def finish_cycle(self, periods: int) -> None:
         """Run the control periods of [t_k, t_k+1) (``periods`` of them)."""
         self._apply()
-        for _ in range(periods - 1):
-            self._control()
+        if periods > 1 and self.operation != 0 and not self._biquads:
+            self._run_enabled(periods - 1)
+        else:
+            for _ in range(periods - 1):
+                self._control()
+                self._apply()
+
+    def _run_enabled(self, n: int) -> None:
+        """``n`` times :meth:`_control` then :meth:`_apply`, the power stage on.
+
+        The same arithmetic in the same order on local variables (the samples are
+        bit-identical): the per-period attribute look-ups and calls were most of the
+        virtual drive's time a SYNC. Nothing writes the parameters during a cycle
+        (the node holds its lock), so they are read once. A trip hands the state back
+        and the remaining periods run through :meth:`_control` (torque off).
+        """
+        plant = self.plant
+        step = plant.step_state
+        x = plant.x
+        load_nm = self.load_torque_nm
+        fifo = self._delay_fifo
+        period_s = self.period_s
+        time_s = self.time_s
+        fb = 3 if self.feedback_load else 2
+        noise, gauss, quantum = self._noise_rad_s, self._gauss, self._quantum_rad_s
+        op = self.operation
+        limit = min(self.max_torque_nm, self.cfg.torque_limit_nm)
+        diverged = DIVERGED_LIMITS * limit
+        speed_loop = self.mode == MODE_CSV or op == 2
+        ref = self.target_velocity_rad_s if op == 1 else 0.0
+        kp, ki_t = self.kp, self.ki * self.period_s
+        acc, e_prev = self._acc_nm, self._e_prev
+        target_nm, offset_nm = self.target_torque_nm, self.torque_offset_nm
+        ctype = self.comp_type
+        buf, n_len, pos = self._fir_buf, self._fir_len, self._fir_pos
+        fir_n, frac, w0, w1 = self._fir_n, self._fir_frac, self.fir_w0, self.fir_w1
+        k1, k2, k3, k4, k5 = self._k
+        nx1, nx2, ny1, ny2 = self._nx1, self._nx2, self._ny1, self._ny2
+        sat_s, max_speed = self._sat_s, self.max_speed_rad_s
+        limit_active, meas, xin, demand = (
+            self.limit_active,
+            self.speed_meas_rad_s,
+            self._comp_in,
+            self.demand_nm,
+        )
+        trip = 0
+        done = 0
+        while done < n:
+            done += 1
+            # _control
+            meas = x[fb]
+            if noise > 0.0:
+                meas += gauss(0.0, noise)
+            if quantum > 0.0:
+                meas = quantum * math.floor(meas / quantum + 0.5)
+            if speed_loop:
+                e = ref - meas
+                acc = acc + kp * (e - e_prev) + ki_t * e
+                e_prev = e
+                acc = limit if acc > limit else (-limit if acc < -limit else acc)
+                xin = acc
+            else:
+                xin = target_nm
+            if ctype == COMP_FIR:
+                pos = (pos + 1) % n_len
+                buf[pos] = xin
+                i = pos - fir_n
+                xd = (1.0 - frac) * buf[i % n_len] + frac * buf[(i - 1) % n_len]
+                y = w0 * xin + w1 * xd
+            elif ctype != COMP_NONE:
+                y = k1 * ny1 - k2 * ny2 + k3 * xin - k4 * nx1 + k5 * nx2
+                nx2, nx1 = nx1, xin
+                ny2, ny1 = ny1, y
+            else:
+                y = xin
+            if not abs(y) <= diverged:  # also catches NaN
+                trip = ERR_PARAMETER
+                break
+            y += offset_nm
+            if y > limit or y < -limit:
+                y = limit if y > 0.0 else -limit
+                limit_active = True
+                sat_s += period_s
+                if sat_s > TORQUE_LIMIT_TRIP_S:
+                    trip = ERR_TORQUE_LIMIT
+                    break
+            else:
+                limit_active = False
+                if sat_s > 0.0:
+                    sat_s = max(0.0, sat_s - period_s)
+            if abs(meas) > max_speed:
+                trip = ERR_OVERSPEED
+                break
+            demand = y
+            # _apply
+            u = demand
+            if fifo:
+                fifo.append(u)
+                u = fifo.pop(0)
+            x = step(x, u, load_nm)
+            time_s += period_s
+        plant.x = x
+        self.time_s = time_s
+        self.speed_meas_rad_s = meas
+        self._acc_nm, self._e_prev, self._comp_in = acc, e_prev, xin
+        self._fir_pos = pos
+        self._nx1, self._nx2, self._ny1, self._ny2 = nx1, nx2, ny1, ny2
+        self._sat_s, self.limit_active, self.demand_nm = sat_s, limit_active, demand
+        if trip:
+            self._trip(trip)
+            if trip == ERR_PARAMETER:
+                self.compensator_changed()  # no inf/NaN left in the filter state
             self._apply()
+            for _ in range(n - done):
+                self._control()
+                self._apply()
 
     @property
     def position_rad(self) -> float:

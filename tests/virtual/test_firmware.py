@@ -10,9 +10,13 @@ import pytest
 
 from drivers.virtual.firmware import (
     COMP_FIR,
+    COMP_NONE,
     COMP_NOTCH_FREQ,
     COMP_NOTCH_K,
+    ERR_PARAMETER,
+    ERR_TORQUE_LIMIT,
     MODE_CST,
+    MODE_CSV,
     Firmware,
     notch_coefficients,
 )
@@ -113,3 +117,65 @@ def test_computation_delay_shifts_the_response_by_whole_periods() -> None:
         speeds.append(trace)
     assert speeds[1][3:] == pytest.approx(speeds[0][:-3], rel=1e-12)
     assert speeds[1][:3] == [0.0, 0.0, 0.0]
+
+
+def _cycles_by_period(fw: Firmware, cycles: int, periods: int) -> list[tuple[float, ...]]:
+    """What :meth:`Firmware.finish_cycle` must equal: one ``_control``/``_apply`` a period."""
+    out = []
+    for _ in range(cycles):
+        fw.begin_cycle()
+        fw._apply()
+        for _ in range(periods - 1):
+            fw._control()
+            fw._apply()
+        out.append((*fw.plant.x, fw.speed_meas_rad_s, fw.demand_nm, fw.time_s, fw.trip_code or 0))
+    return out
+
+
+def _cycles(fw: Firmware, cycles: int, periods: int) -> list[tuple[float, ...]]:
+    out = []
+    for _ in range(cycles):
+        fw.begin_cycle()
+        fw.finish_cycle(periods)
+        out.append((*fw.plant.x, fw.speed_meas_rad_s, fw.demand_nm, fw.time_s, fw.trip_code or 0))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("comp_type", "mode", "load_nm", "trip"),
+    [
+        (COMP_NONE, MODE_CSV, 0.0, None),
+        (COMP_FIR, MODE_CSV, 0.0, None),
+        (COMP_NOTCH_K, MODE_CSV, 0.0, None),
+        (COMP_FIR, MODE_CST, 0.0, None),
+        # Stalled against a load beyond the torque limit: the saturation trip mid-cycle.
+        (COMP_FIR, MODE_CSV, 25.0, ERR_TORQUE_LIMIT),
+        # A diverging K1..K5 filter (poles outside the unit circle).
+        (COMP_NOTCH_K, MODE_CSV, 0.0, ERR_PARAMETER),
+    ],
+)
+def test_a_sync_cycle_is_its_control_periods_one_by_one(
+    comp_type: int, mode: int, load_nm: float, trip: int | None
+) -> None:
+    # The cycle's periods run on local variables: the samples must be bit-identical
+    # to stepping _control/_apply, with noise, quantisation and a computation delay.
+    cfg = dataclasses.replace(
+        default_plant(), noise_rad_s=0.02, quantum_rad_s=0.001, computation_delay_samples=2
+    )
+    runs = []
+    for run in (_cycles_by_period, _cycles):
+        fw = Firmware(cfg)
+        fw.mode, fw.comp_type, fw.load_torque_nm = mode, comp_type, load_nm
+        fw.fir_delay_s = 26.6 * fw.period_s
+        unstable = (2.5, 1.2, 1.0, 0.0, 0.0)
+        fw.notch_k = (
+            unstable
+            if trip == ERR_PARAMETER
+            else notch_coefficients(157.0, 0.005, 0.5, fw.period_s)
+        )
+        fw.compensator_changed()
+        fw.set_operation(1)
+        fw.target_velocity_rad_s, fw.target_torque_nm, fw.torque_offset_nm = 50.0, 0.5, 0.1
+        runs.append(run(fw, 300, 8))
+    assert runs[0] == runs[1]
+    assert runs[1][-1][-1] == (trip or 0)
