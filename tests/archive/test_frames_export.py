@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import threading
+import time
 import uuid
 from pathlib import Path
 
@@ -14,6 +15,8 @@ import pytest
 
 from tuner.archive import RunWriter, read_run
 from tuner.archive.export import export_frames, export_samples_csv, time_ordered
+from tuner.archive.format import encode
+from tuner.archive.writer import _frame_json, _frame_record
 from tuner.errors import InputError
 
 
@@ -145,3 +148,41 @@ def test_time_ordered_sorts_late_frames_within_the_window() -> None:
     frames = [can.Message(timestamp=float(t), arbitration_id=k) for k, t in enumerate(jittered)]
     ordered = list(time_ordered(iter(frames), window_s=0.5))
     assert [m.timestamp for m in ordered] == sorted(float(t) for t in jittered)
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        can.Message(
+            timestamp=1766050000.125, arbitration_id=0x181, data=b"\x01\xff", channel="vcan0"
+        ),
+        can.Message(timestamp=1.5e-3, arbitration_id=0x1ABCDEF, is_extended_id=True, data=bytes(8)),
+        can.Message(timestamp=2.0, arbitration_id=0x80, is_remote_frame=True, dlc=3, channel=0),
+        can.Message(timestamp=3.0, is_error_frame=True, channel='k\u00e4nal "1"\\'),
+        can.Message(
+            timestamp=4.0,
+            arbitration_id=0x7FF,
+            is_fd=True,
+            bitrate_switch=True,
+            error_state_indicator=False,
+            data=bytes(range(64)),
+            channel="can0",
+        ),
+        can.Message(timestamp=5.0, arbitration_id=0x100, channel=[1, 2]),
+        can.Message(timestamp=0.0, arbitration_id=0x701, data=b"\x05"),
+    ],
+)
+@pytest.mark.parametrize("timestamp", [None, 1766050001.0000002, 7])
+def test_a_frame_is_archived_as_the_json_of_its_record(
+    msg: can.Message, timestamp: float | None
+) -> None:
+    # The frame's JSON is formatted directly (no dict per frame): it must be the text the
+    # run file always held, and read back as the same frame.
+    text = _frame_json(msg, "rx", timestamp)
+    record = _frame_record(msg, "rx")
+    if timestamp is not None:
+        record["timestamp"] = timestamp
+    elif msg.timestamp == 0.0:
+        record["timestamp"] = json.loads(text)["timestamp"]  # stamped at the call
+        assert abs(record["timestamp"] - time.time()) < 3600.0
+    assert text == encode(record).decode()

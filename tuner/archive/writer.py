@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
+import math
 import os
 import platform
 import socket
@@ -96,6 +98,69 @@ def _frame_record(msg: can.Message, direction: str) -> dict[str, Any]:
         "error_state_indicator": msg.error_state_indicator,
         "channel": channel,
     }
+
+
+_JSON_BOOL = {True: "true", False: "false"}
+#: The JSON of the channel names seen so far (one or two per run).
+_json_channels: dict[str, str] = {}
+
+
+def _frame_json(msg: can.Message, direction: str, timestamp: float | None = None) -> str:
+    """:func:`_frame_record` of ``msg`` as compact JSON, the text :func:`encode` gives it.
+
+    Formatted directly: a --sim run archives some 80,000 frames, and building a dict
+    per frame for ``json.dumps`` was a tenth of the run's CPU time. Anything but the
+    plain field types (bools, ints, a finite float time stamp, a str or None
+    channel) goes through :func:`_frame_record` and :func:`encode`.
+
+    Parameters
+    ----------
+    msg : can.Message
+        The frame.
+    direction : {"rx", "tx"}
+        Its direction.
+    timestamp : float, optional
+        Time stamp, s since the epoch, instead of ``msg.timestamp``.
+    """
+    stamp = (msg.timestamp or time.time()) if timestamp is None else timestamp
+    flags = (
+        msg.is_extended_id,
+        msg.is_error_frame,
+        msg.is_remote_frame,
+        msg.is_fd,
+        msg.bitrate_switch,
+        msg.error_state_indicator,
+    )
+    channel = msg.channel
+    channel_json: str | None = None
+    if channel is None:
+        channel_json = "null"
+    elif type(channel) is str:
+        channel_json = _json_channels.get(channel)
+        if channel_json is None:
+            channel_json = json.dumps(channel)
+            if len(_json_channels) < 64:
+                _json_channels[channel] = channel_json
+    ids = (msg.arbitration_id, msg.dlc)
+    if (
+        channel_json is None
+        or type(stamp) is not float
+        or not math.isfinite(stamp)
+        or any(type(i) is not int for i in ids)
+        or any(type(f) is not bool for f in flags)
+    ):
+        record = _frame_record(msg, direction)
+        record["timestamp"] = stamp
+        return encode(record).decode()
+    b = _JSON_BOOL
+    return (
+        f'{{"timestamp":{stamp!r},"arbitration_id":{ids[0]},'
+        f'"is_extended_id":{b[flags[0]]},"dlc":{ids[1]},"data":"{bytes(msg.data).hex()}",'
+        f'"direction":"{direction}","is_error_frame":{b[flags[1]]},'
+        f'"is_remote_frame":{b[flags[2]]},"is_fd":{b[flags[3]]},'
+        f'"bitrate_switch":{b[flags[4]]},"error_state_indicator":{b[flags[5]]},'
+        f'"channel":{channel_json}}}'
+    )
 
 
 class ArchiveWriteError(ArchiveError):
@@ -353,7 +418,9 @@ class RunWriter:
         with self._writing():
             self._writer.start(profile="", library=f"servotune {__version__}")
         self._channels: dict[str, int] = {}
-        self._frames: list[dict[str, Any]] = []
+        # Each frame's JSON (see _frame_json) and the first one's time stamp.
+        self._frames: list[str] = []
+        self._frames_first_s = 0.0
         self._frames_since = 0.0
         self._closed = False
         self._seq = 0
@@ -516,9 +583,9 @@ class RunWriter:
             direction = "rx" if msg.is_rx else "tx"
         elif direction not in ("rx", "tx"):
             raise ValueError(f"direction must be 'rx' or 'tx', got {direction!r}")
-        record = _frame_record(msg, direction)
-        if timestamp is not None:
-            record["timestamp"] = timestamp
+        if timestamp is None:
+            timestamp = msg.timestamp or time.time()
+        record = _frame_json(msg, direction, timestamp)
         with self._lock:
             if self._closed or self._error is not None:
                 # Frames after the end are not part of the run; after a write error the
@@ -527,6 +594,7 @@ class RunWriter:
                 return
             if not self._frames:
                 self._frames_since = time.monotonic()
+                self._frames_first_s = timestamp
             self._frames.append(record)
             if (
                 len(self._frames) >= FRAMES_PER_BATCH
@@ -539,14 +607,12 @@ class RunWriter:
         if not self._frames:
             return
         frames, self._frames = self._frames, []
-        first = frames[0]["timestamp"]
+        first = self._frames_first_s
         # python-can timestamps are epoch seconds on most interfaces; else use the clock.
         log_time = round(first * 1e9) if first > 1e9 else None
-        self._add(
-            self._channel(TOPIC_FRAMES, SCHEMA_FRAMES),
-            encode({"count": len(frames), "frames": frames}),
-            log_time,
-        )
+        # What encode({"count": n, "frames": records}) gives, from each frame's JSON.
+        data = f'{{"count":{len(frames)},"frames":[{",".join(frames)}]}}'.encode()
+        self._add(self._channel(TOPIC_FRAMES, SCHEMA_FRAMES), data, log_time)
 
     def frame_listener(self, direction: str | None = None) -> can.Listener:
         """A python-can :class:`can.Listener` that records every frame it is given.
