@@ -91,6 +91,22 @@ def plant_tf(
     return num / den[0], den / den[0]
 
 
+def rigid_tf(
+    j_total: float, lag_pole_rad_s: float | None, pade_delay_s: float = 0.0
+) -> tuple[FloatArray, FloatArray]:
+    """Continuous speed per torque of a rigid body 1/(J s) (lag, Pade delay as in
+    :func:`plant_tf`), monic denominator."""
+    num, den = np.array([1.0 / j_total]), np.array([1.0, 0.0])
+    if lag_pole_rad_s is not None:
+        wc = lag_pole_rad_s
+        num = num * wc**2
+        den = np.polymul(den, [1.0, 2.0 * wc, wc**2])
+    if pade_delay_s > 0.0:
+        num = np.polymul(num, [-pade_delay_s / 2.0, 1.0])
+        den = np.polymul(den, [pade_delay_s / 2.0, 1.0])
+    return num, den
+
+
 def direct_response(
     num: FloatArray, den: FloatArray, freq_hz: FloatArray, sample_period_s: float, delay_s: float
 ) -> tuple[ComplexArray, FloatArray]:

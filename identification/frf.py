@@ -8,7 +8,8 @@ window="hann", overlap=0.5) -> Frf``
 ``closed_loop_frf(injected_nm, torque_nm, speed_rad_s, sample_period_s, *,
 resolution_hz=None, ...) -> ClosedLoopFrf``
     Plant P = S_dy / S_du (speed per torque, through the injected offset d,
-    unbiased by the loop's feedback of noise) and open loop L = S_dd / S_du - 1.
+    unbiased by the loop's feedback of noise), open loop L = S_dd / S_du - 1 and
+    the closed loop's speed per injected torque T_dy = S_dy / S_dd.
 
 :class:`Frf` (frozen): ``freq_hz`` (n,), ``response`` complex (n,),
 ``coherence`` (n,), ``n_averages``, ``relative_std`` (n,) (standard deviation of
@@ -112,10 +113,15 @@ class ClosedLoopFrf:
         P = S_dy / S_du, speed per total torque demand, (rad/s)/(N m).
     open_loop : Frf
         L = S_dd / S_du - 1 (dimensionless) at the injection point.
+    speed_per_injected : Frf or None
+        T_dy = S_dy / S_dd, the closed loop's speed per injected torque, (rad/s)/(N m),
+        with the coherence of d->y: it stays coherent where the loop suppresses the
+        torque at a resonance (which ``plant`` then measures poorly).
     """
 
     plant: Frf
     open_loop: Frf
+    speed_per_injected: Frf | None = None
 
 
 def _segment_length(n: int, sample_period_s: float, resolution_hz: float | None) -> int:
@@ -288,7 +294,8 @@ def closed_loop_frf(
     -------
     ClosedLoopFrf
         ``plant`` P = S_dy / S_du with the coherence combining d->y and d->u;
-        ``open_loop`` L = S_dd / S_du - 1 with the coherence of d->u.
+        ``open_loop`` L = S_dd / S_du - 1 with the coherence of d->u;
+        ``speed_per_injected`` T_dy = S_dy / S_dd with the coherence of d->y.
     """
     period = check_period(sample_period_s)
     d = as_signal(injected_nm, "injected torque", copy=False)
@@ -309,4 +316,7 @@ def closed_loop_frf(
     with np.errstate(divide="ignore", invalid="ignore"):
         rel_l = np.sqrt(_relative_var(g2_du, n_seg)) * np.abs(loop + 1.0) / np.abs(loop)
     open_loop = Frf(freq, loop, g2_du, n_seg, rel_l, period)
-    return ClosedLoopFrf(plant, open_loop)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_dy = sdy / sdd
+    speed = Frf(freq, t_dy, g2_dy, n_seg, np.sqrt(_relative_var(g2_dy, n_seg)), period)
+    return ClosedLoopFrf(plant, open_loop, speed)

@@ -25,6 +25,7 @@ otherwise makes the mode look more damped and shifts its peak.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field
 
@@ -39,6 +40,7 @@ from identification.errors import FitFailedError, NoResonanceError, NyquistLimit
 from identification.frf import Frf, closed_loop_frf, estimate_frf
 from identification.resonance import (
     Mode,
+    closed_loop_inertia,
     find_antiresonances,
     find_resonances,
     rigid_body_inertia,
@@ -139,13 +141,30 @@ def _line_spectrum(excitation: np.ndarray) -> bool:
     return bool(n >= 64 and np.max(normalised[32:]) > 0.95)
 
 
+#: Smallest F statistic of a mode against the rigid body (:attr:`TwoMassFit.mode_evidence`)
+#: that proves a mode whose damping or frequency the record pins down less tightly. A
+#: search over the band for a noise bump reaches some ten.
+MODE_EVIDENCE_MIN = 25.0
+
+
 def _convincing(model: TwoMassFit) -> bool:
-    """Whether a mode found by a blind model search is real rather than fitted noise."""
+    """Whether a mode found by a blind model search is real rather than fitted noise.
+
+    A narrow frequency interval, and either the damping determined too or, for a mode
+    that rings longer than the record or that a stiff loop masks (damping unresolved),
+    a record explained far better than by a rigid body.
+    """
     f_low, f_high = model.resonance_ci_hz
+    compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
+    if not compliant or not model.zeta_p < 0.5:
+        return False
     narrow = f_high - f_low < 0.02 * model.resonance_hz
     damped_like_a_mode = model.zeta_p < 0.2 and model.zeta_p_ci[1] < 2.0 * model.zeta_p
-    compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
-    return bool(narrow and damped_like_a_mode and compliant)
+    if narrow and damped_like_a_mode:
+        return True
+    # A mode the loop hides, or one ringing longer than the record, leaves its damping
+    # open; its frequency must still be pinned down, and the mode must be evident.
+    return narrow and bool(model.mode_evidence >= MODE_EVIDENCE_MIN)
 
 
 #: A peak of measured over fitted response at least this high is a mode the model lacks, dB.
@@ -287,10 +306,11 @@ def identify(
     d = None if injected_nm is None else as_signal(injected_nm, "injected torque", copy=False)
     closed = d is not None and not np.allclose(d, u, atol=1e-9 * float(np.max(np.abs(u))))
     notes: list[str] = []
+    speed_frf = None
     if closed:
         assert d is not None
         both = closed_loop_frf(d, u, y, dt, resolution_hz=resolution_hz)
-        plant_frf, open_loop = both.plant, both.open_loop
+        plant_frf, open_loop, speed_frf = both.plant, both.open_loop, both.speed_per_injected
         if speed_loop is None:
             notes.append(
                 "closed-loop data without the speed-loop gains: pass speed_loop for an "
@@ -365,6 +385,21 @@ def identify(
                 f"have coherence >= {coherence_min}, the excitation did not reach the axis "
                 "there"
             ) from None
+    if speed_frf is not None and speed_loop is not None and first < band[1]:
+        # A stiff loop's sampled torque misses the PI's action between samples (S_dy / S_du
+        # then reads the plant up to a few times low): J from d->y through the known loop,
+        # below half the first feature, where the mode does not yet bend the response.
+        top_cl = max(min(0.5 * first, 0.05 / dt), band[0] + 3.0 * plant_frf.resolution_hz)
+        # On failure the plant estimate's J stands.
+        with contextlib.suppress(NoResonanceError, ValueError, np.linalg.LinAlgError):
+            j_total = closed_loop_inertia(
+                speed_frf,
+                speed_loop,
+                band_hz=(band[0], top_cl),
+                initial_j=j_total,
+                lag_pole_rad_s=lag_pole_rad_s,
+                coherence_min=coherence_min,
+            )
 
     def fit(search_hz: tuple[float, float], antiresonance_hz: float | None) -> TwoMassFit:
         guess = ModalGuess(
@@ -388,13 +423,30 @@ def identify(
             resonance_ratio=resonance_ratio or math.sqrt(2.0),
         )
 
-    try:
-        model = fit(search, None if notch is None else notch.frequency_hz)
-        if not blind and not _convincing(model):
-            # The Welch peak misled the search (a spurious or loop-shifted peak): go blind.
-            blind = True
-            model = fit(blind_search, None)
-    except FitFailedError:
+    attempts: list[tuple[bool, tuple[float, float], float | None]] = []
+    if not blind:
+        attempts.append((False, search, None if notch is None else notch.frequency_hz))
+    elif notches and feedback == "motor":
+        # No peak (a stiff loop suppresses the torque at the mode), but the deepest notch
+        # is the antiresonance, which no loop moves (the plant's zeros are the closed
+        # loop's): search above it with Rr tied to the ratio, as with a peak.
+        f_z = max(notches, key=lambda n: n.prominence_db).frequency_hz
+        tied = (max(1.02 * f_z, blind_search[0]), min(4.0 * f_z, blind_search[1]))
+        if tied[0] < tied[1]:
+            attempts.append((True, tied, f_z))
+    # The Welch peak or the notch may mislead the search (a spurious or loop-shifted
+    # peak): then blind, over the whole band.
+    attempts.append((True, blind_search, None))
+    model = None
+    for is_blind, search_hz, anti_hz in attempts:
+        try:
+            model = fit(search_hz, anti_hz)
+        except FitFailedError:
+            continue
+        blind = is_blind
+        if _convincing(model):
+            break
+    if model is None:
         # One message for every way the data fail to show a mode.
         raise NoResonanceError(
             f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz that the data support: "

@@ -4,6 +4,9 @@ API
 ---
 ``rigid_body_inertia(frf, *, band_hz=None, coherence_min=0.6) -> float``
     Total inertia J of the 1/(J s) fit, kg m^2.
+``closed_loop_inertia(speed_per_injected, speed_loop, *, band_hz, lag_pole_rad_s=None,
+initial_j, coherence_min=0.6) -> float``
+    The same J from a closed loop's d->y response with the known PI, kg m^2.
 ``find_resonances(frf, *, band_hz=None, coherence_min=0.6, min_prominence_db=6.0)
 -> list[Mode]``
     Peaks relative to the rigid-body fit, the most prominent (dominant) first;
@@ -33,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 from scipy import signal as sps
 
+from identification._models import SpeedLoop, lifted_response, rigid_tf
 from identification._signals import as_signal, check_period
 from identification.errors import InsufficientDataError, NoResonanceError
 from identification.frf import Frf
@@ -119,6 +123,67 @@ def rigid_body_inertia(
     if below.sum() >= 3:
         log_gain = log_gain[below]
     return float(np.exp(-np.median(log_gain)))
+
+
+def closed_loop_inertia(
+    speed_per_injected: Frf,
+    speed_loop: SpeedLoop,
+    *,
+    band_hz: tuple[float, float],
+    initial_j: float,
+    lag_pole_rad_s: float | None = None,
+    coherence_min: float = 0.6,
+) -> float:
+    """Total inertia J of a rigid body in the known speed loop, fitted to d->y, kg m^2.
+
+    In a stiff loop the sampled torque demand misses what the PI does between
+    samples, so S_dy / S_du (and :func:`rigid_body_inertia` of it) reads the plant
+    low by a factor of up to a few. The injected offset and the speed see the whole
+    loop: the rigid body 1/(J s) (with the current-loop lag) inside the PI at its
+    control period, lifted to the capture period, fitted in ln J to T_dy = S_dy / S_dd
+    on the coherent bins of ``band_hz``, each weighted by its standard deviation.
+
+    Parameters
+    ----------
+    speed_per_injected : Frf
+        T_dy of the closed loop, (rad/s)/(N m).
+    speed_loop : SpeedLoop
+        The drive's PI during the experiment.
+    band_hz : tuple of float
+        Band where the axis moves as one rigid body (below its first notch or peak), Hz.
+    lag_pole_rad_s : float, optional
+        Known double real pole of the current loop, rad/s.
+    coherence_min : float
+        Bins below this coherence are ignored.
+    initial_j : float
+        Start of the fit (e.g. :func:`rigid_body_inertia` of the plant estimate), kg m^2.
+
+    Raises
+    ------
+    NoResonanceError
+        Fewer than 3 coherent bins in the band.
+    """
+    frf = speed_per_injected
+    mask = _band_mask(frf, band_hz) & (frf.coherence >= coherence_min)
+    mask &= np.isfinite(frf.response) & (np.abs(frf.response) > 0.0)
+    if mask.sum() < 3:
+        raise NoResonanceError(
+            f"fewer than 3 bins with coherence >= {coherence_min} in {band_hz[0]:g}-"
+            f"{band_hz[1]:g} Hz: the excitation did not reach the axis"
+        )
+    freq, measured = frf.freq_hz[mask], frf.response[mask]
+    weight = 1.0 / (np.maximum(frf.relative_std[mask], 1e-3) * np.abs(measured))
+
+    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        num, den = rigid_tf(math.exp(theta[0]), lag_pole_rad_s)
+        t_dy, _, _ = lifted_response(num, den, speed_loop, freq, frf.sample_period_s)
+        err = (t_dy - measured) * weight
+        return np.concatenate([err.real, err.imag])
+
+    result = optimize.least_squares(
+        residual, [math.log(initial_j)], method="lm", x_scale=1.0, max_nfev=100
+    )
+    return float(math.exp(result.x[0]))
 
 
 def _normalised_db(frf: Frf, j_total: float) -> FloatArray:

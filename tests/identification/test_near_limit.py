@@ -41,16 +41,9 @@ def true_resonance_hz(jm: float, jl: float, ks: float) -> float:
     [
         (80.0, 0.01, 1.4),
         (230.0, 0.005, 2.0),
-        pytest.param(
-            35.0,
-            0.02,
-            1.2,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="open: the blind scan settles at 52 Hz (inertia guess from the "
-                "masked Welch FRF is 1.8x off); see the session report",
-            ),
-        ),
+        # No Welch peak (the loop suppresses the torque at the mode) and S_dy / S_du reads
+        # J 2x high: J from d->y through the known loop, the search tied to the notch.
+        (35.0, 0.02, 1.2),
     ],
 )
 def test_gains_at_0_8_of_the_limit_give_the_resonance_within_half_a_percent(
