@@ -141,30 +141,14 @@ def _line_spectrum(excitation: np.ndarray) -> bool:
     return bool(n >= 64 and np.max(normalised[32:]) > 0.95)
 
 
-#: Smallest F statistic of a mode against the rigid body (:attr:`TwoMassFit.mode_evidence`)
-#: that proves a mode whose damping or frequency the record pins down less tightly. A
-#: search over the band for a noise bump reaches some ten.
-MODE_EVIDENCE_MIN = 25.0
-
-
 def _convincing(model: TwoMassFit) -> bool:
-    """Whether a mode found by a blind model search is real rather than fitted noise.
-
-    A narrow frequency interval, and either the damping determined too or, for a mode
-    that rings longer than the record or that a stiff loop masks (damping unresolved),
-    a record explained far better than by a rigid body.
-    """
+    """Whether a mode found by a blind model search is real rather than fitted noise."""
     f_low, f_high = model.resonance_ci_hz
-    compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
-    if not compliant or not model.zeta_p < 0.5:
-        return False
     narrow = f_high - f_low < 0.02 * model.resonance_hz
-    damped_like_a_mode = model.zeta_p < 0.2 and model.zeta_p_ci[1] < 2.0 * model.zeta_p
-    if narrow and damped_like_a_mode:
-        return True
-    # A mode the loop hides, or one ringing longer than the record, leaves its damping
-    # open; its frequency must still be pinned down, and the mode must be evident.
-    return narrow and bool(model.mode_evidence >= MODE_EVIDENCE_MIN)
+    # Up to 0.4: a load-side mode at zeta 0.25-0.3, pinned to 0.1 % (measured), is a mode.
+    damped_like_a_mode = model.zeta_p < 0.4 and model.zeta_p_ci[1] < 2.0 * model.zeta_p
+    compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
+    return bool(narrow and damped_like_a_mode and compliant)
 
 
 #: A peak of measured over fitted response at least this high is a mode the model lacks, dB.
@@ -385,11 +369,17 @@ def identify(
                 f"have coherence >= {coherence_min}, the excitation did not reach the axis "
                 "there"
             ) from None
-    if speed_frf is not None and speed_loop is not None and first < band[1]:
-        # A stiff loop's sampled torque misses the PI's action between samples (S_dy / S_du
-        # then reads the plant up to a few times low): J from d->y through the known loop,
-        # below half the first feature, where the mode does not yet bend the response.
-        top_cl = max(min(0.5 * first, 0.05 / dt), band[0] + 3.0 * plant_frf.resolution_hz)
+    # A stiff loop's sampled torque misses the PI's action between samples (S_dy / S_du
+    # then reads the plant up to a few times low): J from d->y through the known loop,
+    # below half the first feature, where the mode does not yet bend the response (when
+    # that band holds a few bins).
+    top_cl = min(0.5 * first, 0.05 / dt)
+    if (
+        speed_frf is not None
+        and speed_loop is not None
+        and first < band[1]
+        and top_cl >= band[0] + 3.0 * plant_frf.resolution_hz
+    ):
         # On failure the plant estimate's J stands.
         with contextlib.suppress(NoResonanceError, ValueError, np.linalg.LinAlgError):
             j_total = closed_loop_inertia(
@@ -438,21 +428,24 @@ def identify(
     # peak): then blind, over the whole band.
     attempts.append((True, blind_search, None))
     model = None
+    fitted = False
     for is_blind, search_hz, anti_hz in attempts:
         try:
-            model = fit(search_hz, anti_hz)
+            candidate = fit(search_hz, anti_hz)
         except FitFailedError:
+            fitted = False
             continue
-        blind = is_blind
-        if _convincing(model):
+        fitted = True
+        if _convincing(candidate):
+            model, blind = candidate, is_blind
             break
     if model is None:
-        # One message for every way the data fail to show a mode.
-        raise NoResonanceError(
-            f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz that the data support: "
-            "no two-mass model with damping below 0.7 fits them"
-        ) from None
-    if blind and not _convincing(model):
+        if not fitted:
+            # One message for every way the data fail to show a mode.
+            raise NoResonanceError(
+                f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz that the data "
+                "support: no two-mass model with damping below 0.7 fits them"
+            )
         raise no_resonance
     if blind:
         notes.append(

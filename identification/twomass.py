@@ -34,13 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 
-from identification._models import (
-    SpeedLoop,
-    direct_response,
-    lifted_response,
-    plant_tf,
-    rigid_tf,
-)
+from identification._models import SpeedLoop, direct_response, lifted_response, plant_tf
 from identification._signals import as_signal, check_period, same_length
 from identification.errors import FitFailedError, InsufficientDataError, InvalidSignalError
 from identification.frf import Frf
@@ -280,11 +274,6 @@ class TwoMassFit:
         Covariance of the fitted parameters (from the Jacobian).
     warnings : tuple of str
         Where the data do not support a figure well.
-    mode_evidence : float
-        F statistic of the mode: how much better than the best rigid body (J and
-        delay refitted) the two-mass model explains the record, per parameter added,
-        over the residual variance (NaN when not computed). A mode in the data gives
-        hundreds or more; a fitted noise bump a few.
     """
 
     params: TwoMassParams
@@ -310,7 +299,6 @@ class TwoMassFit:
     parameter_names: tuple[str, ...]
     covariance: NDArray[np.float64]
     warnings: tuple[str, ...] = field(default=())
-    mode_evidence: float = math.nan
 
     @property
     def omega_p_rad_s(self) -> float:
@@ -410,63 +398,6 @@ class _Model:
         low += [math.log(1e-4), -1.0 if self.loop is None else -_MAX_DELAY_SAMPLES]
         high += [math.log(0.7), _MAX_DELAY_SAMPLES]
         return np.array(low), np.array(high)
-
-
-class _RigidModel(_Model):
-    """The rigid body 1/(J s) with the lags and the loop of a two-mass :class:`_Model`:
-    what the data look like without the mode. Parameters (ln J, delay samples)."""
-
-    def __init__(self, base: _Model) -> None:
-        super().__init__(base.feedback, base.dt, base.lag, base.ratio, base.loop)
-        self.names = ("ln_j_total", "delay_samples")
-
-    def response(
-        self, theta: NDArray[np.float64], freq_hz: NDArray[np.float64]
-    ) -> tuple[NDArray[np.complex128], NDArray[np.float64]]:
-        j, delay = math.exp(theta[0]), self.delay_s(theta)
-        if self.loop is None:
-            num, den = rigid_tf(j, self.lag)
-            return direct_response(num, den, freq_hz, self.dt, delay)
-        num, den = rigid_tf(j, self.lag, abs(delay))
-        t_dy, _, den_cl = lifted_response(num, den, self.loop, freq_hz, self.dt)
-        return t_dy, den_cl
-
-
-def _mode_evidence(
-    model: _Model,
-    theta: NDArray[np.float64],
-    freq: NDArray[np.float64],
-    xf: NDArray[np.complex128],
-    yf: NDArray[np.complex128],
-    dt: float,
-) -> float:
-    """F statistic of the two-mass model at ``theta`` against the best rigid body.
-
-    On at most four blocks, every bin: ((C_rigid - C_mode) / extra parameters) /
-    (C_mode / degrees of freedom), both costs with the transient projected out.
-    """
-    xs, ys = xf[:, :4], yf[:, :4]
-    mode_cost = _cost(_projected(model, freq, dt, xs, ys), theta)
-    rigid = _RigidModel(model)
-    fun = _projected(rigid, freq, dt, xs, ys)
-
-    def guarded(t: NDArray[np.float64]) -> NDArray[np.float64]:
-        try:
-            r = fun(t)
-        except (ValueError, np.linalg.LinAlgError):
-            return np.full(2 * xs.size, 1e6)
-        return r if np.all(np.isfinite(r)) else np.full(2 * xs.size, 1e6)
-
-    start = np.array([theta[0], theta[-1]])
-    rigid_cost = min(
-        _cost(fun, start),
-        _cost(fun, optimize.least_squares(guarded, start, method="lm", max_nfev=60).x),
-    )
-    extra = len(model.names) - len(rigid.names)
-    dof = max(2 * xs.size - len(model.names), 1)
-    if not (math.isfinite(mode_cost) and mode_cost > 0.0):
-        return math.nan
-    return float((rigid_cost - mode_cost) / extra / (mode_cost / dof))
 
 
 def _ci_log(value_log: float, var: float) -> tuple[float, float]:
@@ -925,7 +856,6 @@ def fit_two_mass_records(
     # The data RMS is 1 after scaling.
     rms = math.sqrt((float(np.sum(result.fun**2)) + floor) / (0.5 * n_eff))
     fit = _summarise(model, result.x, _covariance(result, dof), rms)
-    fit = replace(fit, mode_evidence=_mode_evidence(model, result.x, freq, xf, yf, dt))
     if notes:
         fit = _with_warnings(fit, notes)
     return fit

@@ -13,7 +13,9 @@ import math
 import pytest
 
 from identification.excitation import prbs
+from identification.frf import closed_loop_frf
 from identification.identify import identify
+from identification.resonance import closed_loop_inertia, rigid_body_inertia
 from identification.twomass import SpeedLoop
 from tests.identification.plant_sim import plant, simulate
 from tuner.design.loop import LoopStructure, SpeedGains
@@ -72,3 +74,31 @@ def test_gains_at_0_8_of_the_limit_give_the_resonance_within_half_a_percent(
     assert result.resonance_hz == pytest.approx(truth, rel=0.005)
     lo, hi = result.resonance_ci_hz
     assert lo <= result.resonance_hz <= hi
+
+
+def test_inertia_of_a_stiff_loop_comes_from_the_injected_torque_not_the_sampled_demand() -> None:
+    # Kp / J * T_sync is about 1.8 here: the PI cancels most of each injected step
+    # within one SYNC, which the torque demand sampled once per SYNC does not show.
+    params = plant(35.0, 0.02, 1.2)
+    kp, ki = near_limit_gains(params, 0.8)
+    cap = simulate(
+        params,
+        prbs(0.3, DT, 4.0, seed=2).samples,
+        gains=(kp, ki),
+        seed=4,
+        quantum_rad_s=0.01,
+        noise_rad_s=0.005,
+    )
+    both = closed_loop_frf(cap.injected_nm[:, 0], cap.torque_nm[:, 0], cap.speed_rad_s[:, 0], DT)
+    rigid_band = (2.0, 14.0)  # below half the antiresonance (29 Hz)
+    from_demand = rigid_body_inertia(both.plant, band_hz=rigid_band)
+    assert both.speed_per_injected is not None
+    from_loop = closed_loop_inertia(
+        both.speed_per_injected,
+        SpeedLoop(kp, ki),
+        band_hz=rigid_band,
+        initial_j=from_demand,
+        lag_pole_rad_s=LAG,
+    )
+    assert from_demand > 1.5 * params.j_total  # what the plant estimate reads
+    assert from_loop == pytest.approx(params.j_total, rel=0.1)
