@@ -547,6 +547,7 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
         fine: list[tuple[float, NDArray[np.float64]]] = []
         for theta in centres:
             grid = math.exp(theta[1]) * np.exp(np.arange(-0.012, 0.0121, 0.003))
+            # 0.15: started at 0.05 at most, the fit lost heavily damped load-side modes.
             fine += score(grid, (0.004, 0.015, 0.05, 0.15))
         scored = sorted(fine, key=lambda item: item[0])
     else:
