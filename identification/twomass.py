@@ -634,7 +634,17 @@ def _refine(
     fun: Residual, model: _Model, initial: ModalGuess, theta: NDArray[np.float64]
 ) -> optimize.OptimizeResult:
     """A local fit from ``theta`` (no search), with the covariance Jacobian."""
-    result = optimize.least_squares(fun, theta, method="lm", x_scale=1.0, max_nfev=200)
+    size = fun(theta).size
+
+    def guarded(t: NDArray[np.float64]) -> NDArray[np.float64]:
+        # A step that breaks the model (an overflowing loop) is refused, not raised.
+        try:
+            r = fun(t)
+        except (ValueError, np.linalg.LinAlgError):
+            return np.full(size, 1e6)
+        return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
+
+    result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=200)
     low, high = model.bounds(initial)
     if np.any(result.x < low) or np.any(result.x > high):
         result = optimize.least_squares(fun, theta, method="lm", max_nfev=1)
