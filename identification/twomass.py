@@ -547,7 +547,8 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
         fine: list[tuple[float, NDArray[np.float64]]] = []
         for theta in centres:
             grid = math.exp(theta[1]) * np.exp(np.arange(-0.012, 0.0121, 0.003))
-            fine += score(grid, (0.004, 0.015, 0.05))
+            # 0.15: started at 0.05 at most, the fit lost heavily damped load-side modes.
+            fine += score(grid, (0.004, 0.015, 0.05, 0.15))
         scored = sorted(fine, key=lambda item: item[0])
     else:
         span = max(0.01, 3.0 * initial.zeta_p)
@@ -633,7 +634,17 @@ def _refine(
     fun: Residual, model: _Model, initial: ModalGuess, theta: NDArray[np.float64]
 ) -> optimize.OptimizeResult:
     """A local fit from ``theta`` (no search), with the covariance Jacobian."""
-    result = optimize.least_squares(fun, theta, method="lm", x_scale=1.0, max_nfev=200)
+    size = fun(theta).size
+
+    def guarded(t: NDArray[np.float64]) -> NDArray[np.float64]:
+        # A step that breaks the model (an overflowing loop) is refused, not raised.
+        try:
+            r = fun(t)
+        except (ValueError, np.linalg.LinAlgError):
+            return np.full(size, 1e6)
+        return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
+
+    result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=200)
     low, high = model.bounds(initial)
     if np.any(result.x < low) or np.any(result.x > high):
         result = optimize.least_squares(fun, theta, method="lm", max_nfev=1)
