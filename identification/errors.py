@@ -23,6 +23,15 @@ class NoResonanceError(IdentificationError):
     """No resonance with enough coherence in the searched band."""
 
 
+class GroundedAxisError(NoResonanceError):
+    """The speed does not integrate the torque: the axis is held to the ground.
+
+    Friction or a voltage drive's back-EMF dominates the inertia at the record's
+    lowest frequencies; the two-mass model (a free rigid body plus one mode) cannot
+    describe such an axis, so no mode is reported, whatever the axis has.
+    """
+
+
 class ExcitationError(IdentificationError):
     """An excitation request outside the Nyquist band or over a limit."""
 

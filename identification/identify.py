@@ -35,7 +35,12 @@ from scipy.fft import next_fast_len
 
 from identification._models import SpeedLoop
 from identification._signals import as_signal, check_not_saturated, check_period, same_length
-from identification.errors import FitFailedError, NoResonanceError, NyquistLimitError
+from identification.errors import (
+    FitFailedError,
+    GroundedAxisError,
+    NoResonanceError,
+    NyquistLimitError,
+)
 from identification.frf import Frf, closed_loop_frf, estimate_frf
 from identification.resonance import (
     Mode,
@@ -146,6 +151,60 @@ def _convincing(model: TwoMassFit) -> bool:
     damped_like_a_mode = model.zeta_p < 0.2 and model.zeta_p_ci[1] < 2.0 * model.zeta_p
     compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
     return bool(narrow and damped_like_a_mode and compliant)
+
+
+#: Below this share of the band's bins with enough coherence, the data are too thin to show a mode.
+THIN_COHERENT_FRACTION = 0.1
+#: The lowest coherent bins of a free axis lag the torque by about 90 deg (an integrator);
+#: within this of 0 deg the speed follows the torque: the axis is held to the ground, deg.
+GROUNDED_PHASE_DEG = 45.0
+
+
+def _no_resonance(
+    frf: Frf, band: tuple[float, float], coherence_min: float, otherwise: str
+) -> NoResonanceError:
+    """One message for every way the data fail to show a mode: what they lack.
+
+    The reason is read from the data (not from the step that gave up), so repeat
+    runs of one experiment say the same: the speed that does not integrate the
+    torque (a grounded axis the model cannot describe), else too few coherent
+    bins, else ``otherwise`` (the search's own reason).
+
+    Parameters
+    ----------
+    frf : Frf
+        The plant's measured response, (rad/s)/(N m).
+    band : (float, float)
+        The band searched, Hz.
+    coherence_min : float
+        Coherence a bin needs to count.
+    otherwise : str
+        The reason when the data lack neither.
+    """
+    head = f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz that the data support"
+    in_band = (frf.freq_hz >= band[0]) & (frf.freq_hz <= band[1])
+    coherent = np.flatnonzero(in_band & (frf.coherence >= coherence_min))
+    lowest = coherent[:3]
+    if lowest.size == 3 and frf.freq_hz[lowest[-1]] <= band[0] + 5.0 * frf.resolution_hz:
+        # A free axis integrates the torque (-90 deg below its modes); near 0 deg the
+        # friction or a voltage drive's back-EMF dominates the inertia there.
+        phase_deg = float(np.median(np.degrees(np.angle(frf.response[lowest]))))
+        if abs(phase_deg) < GROUNDED_PHASE_DEG:
+            return GroundedAxisError(
+                f"{head}: the speed does not integrate the torque (at "
+                f"{frf.freq_hz[lowest[0]]:.3g}-{frf.freq_hz[lowest[-1]]:.3g} Hz it follows at "
+                f"{phase_deg:+.0f} deg, a free axis at -90 deg): friction or a voltage drive's "
+                "back-EMF holds the axis, and the two-mass model (a free rigid body and one "
+                "mode) cannot describe it"
+            )
+    n_band = int(np.count_nonzero(in_band))
+    if coherent.size < max(3.0, THIN_COHERENT_FRACTION * n_band):
+        # The same words whatever the count (repeat runs say the same).
+        return NoResonanceError(
+            f"{head}: the torque reached the axis (coherence >= {coherence_min:g}) in only "
+            f"{coherent.size} of the band's {n_band} bins, too few to show a mode"
+        )
+    return NoResonanceError(f"{head}: {otherwise}")
 
 
 #: A peak of measured over fitted response at least this high is a mode the model lacks, dB.
@@ -330,9 +389,12 @@ def identify(
     if peak is not None:
         below = [n for n in notches if n.frequency_hz < peak.frequency_hz]
         notch = max(below, key=lambda n: n.prominence_db) if below else None
-    no_resonance = NoResonanceError(
-        f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz: no peak with coherence >= "
-        f"{coherence_min}, and no mode that the model search can pin down"
+    no_resonance = _no_resonance(
+        plant_frf,
+        band,
+        coherence_min,
+        f"no peak with coherence >= {coherence_min}, and no mode that the model search can "
+        "pin down",
     )
     # Without a peak (a mode narrower than the Welch bins, or a weak one) the model
     # search covers the whole band; the mode must then prove itself.
@@ -360,11 +422,7 @@ def identify(
         try:
             j_total = rigid_body_inertia(plant_frf, band_hz=band, coherence_min=coherence_min)
         except NoResonanceError:
-            raise NoResonanceError(
-                f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz: fewer than 3 bins "
-                f"have coherence >= {coherence_min}, the excitation did not reach the axis "
-                "there"
-            ) from None
+            raise no_resonance from None
 
     def fit(search_hz: tuple[float, float], antiresonance_hz: float | None) -> TwoMassFit:
         guess = ModalGuess(
@@ -396,9 +454,8 @@ def identify(
             model = fit(blind_search, None)
     except FitFailedError:
         # One message for every way the data fail to show a mode.
-        raise NoResonanceError(
-            f"no resonance between {band[0]:.3g} and {band[1]:.3g} Hz that the data support: "
-            "no two-mass model with damping below 0.7 fits them"
+        raise _no_resonance(
+            plant_frf, band, coherence_min, "no two-mass model with damping below 0.7 fits them"
         ) from None
     if blind and not _convincing(model):
         raise no_resonance

@@ -62,9 +62,12 @@ def test_the_rigid_hsm150_rig_reports_no_resonance_with_one_consistent_message(
         )  # fmt: skip
         assert result.code == 2, result.out
         errors.append(result.err.strip())
+    # One message: the same words (the numbers aside) naming what the data lack.
+    assert len({re.sub(r"\d+(\.\d+)?", "#", err) for err in errors}) == 1, errors
     for err in errors:
         assert len(err.splitlines()) == 1
-        assert err.startswith("error: no resonance between 2 and 450 Hz")
+        assert err.startswith("error: no resonance between 2 and 450 Hz that the data support")
+        assert "the torque reached the axis (coherence >= 0.6) in only" in err
         # Advice for a file: an analysis option, never an experiment's.
         assert err.endswith("a rigid axis there needs no compensator, else search another "
                             "band (--band)")  # fmt: skip
@@ -86,11 +89,14 @@ def test_the_damped_mte360_cart_reports_its_mode_or_says_the_data_cannot_support
         assert 2.6 <= found["resonance_hz"] <= 3.3
         assert 0.15 <= found["damping"] <= 0.4
     else:
+        # The cart is driven by a voltage: its back-EMF holds it to the ground, and the
+        # two-mass model (a free rigid body) cannot describe it. Said plainly, once.
         assert result.code == 2
         err = result.err.strip()
         assert len(err.splitlines()) == 1
-        assert "that the data support" in err or "pin down" in err
-        assert "did not converge" not in err
+        assert err.startswith("error: no resonance between 2 and 450 Hz that the data support")
+        assert "the speed does not integrate the torque" in err
+        assert "a rigid axis" not in err  # it is not rigid: no advice that says so
 
 
 # Issue 10, honest intervals: two runs of the same experiment must agree. Where a mode

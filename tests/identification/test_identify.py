@@ -6,8 +6,10 @@ import statistics
 
 import numpy as np
 import pytest
+from scipy import signal as sps
 
 from identification.errors import (
+    GroundedAxisError,
     InsufficientDataError,
     InvalidSignalError,
     NoResonanceError,
@@ -99,6 +101,29 @@ def test_a_rigid_axis_reports_no_resonance() -> None:
     cap = simulate(params, prbs(1.0, DT, 4.0).samples, closed_loop=False)
     with pytest.raises(NoResonanceError, match="no resonance between"):
         identify(cap.torque_nm[:, 0], cap.speed_rad_s[:, 0], DT, lag_pole_rad_s=LAG)
+
+
+def test_an_axis_held_to_the_ground_is_said_to_be_beyond_the_model() -> None:
+    # A 10 Hz two-mass axis whose motor has viscous friction to the ground (0.2 N m s/rad,
+    # a voltage drive's back-EMF): below 30 Hz the speed follows the torque, it does not
+    # integrate it. The two-mass model has no such term: one plain message, no mode.
+    jm = jl = 5e-4
+    omega = 2.0 * np.pi * 10.0
+    ks, kv = omega**2 / (1 / jm + 1 / jl), 2 * 0.05 * omega / (1 / jm + 1 / jl)
+    b = 0.2
+    a = np.array(
+        [[0.0, 1.0, -1.0], [-ks / jm, -(kv + b) / jm, kv / jm], [ks / jl, kv / jl, -kv / jl]]
+    )
+    ad, bd, cd, dd, _ = sps.cont2discrete(
+        (a, np.array([[0.0], [1 / jm], [0.0]]), np.array([[0.0, 1.0, 0.0]]), np.zeros((1, 1))),
+        DT,
+        method="zoh",
+    )
+    u = prbs(0.1, DT, 4.0).samples
+    _, y, _ = sps.dlsim((ad, bd, cd, dd, DT), u)
+    y = y[:, 0] + np.random.default_rng(1).normal(0.0, 0.01, u.size)
+    with pytest.raises(GroundedAxisError, match="the speed does not integrate the torque"):
+        identify(u, y, DT)
 
 
 def test_a_resonance_near_nyquist_is_refused() -> None:

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike
 
 from drivers.capture import Capture
 from identification.csvdata import read_capture_csv
-from identification.errors import IdentificationError, NoResonanceError
+from identification.errors import GroundedAxisError, IdentificationError, NoResonanceError
 from identification.frf import Frf, closed_loop_frf
 from identification.identify import identify
 from identification.resonance import Mode as PeakMode
@@ -445,6 +445,8 @@ def identify_records(
             band_hz=band_hz,
             lag_pole_rad_s=loop.current_loop_pole_rad_s if loop is not None and known_lag else None,
         )
+    except GroundedAxisError:
+        raise  # no option of ours makes the model describe it: said as it is
     except NoResonanceError as exc:
         advice = "excite more strongly (--amplitude)" if live else "search another band (--band)"
         raise NoResonanceError(
