@@ -16,7 +16,14 @@ import canopen
 from canopen.emcy import EmcyError
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from drivers.cia402.experiment import REST_SPEED_RAD_S, Experiment, SafetyLimits
+from drivers.cia402.experiment import (
+    REST_SPEED_RAD_S,
+    REST_VERDICT_S,
+    RING_WINDOW_FRACTION,
+    Experiment,
+    RestVerdict,
+    SafetyLimits,
+)
 from drivers.cia402.states import (
     CW_DISABLE_VOLTAGE,
     CW_ENABLE_OPERATION,
@@ -257,6 +264,9 @@ class Drive:
         self._heartbeat_task: _HeartbeatProducer | None = None
         self._rated_torque_nm: float | None = None
         self._torque_constant: float | None = None
+        #: How the axis moved at zero torque when last braked (``brake_to_rest``); any
+        #: other experiment clears it.
+        self.rest_verdict: RestVerdict | None = None
         #: Set by connect: why the profile is generic (no shipped profile matched), else None.
         self.profile_warning: str | None = None
         self._producer_ms: int | None = None
@@ -882,6 +892,7 @@ class Drive:
             self.check_single_master()
             if not moving:
                 self.check_at_rest(exp.limits)
+                self.rest_verdict = None  # it moves from here on
             self.enable(mode)
             yield exp
         except BaseException as exc:
@@ -909,19 +920,36 @@ class Drive:
     def check_at_rest(self, limits: SafetyLimits | None = None) -> float:
         """Refuse to enable an axis that still turns; return the measured speed, rad/s.
 
+        One read decides, unless :attr:`rest_verdict` (a window judged by
+        ``brake_to_rest`` in the last :data:`REST_VERDICT_S`) says the axis does not
+        drift but rings: then a read inside that ring is at rest (a lightly
+        damped mode rings for seconds; where one read lands on it is chance).
+
         Raises
         ------
         DriveError
             The measured speed is above :data:`REST_SPEED_RAD_S` (or 5% of the
-            speed window, whichever is larger): the axis is coasting.
+            speed window, whichever is larger), and outside the ring of a recent
+            verdict: the axis is coasting.
         """
         window = (limits or SafetyLimits()).speed_rad_s
         rest = max(REST_SPEED_RAD_S, 0.05 * window)
         speed = self.read(self.profile.signals["speed"])
-        if abs(speed) > rest:
-            raise DriveError(
-                f"the axis of node {self.node_id} is not at rest ({speed:.1f} rad/s, "
-                f"at rest means below {rest:g} rad/s): wait until it has stopped; "
-                "the drive was not enabled"
-            )
-        return speed
+        if abs(speed) <= rest:
+            return speed
+        verdict = self.rest_verdict
+        if (
+            verdict is not None
+            and time.monotonic() - verdict.at_s <= scaled(REST_VERDICT_S)
+            and abs(verdict.drift_rad_s) <= 0.5 * rest
+            and verdict.ring_rad_s + abs(verdict.drift_rad_s) <= RING_WINDOW_FRACTION * window
+            # The quick stop after the judgement may move it a little: half a rest more.
+            and abs(speed - verdict.drift_rad_s) <= verdict.ring_rad_s + 0.5 * rest
+        ):
+            return speed
+        how = f"; braked, it {verdict.describe()}" if verdict is not None else ""
+        raise DriveError(
+            f"the axis of node {self.node_id} is not at rest ({speed:.1f} rad/s, "
+            f"at rest means below {rest:g} rad/s{how}): wait until it has stopped; "
+            "the drive was not enabled"
+        )

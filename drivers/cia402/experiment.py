@@ -1059,36 +1059,146 @@ class Experiment:
                 return
 
 
-#: Length of one braking step of :func:`brake_to_rest`, s.
-BRAKE_STEP_S = 0.02
-#: Longest :func:`brake_to_rest` brakes before giving up, s.
+#: Window over which :func:`brake_to_rest` judges the axis, s: a few periods of the
+#: lowest mode worth a compensator (5 Hz), so that a ring is told from a drift.
+REST_WINDOW_S = 0.5
+#: Length of one smooth braking pulse of :func:`brake_to_rest`, s (a Hann pulse: its
+#: spectrum falls off above 2 / length, so it hardly excites a mode above 10 Hz).
+BRAKE_PULSE_S = 0.2
+#: First braking pulse of :func:`brake_to_rest`, fraction of its torque: the inertia is
+#: not known yet (a full pulse reversed a light axis at 50 rad/s); each next probe
+#: grows by :data:`BRAKE_PROBE_GROWTH` until the drift's change measures the inertia.
+BRAKE_PROBE_FRACTION = 0.05
+BRAKE_PROBE_GROWTH = 3.0
+#: Share of the drift a sized pulse takes away (short of all: no reversal).
+BRAKE_AIM = 0.9
+#: Longest :func:`brake_to_rest` brakes (axis time) before giving up, s.
 BRAKE_MAX_S = 5.0
+#: How long a verdict of :func:`brake_to_rest` vouches for a ringing axis, s (wall).
+REST_VERDICT_S = 5.0
+#: A ring this far inside the speed window is no danger to the next enable (fraction).
+RING_WINDOW_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class RestVerdict:
+    """How an axis moves at zero torque, judged on a window of samples.
+
+    Attributes
+    ----------
+    drift_rad_s : float
+        The rigid-body speed (the window's mean with the ring fitted out), rad/s.
+    ring_rad_s : float
+        Envelope of the rest of the motion (a ringing mode, noise), rad/s.
+    ring_hz : float
+        Frequency of the dominant ring, Hz (``nan``: none found).
+    at_s : float
+        ``time.monotonic()`` when judged, s.
+    """
+
+    drift_rad_s: float
+    ring_rad_s: float
+    ring_hz: float
+    at_s: float
+
+    def describe(self) -> str:
+        """``"drifts at x rad/s, ringing +-y rad/s at f Hz"``."""
+        ring = (
+            f", ringing +-{self.ring_rad_s:.1f} rad/s at {self.ring_hz:.3g} Hz"
+            if math.isfinite(self.ring_hz)
+            else f", +-{self.ring_rad_s:.2g} rad/s about it"
+        )
+        return f"drifts at {self.drift_rad_s:+.2f} rad/s{ring}"
+
+
+def judge_rest(speed_rad_s: NDArray[np.float64], sample_period_s: float) -> RestVerdict:
+    """Split a window of measured speed into a drift and a ring (a sinusoid fitted out).
+
+    A lightly damped mode rings for seconds at zero torque: one read of the speed
+    lands anywhere on it. The mean of the window alone is biased by the ring's
+    unfinished period; the ring is fitted (the window's strongest spectral line,
+    refined by least squares with the mean) and the drift is what remains constant.
+
+    Parameters
+    ----------
+    speed_rad_s : ndarray, shape (n,)
+        Speed samples at zero torque, rad/s (NaN: lost, left out).
+    sample_period_s : float
+        Sample period, s.
+    """
+    y = np.asarray(speed_rad_s, dtype=np.float64)
+    t = np.arange(y.size) * sample_period_s
+    ok = np.isfinite(y)
+    y, t = y[ok], t[ok]
+    if y.size < 8:
+        raise ExperimentError("too few speed samples to judge whether the axis is at rest")
+    mean = float(np.mean(y))
+    detrended = y - mean
+    # The strongest line of the window (zero-padded 8x for a finer start).
+    size = 8 * y.size
+    spectrum = np.abs(np.fft.rfft(detrended * np.hanning(y.size), size))
+    freq = np.fft.rfftfreq(size, sample_period_s)
+    lowest = 1.0 / (t[-1] - t[0] + sample_period_s)  # less than one period is a drift
+    spectrum[freq < lowest] = 0.0
+    ring_hz = math.nan
+    drift, residual = mean, detrended
+    if np.any(spectrum > 0.0):
+        best: tuple[float, float, NDArray[np.float64]] | None = None
+        f0 = float(freq[int(np.argmax(spectrum))])
+        for f in f0 * (1.0 + np.linspace(-0.05, 0.05, 21)):
+            w = 2.0 * math.pi * f * t
+            basis = np.column_stack([np.ones_like(t), np.sin(w), np.cos(w)])
+            coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
+            rest = y - basis @ coef
+            cost = float(rest @ rest)
+            if best is None or cost < best[0]:
+                best = (cost, float(coef[0]), y - coef[0])
+                ring_hz = float(f)
+        assert best is not None
+        drift, residual = best[1], best[2]
+    return RestVerdict(
+        drift_rad_s=drift,
+        ring_rad_s=float(np.max(np.abs(residual))),
+        ring_hz=ring_hz,
+        at_s=time.monotonic(),
+    )
 
 
 def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float:
-    """Bring a coasting axis to rest with torque against its speed; return the final speed.
+    """Bring a coasting or ringing axis to rest with torque; return its drift, rad/s.
 
     After a quick stop at gains the loop could not hold (the quick stop brakes
-    with the speed loop), the axis may coast: the next experiment would refuse
-    to enable. In cyclic synchronous torque, steps of :data:`BRAKE_STEP_S`
-    apply at most ``torque_nm`` (N m) against the measured speed; the torque of
-    each next step follows from the speed change of the last (the inertia
-    measured on the way), so the axis stops without reversing. Inside the
-    torque clamp and a speed window of at least the coasting speed, ending in
-    quick stop and disable like any experiment.
+    with the speed loop), the axis may coast, and a lightly damped mode may ring
+    on for seconds: one read of the speed lands anywhere on the ring, and the
+    next experiment would refuse to enable. So the axis is judged on a window of
+    :data:`REST_WINDOW_S` at zero torque (:func:`judge_rest`: the drift with the
+    ring fitted out), in cyclic synchronous torque; against a drift, smooth
+    pulses of :data:`BRAKE_PULSE_S` of at most ``torque_nm`` (N m) are applied,
+    each sized by the inertia the last one measured, so the axis stops without
+    reversing and without exciting the ring. The verdict is kept on the drive
+    (:attr:`Drive.rest_verdict`): a ring about rest that stays well inside the
+    speed window does not refuse the next enable. Inside the torque clamp and a
+    speed window of at least twice the starting speed, ending in quick stop and
+    disable like any experiment.
 
     Returns
     -------
     float
-        The measured speed at the end, rad/s (at most half the at-rest speed
-        when it succeeded).
+        The drift at the end, rad/s (at most half the at-rest speed).
+
+    Raises
+    ------
+    ExperimentError
+        The drift was not stopped within :data:`BRAKE_MAX_S`, or the axis rings
+        too strongly to enable: the message says how it moves.
     """
     window = limits.speed_rad_s
     rest = max(REST_SPEED_RAD_S, 0.05 * window)
+    drive.rest_verdict = None
     speed = float(drive.read(drive.profile.signals["speed"]))
     if abs(speed) <= rest:
         return speed
-    # It only slows the axis down: the speed window starts at twice the coasting speed
+    # It only slows the axis down: the speed window starts at twice the starting speed
     # (a ringing load-side sensor reads above it), and the travel window (already left,
     # perhaps, while coasting) does not apply.
     braking = SafetyLimits(
@@ -1098,26 +1208,53 @@ def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float
     )
     with drive.experiment("torque", braking, moving=True) as ex:
         period = ex.sample_period_s
-        n = max(1, round(BRAKE_STEP_S / period))
+        n_window = max(16, round(REST_WINDOW_S / period))
+        n_pulse = max(4, round(BRAKE_PULSE_S / period))
+        pulse = np.hanning(n_pulse + 2)[1:-1]  # peak 1, area about n_pulse / 2
         limit = min(torque_nm, ex.torque_limit_nm)
         inertia: float | None = None
-        for _ in range(max(1, round(BRAKE_MAX_S / BRAKE_STEP_S))):
-            speed = ex.present_speed_rad_s()
-            if abs(speed) <= 0.5 * rest:
-                break
-            torque = limit
-            if inertia is not None:
-                torque = min(limit, inertia * abs(speed) / (n * period))
-            cap = ex.run(
-                target_torque_nm=np.full(n, -math.copysign(torque, speed)),
-                continue_travel=True,
-                check_scale=False,
-            )
-            change = abs(speed - float(cap.speed_rad_s[-1]))
-            if change > 0.0:
-                inertia = torque * n * period / change
-        speed = ex.present_speed_rad_s()
-    return float(speed)
+
+        def observe(torque_nm: float) -> RestVerdict:
+            setpoints = np.concatenate([-torque_nm * pulse, np.zeros(n_window)])
+            cap = ex.run(target_torque_nm=setpoints, continue_travel=True, check_scale=False)
+            return judge_rest(cap.speed_rad_s[-n_window:], period)
+
+        verdict = observe(0.0)
+        spent_s = n_window * period
+        # Impulse of a pulse per N m of peak: the area of the Hann shape, s.
+        area_s = float(np.sum(pulse)) * period
+        probe = BRAKE_PROBE_FRACTION * limit
+        while abs(verdict.drift_rad_s) > 0.5 * rest and spent_s < BRAKE_MAX_S:
+            drift = verdict.drift_rad_s
+            if inertia is None:
+                # The inertia is unknown: probe gently, more each time until it tells.
+                peak = probe
+                probe = min(limit, BRAKE_PROBE_GROWTH * probe)
+            else:
+                # Short of the whole drift: the inertia was measured through the ring.
+                peak = min(limit, BRAKE_AIM * inertia * abs(drift) / area_s)
+            verdict = observe(math.copysign(peak, drift))
+            spent_s += (n_pulse + n_window) * period
+            change = drift - verdict.drift_rad_s
+            # Slowed down by more than the ring's error of the drift: the inertia it met.
+            if change * drift > 0.0 and abs(change) > 0.1 * abs(drift):
+                inertia = peak * area_s / abs(change)
+        drive.rest_verdict = verdict
+    if abs(verdict.drift_rad_s) > 0.5 * rest:
+        drive.rest_verdict = None
+        raise ExperimentError(
+            f"could not bring the axis of node {drive.node_id} to rest in {spent_s:.1f} s of "
+            f"braking with up to {limit:.3g} N m: it {verdict.describe()}; stop it by hand "
+            "or raise the torque limit"
+        )
+    if verdict.ring_rad_s + abs(verdict.drift_rad_s) > RING_WINDOW_FRACTION * window:
+        drive.rest_verdict = None
+        raise ExperimentError(
+            f"the axis of node {drive.node_id} is stopped but {verdict.describe()}, more than "
+            f"{RING_WINDOW_FRACTION:.0%} of the speed window of +-{window:g} rad/s: let the "
+            "mode ring down before the next experiment"
+        )
+    return float(verdict.drift_rad_s)
 
 
 class _Blocks:
