@@ -1072,6 +1072,9 @@ BRAKE_PROBE_FRACTION = 0.05
 BRAKE_PROBE_GROWTH = 3.0
 #: Share of the drift a sized pulse takes away (short of all: no reversal).
 BRAKE_AIM = 0.9
+#: Drift :func:`brake_to_rest` brakes down to, fraction of the at-rest speed (it gives
+#: up above half of it).
+BRAKE_TARGET_FRACTION = 0.15
 #: Longest :func:`brake_to_rest` brakes (axis time) before giving up, s.
 BRAKE_MAX_S = 5.0
 #: How long a verdict of :func:`brake_to_rest` vouches for a ringing axis, s (wall).
@@ -1224,7 +1227,8 @@ def brake_to_rest(drive: Drive, limits: SafetyLimits, torque_nm: float) -> float
         # Impulse of a pulse per N m of peak: the area of the Hann shape, s.
         area_s = float(np.sum(pulse)) * period
         probe = BRAKE_PROBE_FRACTION * limit
-        while abs(verdict.drift_rad_s) > 0.5 * rest and spent_s < BRAKE_MAX_S:
+        # Aimed well below the at-rest speed (what is left, the quick stop takes).
+        while abs(verdict.drift_rad_s) > BRAKE_TARGET_FRACTION * rest and spent_s < BRAKE_MAX_S:
             drift = verdict.drift_rad_s
             if inertia is None:
                 # The inertia is unknown: probe gently, more each time until it tells.
