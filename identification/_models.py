@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -81,13 +82,7 @@ def plant_tf(
     j = jm + jl
     num = np.array([jl, kv, ks]) if feedback == "motor" else np.array([kv, ks])
     den = np.array([jm * jl, kv * j, ks * j, 0.0])
-    if lag_pole_rad_s is not None:
-        wc = lag_pole_rad_s
-        num = num * wc**2
-        den = np.polymul(den, [1.0, 2.0 * wc, wc**2])
-    if pade_delay_s > 0.0:
-        num = np.polymul(num, [-pade_delay_s / 2.0, 1.0])
-        den = np.polymul(den, [pade_delay_s / 2.0, 1.0])
+    num, den = _lag_and_delay(num, den, lag_pole_rad_s, pade_delay_s)
     return num / den[0], den / den[0]
 
 
@@ -97,14 +92,24 @@ def rigid_tf(
     """Continuous speed per torque of a rigid body 1/(J s) (lag, Pade delay as in
     :func:`plant_tf`), monic denominator."""
     num, den = np.array([1.0 / j_total]), np.array([1.0, 0.0])
+    return _lag_and_delay(num, den, lag_pole_rad_s, pade_delay_s)
+
+
+def _lag_and_delay(
+    num: FloatArray, den: FloatArray, lag_pole_rad_s: float | None, pade_delay_s: float
+) -> tuple[FloatArray, FloatArray]:
+    """``num/den`` in series with the current loop's double lag pole and a first-order
+    Pade delay (either left out when ``None`` / 0)."""
+    n: NDArray[Any] = np.asarray(num)
+    d: NDArray[Any] = np.asarray(den)
     if lag_pole_rad_s is not None:
         wc = lag_pole_rad_s
-        num = num * wc**2
-        den = np.polymul(den, [1.0, 2.0 * wc, wc**2])
+        n = n * wc**2
+        d = np.polymul(d, [1.0, 2.0 * wc, wc**2])
     if pade_delay_s > 0.0:
-        num = np.polymul(num, [-pade_delay_s / 2.0, 1.0])
-        den = np.polymul(den, [pade_delay_s / 2.0, 1.0])
-    return num, den
+        n = np.polymul(n, [-pade_delay_s / 2.0, 1.0])
+        d = np.polymul(d, [pade_delay_s / 2.0, 1.0])
+    return np.asarray(n, dtype=np.float64), np.asarray(d, dtype=np.float64)
 
 
 def direct_response(

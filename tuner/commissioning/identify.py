@@ -690,6 +690,20 @@ def _run_identify(
         step = opts.excitation == "step"
         warnings = [*notes.warnings, *found.warnings]
         ringdown, has_ringdown = found.ringdown, found.has_ringdown
+
+        def pulse_ringdown() -> Ringdown | None:
+            """The plant's own ring-down after a torque pulse sized for the speed window."""
+            brake_to_rest(drive, opts.limits, 0.5 * limit)
+            pulse_nm = ringdown_pulse_nm(
+                min(limit, RINGDOWN_PULSE_FRACTION * rated),
+                found.resonance_hz,
+                found.model,
+                feedback,
+                drive.sample_period_s,
+                opts.limits.speed_rad_s,
+            )
+            return _ringdown_check(drive, run, opts, found.resonance_hz, pulse_nm, warnings)
+
         if step and opts.open_loop:
             ringdown = step_ringdown(records, n_settle, found.resonance_hz, warnings)
             has_ringdown = True
@@ -704,42 +718,10 @@ def _run_identify(
                     f"ratio {ring.damping:.3g} (the closed loop's poles, {ring.deviation:+.1%} "
                     "from the plant's resonance)"
                 )
-            pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
-            brake_to_rest(drive, opts.limits, 0.5 * limit)
-            ringdown = _ringdown_check(
-                drive,
-                run,
-                opts,
-                found.resonance_hz,
-                ringdown_pulse_nm(
-                    pulse_nm,
-                    found.resonance_hz,
-                    found.model,
-                    feedback,
-                    drive.sample_period_s,
-                    opts.limits.speed_rad_s,
-                ),
-                warnings,
-            )
+            ringdown = pulse_ringdown()
             has_ringdown = True
         elif not opts.open_loop:
-            pulse_nm = min(limit, RINGDOWN_PULSE_FRACTION * rated)
-            brake_to_rest(drive, opts.limits, 0.5 * limit)
-            ringdown = _ringdown_check(
-                drive,
-                run,
-                opts,
-                found.resonance_hz,
-                ringdown_pulse_nm(
-                    pulse_nm,
-                    found.resonance_hz,
-                    found.model,
-                    feedback,
-                    drive.sample_period_s,
-                    opts.limits.speed_rad_s,
-                ),
-                warnings,
-            )
+            ringdown = pulse_ringdown()
             has_ringdown = True
     finally:
         try:
