@@ -587,7 +587,7 @@ def _solve(
             return np.full(size, 1e6)
         try:
             r = fun(theta)
-        except (ValueError, np.linalg.LinAlgError):
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             return np.full(size, 1e6)
         return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
 
@@ -640,16 +640,16 @@ def _refine(
         # A step that breaks the model (an overflowing loop) is refused, not raised.
         try:
             r = fun(t)
-        except (ValueError, np.linalg.LinAlgError):
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             return np.full(size, 1e6)
         return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
 
     result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=200)
     low, high = model.bounds(initial)
     if np.any(result.x < low) or np.any(result.x > high):
-        result = optimize.least_squares(fun, theta, method="lm", max_nfev=1)
+        result = optimize.least_squares(guarded, theta, method="lm", max_nfev=1)
     result.active_mask = np.zeros(theta.size, dtype=int)
-    result.jac = _central_jacobian(fun, result.x)
+    result.jac = _central_jacobian(guarded, result.x)
     return result
 
 
