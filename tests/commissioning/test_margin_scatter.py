@@ -80,6 +80,9 @@ def test_the_tolerance_adds_the_scatter_to_the_allowed_model_error() -> None:
     assert margins_agree(30.03, 27.97, tol)
     # A real mismatch stays one.
     assert not margins_agree(30.03, 24.0, tol)
+    # A margin measured no better than +-13 dB cannot vouch for the model: capped at 3x.
+    assert mismatch_tolerance_db(2.0, 6.7) == 6.0
+    assert not margins_agree(30.0, 16.6, mismatch_tolerance_db(2.0, 6.7))
 
 
 MODEL = Margins(

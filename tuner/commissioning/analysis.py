@@ -40,6 +40,9 @@ from tuner.design.metrics import deembed_open_loop
 
 #: Bins of a measured open loop below this coherence are not used for margins.
 OPEN_LOOP_COHERENCE_MIN = 0.8
+#: The gain-margin agreement widens with the measurement's scatter up to this many times
+#: the allowed model error (:func:`mismatch_tolerance_db`).
+MAX_TOLERANCE_FACTOR = 3.0
 
 
 def frf_dict(
@@ -146,11 +149,14 @@ def mismatch_tolerance_db(allowed_db: float, measured_std_db: float) -> float:
     ``allowed_db`` (``--max-model-mismatch``) is the model error the tool accepts;
     the measurement's own 95 % scatter (1.96 ``measured_std_db``) adds to it in
     quadrature, so that a margin measured no better than +-3 dB is not called a
-    model error at 2.1 dB.
+    model error at 2.1 dB; the sum is capped at :data:`MAX_TOLERANCE_FACTOR` times
+    ``allowed_db``.
     """
     if not math.isfinite(measured_std_db):
         return allowed_db
-    return math.hypot(allowed_db, 1.96 * measured_std_db)
+    # At most three times the allowed error: a margin measured no better than that
+    # cannot vouch for the model (the check fails, saying by how much they differ).
+    return min(math.hypot(allowed_db, 1.96 * measured_std_db), MAX_TOLERANCE_FACTOR * allowed_db)
 
 
 def _fill(x: np.ndarray, ok: np.ndarray) -> np.ndarray:

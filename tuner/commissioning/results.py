@@ -612,7 +612,7 @@ class VerifyResult(Record):
     alone (``--model-only``), ``reasons`` one sentence for every failed check.
     ``model_mismatch_tolerance_db`` is the gain-margin disagreement accepted between
     model and measurement, dB: ``--max-model-mismatch`` combined with the measured
-    margin's own 95 % scatter.
+    margin's own 95 % scatter (at most 3x the allowed error).
     """
 
     node: int
