@@ -8,6 +8,7 @@ must not call that scatter a model error (the flaky "disagree by more than 2 dB"
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -20,9 +21,10 @@ from tuner.commissioning.analysis import (
     mismatch_tolerance_db,
 )
 from tuner.commissioning.options import VerifyOptions
-from tuner.commissioning.results import Margins as Measured
 from tuner.commissioning.verify import verdict
-from tuner.design.margins import DriftRange, Margins, margins_from_frf
+from tuner.design.margins import margins_from_frf
+
+from .test_verdict import GOOD_MEASURED, GOOD_MODEL, WIDE
 
 PERIOD_S = 1e-3
 POLE = 0.95
@@ -85,21 +87,9 @@ def test_the_tolerance_adds_the_scatter_to_the_allowed_model_error() -> None:
     assert not margins_agree(30.0, 16.6, mismatch_tolerance_db(2.0, 6.7))
 
 
-MODEL = Margins(
-    gain_margin_db=30.0,
-    gm_freq_hz=600.0,
-    phase_margin_deg=50.0,
-    pm_freq_hz=70.0,
-    phase_crossings=(),
-    gain_crossings=(),
-    closed_loop_stable=True,
-)
-MEASURED = Measured(
-    gain_margin_db=24.0, gain_margin_hz=600.0, phase_margin_deg=51.0, phase_margin_hz=70.0
-)
-WIDE = DriftRange(
-    stable=(-0.08, 0.3), margins=(-0.06, 0.13), min_gm_db=8.0, min_pm_deg=45.0, limit=0.3
-)
+# The verdict tests' well-margined loop, with a 30 dB model margin measured as 24 dB.
+MODEL = dataclasses.replace(GOOD_MODEL, gain_margin_db=30.0)
+MEASURED = dataclasses.replace(GOOD_MEASURED, gain_margin_db=24.0)
 
 
 def test_a_failed_agreement_names_the_tolerance_it_used() -> None:
