@@ -9,6 +9,7 @@ plant's parameters by the textbook formula, independently of the code under test
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import pytest
 
@@ -16,7 +17,7 @@ from identification.excitation import prbs
 from identification.frf import closed_loop_frf
 from identification.identify import identify
 from identification.resonance import closed_loop_inertia, rigid_body_inertia
-from identification.twomass import SpeedLoop
+from identification.twomass import SpeedLoop, TwoMassParams
 from tests.identification.plant_sim import plant, simulate
 from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.design.margins import max_stable_gain_multiplier
@@ -38,6 +39,19 @@ def true_resonance_hz(jm: float, jl: float, ks: float) -> float:
     return math.sqrt(ks * (jm + jl) / (jm * jl)) / (2.0 * math.pi)
 
 
+def near_limit_capture(params: TwoMassParams, kp: float, ki: float) -> Any:
+    """The closed-loop PRBS capture both tests read: 4 s at 0.3 N m."""
+    # A good encoder: at Kp near the limit a coarse one swamps the torque with its noise.
+    return simulate(
+        params,
+        prbs(0.3, DT, 4.0, seed=2).samples,
+        gains=(kp, ki),
+        seed=4,
+        quantum_rad_s=0.01,
+        noise_rad_s=0.005,
+    )
+
+
 @pytest.mark.parametrize(
     ("resonance_hz", "zeta", "ratio"),
     [
@@ -53,15 +67,7 @@ def test_gains_at_0_8_of_the_limit_give_the_resonance_within_half_a_percent(
 ) -> None:
     params = plant(resonance_hz, zeta, ratio)
     kp, ki = near_limit_gains(params, 0.8)
-    # A good encoder: at Kp near the limit a coarse one swamps the torque with its noise.
-    cap = simulate(
-        params,
-        prbs(0.3, DT, 4.0, seed=2).samples,
-        gains=(kp, ki),
-        seed=4,
-        quantum_rad_s=0.01,
-        noise_rad_s=0.005,
-    )
+    cap = near_limit_capture(params, kp, ki)
     result = identify(
         cap.torque_nm[:, 0],
         cap.speed_rad_s[:, 0],
@@ -81,14 +87,7 @@ def test_inertia_of_a_stiff_loop_comes_from_the_injected_torque_not_the_sampled_
     # within one SYNC, which the torque demand sampled once per SYNC does not show.
     params = plant(35.0, 0.02, 1.2)
     kp, ki = near_limit_gains(params, 0.8)
-    cap = simulate(
-        params,
-        prbs(0.3, DT, 4.0, seed=2).samples,
-        gains=(kp, ki),
-        seed=4,
-        quantum_rad_s=0.01,
-        noise_rad_s=0.005,
-    )
+    cap = near_limit_capture(params, kp, ki)
     both = closed_loop_frf(cap.injected_nm[:, 0], cap.torque_nm[:, 0], cap.speed_rad_s[:, 0], DT)
     rigid_band = (2.0, 14.0)  # below half the antiresonance (29 Hz)
     from_demand = rigid_body_inertia(both.plant, band_hz=rigid_band)
