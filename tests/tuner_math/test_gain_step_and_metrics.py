@@ -86,3 +86,37 @@ def test_a_speed_that_does_not_follow_the_step_has_no_overshoot_ratio() -> None:
     y = 15.0 + 0.05 * np.random.default_rng(1).standard_normal(4000)
     m = step_metrics(y, T, 1000, 10.5, 157.6)
     assert math.isnan(m.overshoot)
+
+
+def _belt_step(period_s: float, ring_rad_s: float) -> tuple[np.ndarray, int]:
+    """A speed step (10.5 rad/s) of a 6 Hz loop with a 40 Hz mode ringing from 60 ms on.
+
+    The slow loop's edge lasts tens of ms; the ring (zeta 0.02) is the residual.
+    """
+    t = np.arange(round(1.5 / period_s)) * period_s
+    i_step = round(0.5 / period_s)
+    ts = np.clip(t - t[i_step], 0.0, None)
+    wn, zeta = 2 * math.pi * 6.0, 0.7
+    wd = wn * math.sqrt(1 - zeta**2)
+    edge = 1 - np.exp(-zeta * wn * ts) * (np.cos(wd * ts) + zeta * wn / wd * np.sin(wd * ts))
+    w = 2 * math.pi * 40.0
+    tr = np.clip(ts - 0.06, 0.0, None)
+    ring = ring_rad_s * np.exp(-0.02 * w * tr) * np.sin(w * tr) * (ts > 0.06)
+    # The loop's steepest part: a fast edge (a first-order 2 ms lag) on top.
+    fast = 1 - np.exp(-ts / 0.002)
+    return 5.0 + 10.5 * (0.5 * edge + 0.5 * fast) * (ts > 0) + ring, i_step
+
+
+@pytest.mark.parametrize("ring_rad_s", [0.0, 0.5])
+def test_the_residual_oscillation_does_not_depend_on_the_capture_rate(ring_rad_s: float) -> None:
+    # A 40 Hz mode after a step read every 1 ms and every 6 ms (a slow SYNC): the
+    # residual is the ring's, not the step's edge weighed by the sampling.
+    residual = {}
+    for period_s in (1e-3, 6e-3):
+        y, i_step = _belt_step(period_s, ring_rad_s)
+        residual[period_s] = step_metrics(y, period_s, i_step, 10.5, 40.0).residual_oscillation
+    assert residual[6e-3] == pytest.approx(residual[1e-3], abs=0.004)
+    if ring_rad_s == 0.0:
+        assert residual[1e-3] < 0.005
+    else:  # the ring's amplitude over the window, relative to the step: a few per cent
+        assert 0.02 < residual[1e-3] < 0.05

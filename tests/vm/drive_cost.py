@@ -24,7 +24,7 @@ WINDOW_S = 15.0
 
 
 def main() -> None:
-    plant = load_plant(sys.argv[1] if len(sys.argv) > 1 else "tests/vm/belt-1ms.toml")
+    plant = load_plant(sys.argv[1] if len(sys.argv) > 1 else "tests/vm/belt-slow-drive.toml")
     bus = open_bus("socketcan", "vcan0", None)
     drive = VirtualDrive(bus, 1, plant=plant).start()
     drive.local.nmt._state = 5  # operational: the TPDOs go out as with a host

@@ -26,12 +26,14 @@ candump -L "$channel" >"$work/candump.log" &
 candump_pid=$!
 # Software emulation cannot keep a 1 kHz SYNC, nor step the plant at 125 us in real time.
 # In the guest each SYNC costs the drive some 3.5 ms of CPU on a loaded machine (2 cores,
-# load 11), 3.4 ms of it fixed (frames, syscalls) and 0.07 ms a plant step: the belt drive
-# (40 Hz resonance) with a 1 ms control period (tests/vm/belt-1ms.toml) at a 6 ms
-# communication cycle (83 Hz Nyquist). On the host that identifies 39.8 Hz (by the fit; the
-# Welch FRF has no peak bin), apply writes a notch, verify passes; at 8 ms identify finds
-# no resonance below its 56 Hz band edge, at 4 ms the loaded guest's drive falls behind.
-plant="${SERVOTUNE_E2E_PLANT:-tests/vm/belt-1ms.toml}"
+# load 11), 3.4 ms of it fixed (frames, syscalls) and 0.07 ms a plant step: a 6 ms
+# communication cycle (83 Hz Nyquist) and a drive with a 1 ms control period. A capture
+# every 6 ms measures the open loop up to 67 Hz, so the drive's loop must cross -180 deg
+# below that for verify to measure its margins (verify refuses before moving otherwise):
+# the belt (40 Hz) on a slow drive, tests/vm/belt-slow-drive.toml. On the host (`tune
+# --sim --sim-plant tests/vm/belt-slow-drive.toml --sync-period 0.006`) that identifies
+# 39.99 Hz, applies the FIR, and verify passes (GM 9.6 dB model, 9.7 measured at 60 Hz).
+plant="${SERVOTUNE_E2E_PLANT:-tests/vm/belt-slow-drive.toml}"
 cycle_s="${SERVOTUNE_E2E_CYCLE_S:-0.006}"
 # Emulated processes stall for tenths of a second, and the emulated drive answers its
 # SYNCs up to a second late when the guest gets less than its two CPUs: every host
@@ -63,7 +65,8 @@ export SERVOTUNE_ARCHIVE="$runs"
 step identify servotune identify "${bus[@]}" --profile virtual --yes --sync-period "$cycle_s" \
   --duration "${SERVOTUNE_E2E_DURATION_S:-8}"
 step apply servotune apply "${bus[@]}" --profile virtual --store
-step verify servotune verify "${bus[@]}" --profile virtual --yes --sync-period "$cycle_s"
+step verify servotune verify "${bus[@]}" --profile virtual --yes --sync-period "$cycle_s" \
+  --duration "${SERVOTUNE_E2E_DURATION_S:-8}"
 step status servotune status "${bus[@]}" --profile virtual
 
 kill -INT "$sim_pid"

@@ -96,6 +96,15 @@ class MeasuredOpenLoop:
     gain_margin_std_db: float = math.nan
 
 
+def measurable_hz(sample_period_s: float) -> float:
+    """Highest frequency of an open loop measured every ``sample_period_s``, Hz.
+
+    0.8 of the Nyquist frequency: above it the first-alias correction of the hold
+    (:func:`tuner.design.metrics.deembed_open_loop`) is no longer trustworthy.
+    """
+    return 0.8 * 0.5 / sample_period_s
+
+
 def measured_open_loop(capture: Capture, skip: int = 0) -> MeasuredOpenLoop:
     """Margins of the open loop measured by a torque offset injected into the speed loop.
 
@@ -113,8 +122,7 @@ def measured_open_loop(capture: Capture, skip: int = 0) -> MeasuredOpenLoop:
     est = closed_loop_frf(d, u, y, capture.sample_period_s)
     ol = est.open_loop
     loop = deembed_open_loop(ol.freq_hz, ol.response, capture.sample_period_s)
-    # Above ~0.8 Nyquist the first-alias correction is no longer trustworthy.
-    usable = ol.freq_hz <= 0.8 * 0.5 / capture.sample_period_s
+    usable = ol.freq_hz <= measurable_hz(capture.sample_period_s)
     coherence = np.where(usable, ol.coherence, 0.0)
     m = margins_from_frf(ol.freq_hz, loop, coherence, OPEN_LOOP_COHERENCE_MIN)
     return MeasuredOpenLoop(
@@ -213,7 +221,7 @@ def model_agreement(
     predicted = deembed_open_loop(
         freq, model_as_measured(model, loop, gains, comp, freq, sample_period_s), sample_period_s
     )
-    usable = freq <= 0.8 * 0.5 / sample_period_s
+    usable = freq <= measurable_hz(sample_period_s)
     mask = np.where(usable, coherence if coherence is not None else 1.0, 0.0)
     return Margins.of(margins_from_frf(freq, predicted, mask, OPEN_LOOP_COHERENCE_MIN))
 

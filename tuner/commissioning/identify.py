@@ -208,7 +208,7 @@ def _whole_microseconds(period_s: float) -> bool:
     return abs(period_us - round(period_us)) < 1e-6 * max(1.0, period_us)
 
 
-def _sync_advice(frequency_hz: float, control_period_s: float) -> str:
+def sync_advice(frequency_hz: float, control_period_s: float) -> str:
     """What to give so that a capture resolves ``frequency_hz``."""
     period_s = suggested_sync_period(frequency_hz, control_period_s)
     if period_s is None:
@@ -279,7 +279,7 @@ def plan_experiment(drive: Drive, opts: IdentifyOptions) -> ExperimentPlan:
         raise InputError(
             f"--band up to {opts.band_hz[1]:g} Hz is above what a capture every "
             f"{period * 1e3:g} ms resolves ({top_hz:g} Hz, {NYQUIST_FRACTION:g} of the sample "
-            f"rate): {_sync_advice(opts.band_hz[1], control_s)}"
+            f"rate): {sync_advice(opts.band_hz[1], control_s)}"
         )
     try:
         signal = make_excitation(opts, period, amplitude)
@@ -805,7 +805,7 @@ def _nyquist_message(exc: NyquistLimitError, loop: LoopStructure) -> str:
     """The refusal of a resonance too near Nyquist, with the ``--sync-period`` that resolves it."""
     frequency_hz = _frequency_in(str(exc))
     advice = (
-        _sync_advice(frequency_hz, loop.control_period_s)
+        sync_advice(frequency_hz, loop.control_period_s)
         if frequency_hz is not None
         else "give a shorter --sync-period"
     )

@@ -11,7 +11,7 @@ from tuner.commissioning.drive_state import drive_filters
 from tuner.commissioning.identify import Progress, run_identify
 from tuner.commissioning.options import DesignOptions, IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import TuneResult
-from tuner.commissioning.verify import run_verify
+from tuner.commissioning.verify import OPEN_LOOP_SETTLE_S, check_travel, run_verify
 from tuner.design.compensators import TorqueFilter
 from tuner.errors import InputError
 
@@ -36,7 +36,8 @@ def run_tune(
     ``raise_gain``, raises gains that have room; ``keep_gains`` skips it. Its result
     is in the tune result when it was asked for (``raise_gain``) or changed the
     gains. The drift verify requires defaults to the design allowance.
-    Verification designed with ``--compensator none`` is allowed to find no compensator.
+    Verification designed with ``--compensator none``, or where the design chose none,
+    is allowed to find no compensator.
     The window of the verify step is checked before the axis first moves.
     ``filters``: what the drive can run (:func:`run_apply`), passed to every step.
     """
@@ -50,10 +51,14 @@ def run_tune(
         min_drift=design.allowance if vopts.min_drift is None else vopts.min_drift,
     )
     vopts.check_window(iopts)
+    check_travel(iopts, vopts, OPEN_LOOP_SETTLE_S + iopts.duration_s)
     ident = run_identify(drive, run, iopts, progress)
     if progress is not None:
         progress("design, writes", 0, 0)
     applied = run_apply(drive, run, ident, design, store=store, filters=filters)
+    if applied.compensator == "none":
+        # The design found the axis best without one: verify that, not "run apply first".
+        vopts = replace(vopts, allow_none=True)
     raised = None
     if not keep_gains:
         mode: GainMode = "raise" if raise_gain else "fit"

@@ -9,6 +9,7 @@ import numpy as np
 
 from drivers.capture import Capture
 from drivers.cia402 import Drive
+from identification import excitation as exc_mod
 from tuner.archive import RunWriter
 from tuner.commissioning import analysis
 from tuner.commissioning.apply import drive_compensator
@@ -24,6 +25,8 @@ from tuner.commissioning.identify import (
     make_excitation,
     progress_callback,
     ramp_hold,
+    sync_advice,
+    sync_period,
 )
 from tuner.commissioning.options import IdentifyOptions, VerifyOptions
 from tuner.commissioning.results import (
@@ -54,6 +57,9 @@ from tuner.design.margins import (
 )
 from tuner.design.metrics import step_metrics
 from tuner.errors import InputError
+
+#: Settling before the open-loop measurement's excitation, s.
+OPEN_LOOP_SETTLE_S = 0.3
 
 DETUNING_SHIFTS = tuple(round(x, 2) for x in np.arange(-0.25, 0.2501, 0.05))
 
@@ -91,62 +97,71 @@ def run_verify(
             "(or verify --allow-none)"
         )
     run.write_parameters("before", snapshot(drive))
-    period = drive.sample_period_s
-    rated = drive.rated_torque_nm
-    # The loop is known stable here: excite strongly (10 % of rated), for the best
-    # resolution of the loop near its phase crossing, but at a third of the clamp at
-    # most: the loop's own reaction adds up to about twice the injected torque.
-    limit = iopts.limits.torque_clamp_nm(rated)
-    amplitude = (
-        iopts.amplitude_nm if iopts.amplitude_nm is not None else min(0.1 * rated, limit / 3.0)
-    )
-    signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
-    n_settle = round(0.3 / period)
-    injected = np.concatenate([np.zeros(n_settle), signal])
-    speed = iopts.speed_rad_s
-    # A compensator keeps the loop from exciting the mode but adds no damping to it:
-    # start each step only after a ring-down of the plant's own decay time has passed.
-    decay_s = 1.0 / max(model.zeta_p * model.omega_p_rad_s, 1e-3)
-    i_step = round(max(0.1, 4.0 * decay_s) / period)
-    n_step = i_step + round(0.5 / period)
-    # The loop must hold the load step inside the clamp, with room for its transient.
-    load_step = opts.load_step_nm if opts.load_step_nm is not None else min(0.1 * rated, limit / 2)
-    if load_step >= limit:
-        raise InputError(
-            f"--load-step {load_step:g} N m is not below the torque clamp of the experiment "
-            f"({limit:g} N m): the drive could not hold the speed against it"
+    # --sync-period holds for verify's experiments as for identify's (0x1006 restored after).
+    with sync_period(drive, iopts.sync_period_s, loop.control_period_s):
+        period = drive.sample_period_s
+        rated = drive.rated_torque_nm
+        # The loop is known stable here: excite strongly (10 % of rated), for the best
+        # resolution of the loop near its phase crossing, but at a third of the clamp at
+        # most: the loop's own reaction adds up to about twice the injected torque.
+        limit = iopts.limits.torque_clamp_nm(rated)
+        amplitude = (
+            iopts.amplitude_nm if iopts.amplitude_nm is not None else min(0.1 * rated, limit / 3.0)
         )
-    has_load = drive.profile.signals.get("load_torque") is not None
-    # Every run starts from the axis's measured present speed (the previous run's end).
-    with drive.experiment("velocity", iopts.limits) as ex:
-        reference = ramp_hold(i_step, n_step, speed, ex.present_speed_rad_s())
-        reference[i_step:] = speed + opts.step_rad_s
-        step_capture = ex.run(
-            target_velocity_rad_s=reference, progress=progress_callback(progress, "speed step")
+        signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
+        n_settle = round(OPEN_LOOP_SETTLE_S / period)
+        injected = np.concatenate([np.zeros(n_settle), signal])
+        speed = iopts.speed_rad_s
+        # A compensator keeps the loop from exciting the mode but adds no damping to it:
+        # start each step only after a ring-down of the plant's own decay time has passed.
+        decay_s = 1.0 / max(model.zeta_p * model.omega_p_rad_s, 1e-3)
+        i_step = round(max(0.1, 4.0 * decay_s) / period)
+        n_step = i_step + round(0.5 / period)
+        # The loop must hold the load step inside the clamp, with room for its transient.
+        load_step = (
+            opts.load_step_nm if opts.load_step_nm is not None else min(0.1 * rated, limit / 2)
         )
-        load_capture: Capture | None = None
-        if has_load:
-            load = np.zeros(n_step)
-            load[i_step:] = load_step
-            load_meta = {"step_index": i_step, "load_step_nm": load_step}
-            with run.capture_sink("load_step", period, meta=load_meta) as sink:
-                load_capture = ex.run(
+        if load_step >= limit:
+            raise InputError(
+                f"--load-step {load_step:g} N m is not below the torque clamp of the experiment "
+                f"({limit:g} N m): the drive could not hold the speed against it"
+            )
+        has_load = drive.profile.signals.get("load_torque") is not None
+        model_m = margins(model, loop, gains, comp)
+        beyond = _beyond_capture(model_m, period, loop.control_period_s)
+        if beyond is not None and not opts.model_only:
+            raise InputError(f"{beyond}, or --model-only (verify did not start)")
+        check_travel(iopts, opts, injected.size * period, n_step * period)
+        # Every run starts from the axis's measured present speed (the previous run's end).
+        with drive.experiment("velocity", iopts.limits) as ex:
+            reference = ramp_hold(i_step, n_step, speed, ex.present_speed_rad_s())
+            reference[i_step:] = speed + opts.step_rad_s
+            step_capture = ex.run(
+                target_velocity_rad_s=reference, progress=progress_callback(progress, "speed step")
+            )
+            load_capture: Capture | None = None
+            if has_load:
+                load = np.zeros(n_step)
+                load[i_step:] = load_step
+                load_meta = {"step_index": i_step, "load_step_nm": load_step}
+                with run.capture_sink("load_step", period, meta=load_meta) as sink:
+                    load_capture = ex.run(
+                        target_velocity_rad_s=ramp_hold(
+                            i_step, n_step, speed + opts.step_rad_s, ex.present_speed_rad_s()
+                        ),
+                        load_torque_nm=load,
+                        progress=progress_callback(progress, "load step"),
+                        on_block=sink,
+                    )
+            with run.capture_sink("open_loop", period, meta={"settle_samples": n_settle}) as sink:
+                loop_capture = ex.run(
                     target_velocity_rad_s=ramp_hold(
-                        i_step, n_step, speed + opts.step_rad_s, ex.present_speed_rad_s()
+                        n_settle, injected.size, speed, ex.present_speed_rad_s()
                     ),
-                    load_torque_nm=load,
-                    progress=progress_callback(progress, "load step"),
+                    torque_offset_nm=injected,
+                    progress=progress_callback(progress, "open loop"),
                     on_block=sink,
                 )
-        with run.capture_sink("open_loop", period, meta={"settle_samples": n_settle}) as sink:
-            loop_capture = ex.run(
-                target_velocity_rad_s=ramp_hold(
-                    n_settle, injected.size, speed, ex.present_speed_rad_s()
-                ),
-                torque_offset_nm=injected,
-                progress=progress_callback(progress, "open loop"),
-                on_block=sink,
-            )
     # The step's capture also keeps its reference, which the blocks do not carry.
     step_arrays = capture_arrays(step_capture)
     step_arrays["speed_reference_rad_s"] = reference
@@ -155,7 +170,12 @@ def run_verify(
     loop_measured = analysis.measured_open_loop(loop_capture, skip=n_settle)
     measured = loop_measured.margins
     predicted = analysis.model_agreement(model, loop, gains, comp, loop_measured, period)
-    model_m = margins(model, loop, gains, comp)
+    warnings: list[str] = []
+    if beyond is not None:
+        # --model-only: what the band holds is not the margin that limits the loop.
+        measured = MeasuredMargins(math.nan, math.nan, math.nan, math.nan)
+        predicted = measured
+        warnings.append(f"not measured: {beyond}")
     k_max = max_stable_gain_multiplier(model, loop, gains, comp)
     g_none = max_relative_gain_p(model, loop, NoCompensator())
     g_comp = max_relative_gain_p(model, loop, comp)
@@ -177,7 +197,6 @@ def run_verify(
         opts.max_model_mismatch_db, loop_measured.gain_margin_std_db
     )
     agree = analysis.margins_agree(predicted.gain_margin_db, measured.gain_margin_db, tolerance_db)
-    warnings: list[str] = []
     quantum = analysis.speed_quantum(loop_capture.speed_rad_s[n_settle:])
     f_gm = predicted.gain_margin_hz
     resolution_limited = False
@@ -282,6 +301,61 @@ def drift_text(drift: DriftRange | Drift) -> str:
         return "none (the identified resonance itself misses the margins)"
     text = f"{_pct(lo)} .. {_pct(hi)}"
     return text + (" (searched limit)" if max(-lo, hi) >= drift.limit - 1e-9 else "")
+
+
+def _beyond_capture(model_m: Margins, period_s: float, control_period_s: float) -> str | None:
+    """Why the open loop measured every ``period_s`` cannot show a margin the model has.
+
+    A margin's crossing above :func:`analysis.measurable_hz` lies outside the measured
+    band: the band would at best show another, larger margin. ``None`` when both
+    crossings are inside.
+    """
+    edge_hz = analysis.measurable_hz(period_s)
+    for name, crossing_hz in (
+        ("gain margin", model_m.gm_freq_hz),
+        ("phase margin", model_m.pm_freq_hz),
+    ):
+        if math.isfinite(crossing_hz) and crossing_hz > edge_hz:
+            return (
+                f"the model puts the {name}'s crossing at {crossing_hz:.0f} Hz, above the "
+                f"{edge_hz:.0f} Hz that a capture every {period_s * 1e3:g} ms measures: "
+                f"{sync_advice(crossing_hz, control_period_s)}"
+            )
+    return None
+
+
+def check_travel(
+    iopts: IdentifyOptions, opts: VerifyOptions, loop_s: float, step_s: float = 0.0
+) -> None:
+    """Raise :class:`InputError` when a verify run would leave the travel window.
+
+    Checked before the axis moves. The window counts from each run's start: the
+    steps hold the stepped speed for ``step_s``, the open-loop measurement the speed
+    for ``loop_s`` (its settling included), s.
+    """
+    travel_rad = iopts.limits.travel_rad
+    if travel_rad is None:
+        return
+    allowed_rad = exc_mod.TRAVEL_MARGIN * travel_rad
+    speed = abs(iopts.speed_rad_s)
+    runs = (
+        ("the speed step", speed + abs(opts.step_rad_s), step_s),
+        ("the open-loop measurement", speed, loop_s),
+    )
+    for name, speed_rad_s, duration_s in runs:
+        moved_rad = speed_rad_s * duration_s
+        if moved_rad > allowed_rad:
+            fits_s = allowed_rad / speed_rad_s - (loop_s - iopts.duration_s)
+            shorter = (
+                f"--duration of at most {fits_s:.3g} s, "
+                if name == "the open-loop measurement" and fits_s > 0.1
+                else ""
+            )
+            raise InputError(
+                f"verify's {name[4:]} would move the axis {moved_rad:.3g} rad at "
+                f"{speed_rad_s:g} rad/s, outside the travel window of +-{travel_rad:g} rad: "
+                f"give a {shorter}lower --speed or a larger --max-travel"
+            )
 
 
 def verdict(

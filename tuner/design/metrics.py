@@ -116,7 +116,7 @@ def step_metrics(
     step_index: int,
     step_size: float,
     resonance_hz: float,
-    settle_s: float = 0.02,
+    settle_s: float | None = None,
     tail_s: float = 0.25,
     kind: Literal["speed", "load"] = "speed",
 ) -> StepMetrics:
@@ -135,8 +135,12 @@ def step_metrics(
         residual is then per N m).
     resonance_hz : float
         Where to look for a residual oscillation, Hz.
-    settle_s : float
-        Time after the step before the residual oscillation is measured, s.
+    settle_s : float, optional
+        Time after the step before the residual oscillation is measured, s. By
+        default 20 ms or two periods of ``resonance_hz``, the longer: the step's own
+        edge has content at the resonance for about that long, which a capture read
+        at another rate weighs differently (a 40 Hz mode read at 1 and 6 ms gave
+        1.3 and 2.7 % at 20 ms, 0.4 and 0.5 % at 50 ms).
     tail_s : float
         Length of the window the residual is measured in, s.
     kind : {"speed", "load"}
@@ -164,6 +168,8 @@ def step_metrics(
         overshoot = math.nan
         # The reference did not change: recovered means back at the speed before.
         band, target = max(0.1 * deviation, 4.0 * noise), initial
+    if settle_s is None:
+        settle_s = max(0.02, 2.0 / resonance_hz) if resonance_hz > 0.0 else 0.02
     start = step_index + round(settle_s / sample_period_s)
     stop = start + round(tail_s / sample_period_s)
     residual = tone_amplitude(y[start:stop], sample_period_s, resonance_hz)
