@@ -190,6 +190,7 @@ class VirtualDrive:
         self._stored_indices: tuple[int, ...] = STORED_INDICES
         if self.family is not None:
             self._emulate(od, self.family)
+        self._fit_cycle_default(od)
         self.local = canopen.LocalNode(self.node_id, od)
         self.od = self.local.object_dictionary
         self.local.add_read_callback(self._on_read)
@@ -715,6 +716,20 @@ class VirtualDrive:
             if index & 0x0200 and sub == 0:  # a mapping object: its number of entries
                 self._check_mapping(index, value_i)
             self._pdo_dirty = True
+
+    def _fit_cycle_default(self, od: canopen.ObjectDictionary) -> None:
+        """Make the default SYNC period (0x1006) one this drive accepts.
+
+        A whole number, at least one, of its control periods: the EDS's 1 ms is none
+        for a 2 ms or a 0.3 ms drive, and a host restoring it after an experiment
+        would be refused.
+        """
+        cycle = od[0x1006]
+        assert isinstance(cycle, ODVariable)
+        period_us = self.plant.control_period_s * 1e6
+        n = int(cycle.default or 0) / period_us
+        if n < 1.0 - 1e-9 or abs(n - round(n)) > 1e-6:
+            cycle.default = round(max(1, math.ceil(n - 1e-6)) * period_us)
 
     def _check_cycle(self, cycle_us: int) -> None:
         period_us = self.plant.control_period_s * 1e6

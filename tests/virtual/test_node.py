@@ -6,6 +6,7 @@ import socket
 import struct
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -388,3 +389,18 @@ def test_on_socketcan_the_tpdos_are_the_frames_python_can_would_send() -> None:
         assert length == next(p.length for p in drive._tpdos if p.cob_id == cob_id)
         msg = can.Message(arbitration_id=cob_id, data=frame[8 : 8 + length], is_extended_id=False)
         assert frame == build_can_frame(msg)
+
+
+@pytest.mark.parametrize(("control_period_s", "cycle_us"), [(2e-3, 2000), (3e-4, 1200)])
+def test_the_default_sync_period_is_one_the_drive_accepts(
+    make_bench: Callable[..., Bench], control_period_s: float, cycle_us: int
+) -> None:
+    # The EDS's 1 ms is no whole number of a 2 ms or a 0.3 ms control period: the drive
+    # starts at the next one that is, so a host that restores it after an experiment can.
+    plant = replace(default_plant(), control_period_s=control_period_s)
+    bench = make_bench(ideal(plant))
+    sdo = bench.host.node.sdo
+    assert sdo[0x1006].raw == cycle_us
+    sdo[0x1006].raw = 3 * cycle_us
+    sdo[0x1006].raw = cycle_us  # what the host's restore writes
+    assert sdo[0x1006].raw == cycle_us
