@@ -159,6 +159,7 @@ EXPECTED_KEYS: dict[str, list[str]] = {
         "model_only",
         "reasons",
         "model_mismatch_tolerance_db",
+        "measured_std",
     ],
     "verify.checks": [
         "gain_margin",
@@ -170,6 +171,7 @@ EXPECTED_KEYS: dict[str, list[str]] = {
     ],
     "verify.measured": MARGINS,
     "verify.model_as_measured": MARGINS,
+    "verify.measured_std": ["gain_margin_db", "phase_margin_deg"],
     "verify.max_stable_gain": ["uncompensated", "compensated"],
     "verify.gains": ["kp", "ki"],
     "verify.detuning[]": [

@@ -19,6 +19,7 @@ from tuner.commissioning.analysis import (
     gain_margin_std_db,
     margins_agree,
     mismatch_tolerance_db,
+    phase_margin_std_deg,
 )
 from tuner.commissioning.options import VerifyOptions
 from tuner.commissioning.verify import verdict
@@ -38,8 +39,16 @@ def true_gain_margin_db(k: float) -> float:
     return -20.0 * math.log10(abs(loop[i]))
 
 
-def measure(k: float, noise: float, seed: int, n: int = 16_384) -> tuple[float, float]:
-    """One injected-offset experiment on that loop: (measured GM dB, its predicted std dB)."""
+def true_phase_margin_deg(k: float) -> float:
+    """PM of the same loop on a dense grid (not by the tool)."""
+    z = np.exp(1j * np.linspace(1e-5, math.pi, 400_001))
+    loop = k * z**-2 / (1.0 - POLE / z)
+    i = int(np.argmin(np.abs(np.abs(loop) - 1.0)))
+    return 180.0 + math.degrees(float(np.angle(loop[i])))
+
+
+def experiment(k: float, noise: float, seed: int, n: int = 16_384):  # type: ignore[no-untyped-def]
+    """One injected-offset experiment on that loop: the measured open loop and its margins."""
     rng = np.random.default_rng(seed)
     d = 0.1 * np.sign(rng.standard_normal(n))
     sensor = noise * rng.standard_normal(n)
@@ -47,8 +56,19 @@ def measure(k: float, noise: float, seed: int, n: int = 16_384) -> tuple[float, 
     u = lfilter([1.0, -POLE], [1.0, -POLE, k], d - k * sensor)
     y = lfilter([0.0, 0.0, 1.0], [1.0, -POLE], u) + sensor
     ol = closed_loop_frf(d, u, y, PERIOD_S).open_loop
-    m = margins_from_frf(ol.freq_hz, ol.response, ol.coherence, 0.8)
+    return ol, margins_from_frf(ol.freq_hz, ol.response, ol.coherence, 0.8)
+
+
+def measure(k: float, noise: float, seed: int) -> tuple[float, float]:
+    """(measured GM dB, its predicted std dB) of one experiment."""
+    ol, m = experiment(k, noise, seed)
     return m.gain_margin_db, gain_margin_std_db(ol, m.gm_freq_hz)
+
+
+def measure_pm(k: float, noise: float, seed: int) -> tuple[float, float]:
+    """(measured PM deg, its predicted std deg) of one experiment."""
+    ol, m = experiment(k, noise, seed)
+    return m.phase_margin_deg, phase_margin_std_deg(ol, m.pm_freq_hz)
 
 
 def test_the_predicted_scatter_is_the_scatter_seen_over_repeat_experiments() -> None:
@@ -62,6 +82,18 @@ def test_the_predicted_scatter_is_the_scatter_seen_over_repeat_experiments() -> 
     # Ten times the sensor noise, ten times the scatter: the std follows the record.
     noisy = np.array([measure(k, 0.02, seed)[1] for seed in range(5)])
     assert float(np.median(noisy)) > 5.0 * predicted
+
+
+def test_the_phase_margin_scatters_as_predicted() -> None:
+    # k 0.1: gain crossover at 14 Hz, PM 112 deg; verify shows the measured PM +-1.96 std.
+    truth = true_phase_margin_deg(0.1)
+    runs = np.array([measure_pm(0.1, 0.05, seed) for seed in range(30)])
+    assert np.all(np.isfinite(runs))
+    seen = float(np.std(runs[:, 0] - truth))
+    predicted = float(np.median(runs[:, 1]))
+    assert 0.5 * seen <= predicted <= 2.0 * seen, (seen, predicted)
+    noisy = np.array([measure_pm(0.1, 0.2, seed)[1] for seed in range(5)])
+    assert float(np.median(noisy)) > 2.5 * predicted
 
 
 def test_a_small_margin_scatters_far_less_than_a_large_one() -> None:

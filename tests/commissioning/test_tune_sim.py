@@ -38,6 +38,9 @@ def test_tune_sim_identifies_applies_and_verifies_the_paper_plant(
     assert verified["gain_margin_db"] >= 8.0 and verified["measured"]["gain_margin_db"] >= 8.0
     assert verified["phase_margin_deg"] >= 45.0
     assert abs(verified["gain_margin_db"] - verified["measured"]["gain_margin_db"]) <= 2.0
+    # The measured margins' own scatter (the summary's +-, at 95 %) is reported.
+    std = verified["measured_std"]
+    assert 0.0 < std["gain_margin_db"] < 1.0 and 0.0 < std["phase_margin_deg"] < 5.0
     assert verified["max_stable_gain"]["compensated"] > verified["max_stable_gain"]["uncompensated"]
     # The run file exists, reads back, and holds what was printed.
     (summary,) = list_runs(archive)

@@ -34,9 +34,13 @@ def _pct(value: float, spec: str = ".1f") -> str:
     return fmt(100.0 * value if math.isfinite(value) else math.nan, spec, "%")
 
 
-def _measured(value: float, unit: str) -> str:
-    """A measured margin, or ``not measured`` where the measurement located none."""
-    return "measured " + fmt(value, ".1f", unit) if math.isfinite(value) else "not measured"
+def _measured(value: float, unit: str, std: float = math.nan) -> str:
+    """A measured margin with its 95 % scatter, or ``not measured`` where none was located."""
+    if not math.isfinite(value):
+        return "not measured"
+    if math.isfinite(std) and 1.96 * std >= 0.05:
+        return f"measured {value:.1f} +-{1.96 * std:.1f} {unit}"
+    return "measured " + fmt(value, ".1f", unit)
 
 
 def _shift(shift: float) -> str:
@@ -48,6 +52,11 @@ def _shift(shift: float) -> str:
 def show_verify(r: VerifyResult) -> None:
     """Print a verification and its verdict, for people (warnings on stderr)."""
     m = r.measured
+    std_db, std_deg = (
+        (r.measured_std.gain_margin_db, r.measured_std.phase_margin_deg)
+        if r.measured_std is not None
+        else (math.nan, math.nan)
+    )
     rows: list[tuple[str, object]] = [
         ("run", r.run),
         ("designed from", r.identification or "-"),
@@ -55,13 +64,13 @@ def show_verify(r: VerifyResult) -> None:
         (
             "gain margin",
             f"model {fmt(r.gain_margin_db, '.1f', 'dB')}, "
-            f"{_measured(m.gain_margin_db, 'dB')}"
+            f"{_measured(m.gain_margin_db, 'dB', std_db)}"
             f" (pass >= {r.limits.min_gm_db:g} dB)",
         ),
         (
             "phase margin",
             f"model {fmt(r.phase_margin_deg, '.1f', 'deg')}, "
-            f"{_measured(m.phase_margin_deg, 'deg')}"
+            f"{_measured(m.phase_margin_deg, 'deg', std_deg)}"
             f" (pass >= {r.limits.min_pm_deg:g} deg)",
         ),
         (

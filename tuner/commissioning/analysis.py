@@ -88,12 +88,15 @@ class MeasuredOpenLoop:
         Standard deviation of the measured gain margin from the record's own
         statistics (coherence and number of averages at the phase crossover), dB;
         NaN when no crossing was measured.
+    phase_margin_std_deg : float
+        The same for the phase margin at the gain crossover, deg.
     """
 
     margins: Margins
     frf: dict[str, list[float]]
     plant_frf: dict[str, list[float]]
     gain_margin_std_db: float = math.nan
+    phase_margin_std_deg: float = math.nan
 
 
 def measurable_hz(sample_period_s: float) -> float:
@@ -130,7 +133,20 @@ def measured_open_loop(capture: Capture, skip: int = 0) -> MeasuredOpenLoop:
         frf=frf_dict(ol.freq_hz, loop, ol.coherence),
         plant_frf=frf_dict(est.plant.freq_hz, est.plant.response, est.plant.coherence),
         gain_margin_std_db=gain_margin_std_db(ol, m.gm_freq_hz),
+        phase_margin_std_deg=phase_margin_std_deg(ol, m.pm_freq_hz),
     )
+
+
+def _relative_std_at(open_loop: Frf, crossing_hz: float) -> float:
+    """The open loop's relative standard deviation at ``crossing_hz`` (at most 1).
+
+    The larger of the two bins around the crossing; NaN without a crossing.
+    """
+    if not math.isfinite(crossing_hz) or open_loop.freq_hz.size < 2:
+        return math.nan
+    i = int(np.clip(np.searchsorted(open_loop.freq_hz, crossing_hz), 1, open_loop.freq_hz.size - 1))
+    rel = float(np.max(open_loop.relative_std[i - 1 : i + 1]))
+    return min(rel, 1.0) if math.isfinite(rel) else math.nan
 
 
 def gain_margin_std_db(open_loop: Frf, crossing_hz: float) -> float:
@@ -142,13 +158,16 @@ def gain_margin_std_db(open_loop: Frf, crossing_hz: float) -> float:
     the difference S_dd/S_du - 1 of two nearly equal numbers, so its relative
     scatter is that of S_du times |1 + L| / |L|.
     """
-    if not math.isfinite(crossing_hz) or open_loop.freq_hz.size < 2:
-        return math.nan
-    i = int(np.clip(np.searchsorted(open_loop.freq_hz, crossing_hz), 1, open_loop.freq_hz.size - 1))
-    rel = float(np.max(open_loop.relative_std[i - 1 : i + 1]))
-    if not math.isfinite(rel):
-        return math.nan
-    return 20.0 / math.log(10.0) * min(rel, 1.0)
+    return 20.0 / math.log(10.0) * _relative_std_at(open_loop, crossing_hz)
+
+
+def phase_margin_std_deg(open_loop: Frf, crossing_hz: float) -> float:
+    """Standard deviation of a phase margin read from ``open_loop`` at ``crossing_hz``, deg.
+
+    At the gain crossing the loop's relative scatter is, to first order, its
+    phase's scatter in radians (capped at 1 rad).
+    """
+    return math.degrees(_relative_std_at(open_loop, crossing_hz))
 
 
 def mismatch_tolerance_db(allowed_db: float, measured_std_db: float) -> float:

@@ -528,6 +528,14 @@ class Margins(Record):
 
 
 @dataclass(frozen=True)
+class MarginStd(Record):
+    """Standard deviations of measured margins: gain margin in dB, phase margin in deg."""
+
+    gain_margin_db: float
+    phase_margin_deg: float
+
+
+@dataclass(frozen=True)
 class VerifyChecks(Record):
     """Which of ``verify``'s pass criteria held.
 
@@ -648,6 +656,7 @@ class VerifyResult(Record):
     model_only: bool = False
     reasons: tuple[str, ...] = ()
     model_mismatch_tolerance_db: float = math.nan
+    measured_std: MarginStd | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

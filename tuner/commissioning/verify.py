@@ -34,6 +34,7 @@ from tuner.commissioning.results import (
     Drift,
     Gains,
     IdentifyResult,
+    MarginStd,
     StableGain,
     VerifyChecks,
     VerifyLimits,
@@ -171,10 +172,12 @@ def run_verify(
     measured = loop_measured.margins
     predicted = analysis.model_agreement(model, loop, gains, comp, loop_measured, period)
     warnings: list[str] = []
+    scatter = MarginStd(loop_measured.gain_margin_std_db, loop_measured.phase_margin_std_deg)
     if beyond is not None:
         # --model-only: what the band holds is not the margin that limits the loop.
         measured = MeasuredMargins(math.nan, math.nan, math.nan, math.nan)
         predicted = measured
+        scatter = MarginStd(math.nan, math.nan)
         warnings.append(f"not measured: {beyond}")
     k_max = max_stable_gain_multiplier(model, loop, gains, comp)
     g_none = max_relative_gain_p(model, loop, NoCompensator())
@@ -236,6 +239,7 @@ def run_verify(
         resolution_limited=resolution_limited,
         speed_quantum_rad_s=quantum,
         model_mismatch_tolerance_db=tolerance_db,
+        measured_std=scatter,
         warnings=tuple(warnings),
         max_stable_gain=StableGain(uncompensated=g_none, compensated=g_comp),
         gain_multiplier=k_max,
