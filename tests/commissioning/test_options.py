@@ -120,7 +120,11 @@ def test_apply_takes_allowance_and_exact_fir(cli: CliRunner) -> None:
 
 
 def test_tune_takes_allowance_and_exact_fir(cli: CliRunner) -> None:
-    result = cli("tune", "--sim", "--json", "--exact-fir", "--allowance", "0.03")
+    # --model-only: the exact FIR's gain margin crosses above the 1 ms capture's band
+    # (verify refuses it otherwise, before moving); this test is about the design.
+    result = cli(
+        "tune", "--sim", "--json", "--exact-fir", "--allowance", "0.03", "--model-only"
+    )  # fmt: skip
     assert result.code in (0, 1), result.err
     applied = result.json()["apply"]
     assert applied["robust_fir"] is False

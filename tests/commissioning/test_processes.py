@@ -91,7 +91,12 @@ def test_ctrl_c_during_identify_disables_the_drive_and_keeps_the_run(
             stderr=subprocess.PIPE,
             text=True,
         )
-        time.sleep(3.0)  # connected and moving by now
+        # Interrupted once its run file exists (connected, moving): not after a fixed
+        # sleep, which a loaded machine spends importing.
+        deadline = time.monotonic() + 60.0
+        while not list(archive.glob("*.mcap")) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(1.0)
         host.send_signal(signal.SIGINT)
         _, err = host.communicate(timeout=20)
         assert host.returncode == 130, err
