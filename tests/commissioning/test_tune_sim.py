@@ -143,22 +143,27 @@ def test_every_shipped_plant_is_identified_and_verified(
     assert out["verify"]["measured"]["phase_margin_deg"] >= 45.0
 
 
-def test_a_margin_that_was_not_measured_fails_unless_model_only(cli: CliRunner) -> None:
+def test_a_slow_loop_gets_the_record_its_crossing_needs_or_a_plan_that_fits(
+    cli: CliRunner, archive: Path
+) -> None:
+    # Delivered at G 0.007 the load-side loop's gain crossing is near 1.1 Hz: in the
+    # default 4 s its phase margin was "not measured". Verify's open loop now holds 16
+    # of its periods (some 14 s), which at 5 rad/s would leave the travel window.
     sim = ["--sim", "--sim-plant", str(PLANTS / "paper-load.toml")]
-    tuned = cli("tune", *sim, "--store", "--json")
-    assert tuned.code == 1, tuned.err
-    v = tuned.json()["verify"]
-    assert v["measured"]["phase_margin_deg"] is None and v["phase_margin_deg"] > 45.0
-    assert v["checks"]["phase_margin"] is False
-    assert v["reasons"] == [
-        "phase margin not measured (the open loop shows no crossing with enough coherence); "
-        f"--model-only accepts the model's {v['phase_margin_deg']:.1f} deg"
-    ]
-    # The tune run failed, so verify is pointed at its identification explicitly.
-    trusted = cli("verify", *sim, "--model-only", "--from", tuned.json()["identify"]["run"])
-    assert trusted.code == 0, trusted.out + trusted.err
-    assert "not measured" in trusted.out and "--model-only" in trusted.out
-    assert "rests on the model alone" in trusted.err
+    refused = cli("tune", *sim)
+    assert refused.code == 2, refused.err
+    (line,) = [x for x in refused.err.splitlines() if x.startswith("error:")]
+    assert "open-loop measurement would move the axis" in line
+    assert "slowest margin crossing" in line and "lower --speed (at most" in line
+    slower = cli("tune", *sim, "--speed", "3", "--json")
+    assert slower.code == 0, slower.err
+    v = slower.json()["verify"]
+    assert v["passed"] is True and v["phase_margin_hz"] < 2.0
+    measured, std = v["measured"]["phase_margin_deg"], v["measured_std"]["phase_margin_deg"]
+    assert measured >= 45.0 and abs(measured - v["phase_margin_deg"]) < 1.96 * std + 3.0
+    tuned = [r for r in list_runs(archive) if r.result == "ok"]
+    loop = read_run(tuned[0].path).captures["open_loop"]
+    assert loop.n_samples * loop.sample_period_s > 16.0 / v["phase_margin_hz"]
 
 
 def test_tune_lowers_gains_that_miss_the_drift_allowance(

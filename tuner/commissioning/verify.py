@@ -61,6 +61,8 @@ from tuner.errors import InputError
 
 #: Settling before the open-loop measurement's excitation, s.
 OPEN_LOOP_SETTLE_S = 0.3
+#: The open-loop record holds at least this many periods of its slowest crossing.
+CROSSING_PERIODS = 16
 
 DETUNING_SHIFTS = tuple(round(x, 2) for x in np.arange(-0.25, 0.2501, 0.05))
 
@@ -109,7 +111,11 @@ def run_verify(
         amplitude = (
             iopts.amplitude_nm if iopts.amplitude_nm is not None else min(0.1 * rated, limit / 3.0)
         )
-        signal = make_excitation(replace(iopts, excitation="prbs"), period, amplitude)
+        model_m = margins(model, loop, gains, comp)
+        record_s = open_loop_record_s(model_m, iopts.duration_s)
+        signal = make_excitation(
+            replace(iopts, excitation="prbs", duration_s=record_s), period, amplitude
+        )
         n_settle = round(OPEN_LOOP_SETTLE_S / period)
         injected = np.concatenate([np.zeros(n_settle), signal])
         speed = iopts.speed_rad_s
@@ -128,11 +134,10 @@ def run_verify(
                 f"({limit:g} N m): the drive could not hold the speed against it"
             )
         has_load = drive.profile.signals.get("load_torque") is not None
-        model_m = margins(model, loop, gains, comp)
         beyond = _beyond_capture(model_m, period, loop.control_period_s)
         if beyond is not None and not opts.model_only:
             raise InputError(f"{beyond}, or --model-only (verify did not start)")
-        check_travel(iopts, opts, injected.size * period, n_step * period)
+        check_travel(iopts, opts, injected.size * period, n_step * period, record_s)
         # Every run starts from the axis's measured present speed (the previous run's end).
         with drive.experiment("velocity", iopts.limits) as ex:
             reference = ramp_hold(i_step, n_step, speed, ex.present_speed_rad_s())
@@ -328,14 +333,32 @@ def _beyond_capture(model_m: Margins, period_s: float, control_period_s: float) 
     return None
 
 
+def open_loop_record_s(model_m: Margins, duration_s: float) -> float:
+    """Length of verify's open-loop excitation, s: ``duration_s``, or longer for a slow loop.
+
+    At least :data:`CROSSING_PERIODS` periods of the model's lowest crossing (at most
+    600 s), so that the record's quarter-length Welch segments resolve it in
+    several bins (a 1 Hz gain crossing read in 1 Hz bins is "not measured").
+    """
+    crossings = [f for f in (model_m.pm_freq_hz, model_m.gm_freq_hz) if math.isfinite(f) and f > 0]
+    if not crossings:
+        return duration_s
+    return float(min(600.0, max(duration_s, CROSSING_PERIODS / min(crossings))))
+
+
 def check_travel(
-    iopts: IdentifyOptions, opts: VerifyOptions, loop_s: float, step_s: float = 0.0
+    iopts: IdentifyOptions,
+    opts: VerifyOptions,
+    loop_s: float,
+    step_s: float = 0.0,
+    record_s: float | None = None,
 ) -> None:
     """Raise :class:`InputError` when a verify run would leave the travel window.
 
     Checked before the axis moves. The window counts from each run's start: the
     steps hold the stepped speed for ``step_s``, the open-loop measurement the speed
-    for ``loop_s`` (its settling included), s.
+    for ``loop_s`` (its settling included), s; ``record_s`` is its excitation when
+    longer than ``--duration`` (:func:`open_loop_record_s`).
     """
     travel_rad = iopts.limits.travel_rad
     if travel_rad is None:
@@ -349,16 +372,24 @@ def check_travel(
     for name, speed_rad_s, duration_s in runs:
         moved_rad = speed_rad_s * duration_s
         if moved_rad > allowed_rad:
+            lengthened = record_s is not None and record_s > iopts.duration_s
             fits_s = allowed_rad / speed_rad_s - (loop_s - iopts.duration_s)
             shorter = (
                 f"--duration of at most {fits_s:.3g} s, "
-                if name == "the open-loop measurement" and fits_s > 0.1
+                if name == "the open-loop measurement" and fits_s > 0.1 and not lengthened
+                else ""
+            )
+            why = (
+                f" (a {record_s:.3g} s record: {CROSSING_PERIODS} periods of the loop's "
+                "slowest margin crossing)"
+                if lengthened and name == "the open-loop measurement"
                 else ""
             )
             raise InputError(
                 f"verify's {name[4:]} would move the axis {moved_rad:.3g} rad at "
-                f"{speed_rad_s:g} rad/s, outside the travel window of +-{travel_rad:g} rad: "
-                f"give a {shorter}lower --speed or a larger --max-travel"
+                f"{speed_rad_s:g} rad/s{why}, outside the travel window of +-{travel_rad:g} "
+                f"rad: give a {shorter}lower --speed (at most "
+                f"{allowed_rad / (moved_rad / speed_rad_s):.2g} rad/s) or a larger --max-travel"
             )
 
 
