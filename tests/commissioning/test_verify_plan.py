@@ -58,6 +58,9 @@ def test_model_only_verifies_at_the_sync_period_given_and_says_what_it_could_not
     out = result.json()
     verified = out["verify"]
     assert verified["measured"]["gain_margin_db"] is None
+    # The phase margin's crossing lies in the band: still measured.
+    assert verified["measured"]["phase_margin_deg"] is not None
+    assert verified["measured_std"]["phase_margin_deg"] > 0.0
     assert any("not measured: the model puts the gain margin" in w for w in verified["warnings"])
     run = _only_run(archive)
     # verify's experiments ran at the 6 ms SYNC asked for, and the drive's own came back

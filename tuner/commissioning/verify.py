@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -136,7 +136,7 @@ def run_verify(
         has_load = drive.profile.signals.get("load_torque") is not None
         beyond = _beyond_capture(model_m, period, loop.control_period_s)
         if beyond is not None and not opts.model_only:
-            raise InputError(f"{beyond}, or --model-only (verify did not start)")
+            raise InputError(f"{beyond.why}, or --model-only (verify did not start)")
         check_travel(iopts, opts, injected.size * period, n_step * period, record_s)
         # Every run starts from the axis's measured present speed (the previous run's end).
         with drive.experiment("velocity", iopts.limits) as ex:
@@ -180,10 +180,23 @@ def run_verify(
     scatter = MarginStd(loop_measured.gain_margin_std_db, loop_measured.phase_margin_std_deg)
     if beyond is not None:
         # --model-only: what the band holds is not the margin that limits the loop.
-        measured = MeasuredMargins(math.nan, math.nan, math.nan, math.nan)
-        predicted = measured
-        scatter = MarginStd(math.nan, math.nan)
-        warnings.append(f"not measured: {beyond}")
+        gm_nan = math.nan if beyond.gain_margin else None
+        pm_nan = math.nan if beyond.phase_margin else None
+        measured, predicted = (
+            replace(
+                m,
+                gain_margin_db=gm_nan if gm_nan is not None else m.gain_margin_db,
+                gain_margin_hz=gm_nan if gm_nan is not None else m.gain_margin_hz,
+                phase_margin_deg=pm_nan if pm_nan is not None else m.phase_margin_deg,
+                phase_margin_hz=pm_nan if pm_nan is not None else m.phase_margin_hz,
+            )
+            for m in (measured, predicted)
+        )
+        scatter = MarginStd(
+            math.nan if beyond.gain_margin else scatter.gain_margin_db,
+            math.nan if beyond.phase_margin else scatter.phase_margin_deg,
+        )
+        warnings.append(f"not measured: {beyond.why}")
     k_max = max_stable_gain_multiplier(model, loop, gains, comp)
     g_none = max_relative_gain_p(model, loop, NoCompensator())
     g_comp = max_relative_gain_p(model, loop, comp)
@@ -312,25 +325,39 @@ def drift_text(drift: DriftRange | Drift) -> str:
     return text + (" (searched limit)" if max(-lo, hi) >= drift.limit - 1e-9 else "")
 
 
-def _beyond_capture(model_m: Margins, period_s: float, control_period_s: float) -> str | None:
-    """Why the open loop measured every ``period_s`` cannot show a margin the model has.
+@dataclass(frozen=True)
+class _Beyond:
+    """Margins whose crossing lies above what the capture measures, and why."""
+
+    gain_margin: bool
+    phase_margin: bool
+    why: str
+
+
+def _beyond_capture(model_m: Margins, period_s: float, control_period_s: float) -> _Beyond | None:
+    """Which margins the open loop measured every ``period_s`` cannot show, and why.
 
     A margin's crossing above :func:`analysis.measurable_hz` lies outside the measured
     band: the band would at best show another, larger margin. ``None`` when both
     crossings are inside.
     """
     edge_hz = analysis.measurable_hz(period_s)
-    for name, crossing_hz in (
-        ("gain margin", model_m.gm_freq_hz),
-        ("phase margin", model_m.pm_freq_hz),
-    ):
-        if math.isfinite(crossing_hz) and crossing_hz > edge_hz:
-            return (
-                f"the model puts the {name}'s crossing at {crossing_hz:.0f} Hz, above the "
-                f"{edge_hz:.0f} Hz that a capture every {period_s * 1e3:g} ms measures: "
-                f"{sync_advice(crossing_hz, control_period_s)}"
-            )
-    return None
+    crossings = {"gain margin": model_m.gm_freq_hz, "phase margin": model_m.pm_freq_hz}
+    beyond = {n: f for n, f in crossings.items() if math.isfinite(f) and f > edge_hz}
+    if not beyond:
+        return None
+    crossing_hz = max(beyond.values())
+    what = (
+        f"the {next(iter(beyond))}'s crossing at"
+        if len(beyond) == 1
+        else "the gain and the phase margin's crossings at up to"
+    )
+    why = (
+        f"the model puts {what} {crossing_hz:.0f} Hz, above the {edge_hz:.0f} Hz that a "
+        f"capture every {period_s * 1e3:g} ms measures: "
+        f"{sync_advice(crossing_hz, control_period_s)}"
+    )
+    return _Beyond("gain margin" in beyond, "phase margin" in beyond, why)
 
 
 def open_loop_record_s(model_m: Margins, duration_s: float) -> float:
