@@ -928,7 +928,13 @@ def _fit_full(
     cost (zero here).
     """
     residual = _projected(model, freq, dt, xf, yf)
-    scan = _projected(model, freq, dt, xf[:, :4], yf[:, :4]) if long else None
+    # A search range's scan ranks hundreds of grid points (the local fits then run on
+    # every bin): merged bins rank them as the bins do, at a fraction of the cost.
+    scan = None
+    if initial.search_hz is not None:
+        scan = _scan_residual(model, initial, freq, xf, yf, dt)
+    elif long:
+        scan = _projected(model, freq, dt, xf[:, :4], yf[:, :4])
     result = _solve(residual, model, initial, scan, max_starts=1 if long else 2)
     # Second pass weighted by the local residual level: the loop and the lags colour
     # the noise, and equal weights would misstate the intervals.
@@ -1084,6 +1090,33 @@ def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float
     return residual
 
 
+def _scan_residual(
+    model: _Model,
+    initial: ModalGuess,
+    freq: NDArray[np.float64],
+    xf: NDArray[np.complex128],
+    yf: NDArray[np.complex128],
+    dt: float,
+) -> Residual:
+    """The start search's residual: the first 4 blocks, bins merged outside the search range.
+
+    Inside the search range (and around the antiresonance) the groups keep a relative
+    resolution of ``_SCAN_RESOLUTION``, finer than the scan's grid steps.
+    """
+    lo, hi = initial.search_hz or (initial.resonance_hz, initial.resonance_hz)
+    features = [(lo, hi, _SCAN_RESOLUTION)]
+    if model.feedback == "motor":
+        if initial.antiresonance_hz is not None:
+            features.append((initial.antiresonance_hz, initial.antiresonance_hz, _SCAN_RESOLUTION))
+        else:
+            features.append((lo / 2.6, hi, _SCAN_RESOLUTION))
+    scan_blocks = min(4, xf.shape[1])
+    scan_groups = _Groups(
+        _group_starts(freq, dt, features), freq, xf[:, :scan_blocks], yf[:, :scan_blocks]
+    )
+    return _grouped(model, scan_groups, dt, np.ones(scan_groups.size))
+
+
 def _fit_reduced(
     model: _Model,
     initial: ModalGuess,
@@ -1099,19 +1132,8 @@ def _fit_reduced(
     groups around the present resonance (and antiresonance), so the final pass has
     single bins where the mode is. Returns as :func:`_fit_full`.
     """
-    lo, hi = initial.search_hz or (initial.resonance_hz, initial.resonance_hz)
-    features = [(lo, hi, _SCAN_RESOLUTION)]
-    if model.feedback == "motor":
-        if initial.antiresonance_hz is not None:
-            features.append((initial.antiresonance_hz, initial.antiresonance_hz, _SCAN_RESOLUTION))
-        else:
-            features.append((lo / 2.6, hi, _SCAN_RESOLUTION))
     n_blocks = xf.shape[1]
-    scan_blocks = min(4, n_blocks)
-    scan_groups = _Groups(
-        _group_starts(freq, dt, features), freq, xf[:, :scan_blocks], yf[:, :scan_blocks]
-    )
-    scan = _grouped(model, scan_groups, dt, np.ones(scan_groups.size))
+    scan = _scan_residual(model, initial, freq, xf, yf, dt)
 
     def groups_at(theta: NDArray[np.float64]) -> _Groups:
         p = model.params(theta)
