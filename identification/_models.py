@@ -18,8 +18,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal as sps
 from scipy.linalg import expm
+
+from identification._dsp import companion, zoh_tf
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
@@ -116,8 +117,7 @@ def direct_response(
     num: FloatArray, den: FloatArray, freq_hz: FloatArray, sample_period_s: float, delay_s: float
 ) -> tuple[ComplexArray, FloatArray]:
     """ZOH-discretised response at ``freq_hz`` and its discrete denominator (in z)."""
-    numd, dend, _ = sps.cont2discrete((num, den), sample_period_s, method="zoh")
-    numd = np.ravel(numd)
+    numd, dend = zoh_tf(num, den, sample_period_s)
     omega = 2.0 * math.pi * freq_hz
     z = np.exp(1j * omega * sample_period_s)
     h = np.polyval(numd, z) / np.polyval(dend, z) * np.exp(-1j * omega * delay_s)
@@ -137,22 +137,8 @@ def _compensator_ss(loop: SpeedLoop) -> tuple[FloatArray, FloatArray, FloatArray
     # Coefficients in z^-1, padded to one length, are the same polynomials in z.
     num = np.pad(b, (0, order + 1 - b.size))
     den = np.pad(a, (0, order + 1 - a.size))
-    ac, bc, cc, dc = sps.tf2ss(num, den)
-    return ac, bc[:, 0], cc[0], float(dc[0, 0])
-
-
-def _companion(num: FloatArray, den: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """(A, B, C) of the controllable canonical form of ``num / den`` (``den`` monic, the
-    numerator of no higher degree): what ``scipy.signal.tf2ss`` returns, without its
-    normalisation, which cost a fit a tenth of its time (the model is built per evaluation)."""
-    k = den.size
-    b = np.concatenate([np.zeros(k - num.size), num])
-    a = np.zeros((k - 1, k - 1))
-    a[0] = -den[1:]
-    a[1:, :-1] = np.eye(k - 2)
-    b_in = np.zeros(k - 1)
-    b_in[0] = 1.0
-    return a, b_in, b[1:] - b[0] * den[1:]
+    ac, bc, cc = companion(num, den)
+    return ac, bc, cc, float(num[0])
 
 
 def lifted_response(
@@ -171,7 +157,7 @@ def lifted_response(
     den : ndarray of float
         Discrete closed-loop denominator (in z), for the transient term.
     """
-    a, b_in, c = _companion(num, den)
+    a, b_in, c = companion(num, den)
     n = a.shape[0]
     h = loop.control_period_s
     sub = max(1, round(sample_period_s / h))

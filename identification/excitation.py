@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal as sps
 
+from identification._dsp import max_len_seq
 from identification.errors import ExcitationError
 
 #: Longest excitation accepted, samples (about 2.8 h at 1 kHz).
@@ -196,7 +196,7 @@ def prbs(
     state = np.array([(seed >> i) & 1 for i in range(order)], dtype=np.int8)
     if not state.any():
         raise ExcitationError("PRBS seed must have a non-zero bit among the register's bits")
-    sequence, _ = sps.max_len_seq(order, state=state, length=n_bits)
+    sequence = max_len_seq(order, state, n_bits)
     one_period = np.repeat(sequence.astype(np.float64) * 2.0 - 1.0, clock_divider)
     reps = math.ceil(n_total / one_period.size)
     samples = amplitude * np.tile(one_period, reps)[:n_total]
@@ -237,6 +237,8 @@ def log_chirp(
             f"start frequency {low} Hz is below 1/duration = {1.0 / (n * period):.3g} Hz"
         )
     t = np.arange(n) * period
+    from scipy import signal as sps  # half a second to import: only for a chirp
+
     samples = amplitude * sps.chirp(
         t, f0=f_start_hz, t1=n * period, f1=f_stop_hz, method="logarithmic", phi=-90.0
     )

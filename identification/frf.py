@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import signal as sps
 
+from identification._dsp import get_window
 from identification._signals import as_signal, check_period, same_length
 from identification.errors import InsufficientDataError
 
@@ -175,7 +175,7 @@ def _spectra(
     window: str,
 ) -> tuple[FloatArray, FloatArray, list[ComplexArray], list[FloatArray]]:
     # One FFT pass per signal (scipy's csd would redo the input's for every output).
-    win = np.asarray(sps.get_window(window, nperseg), dtype=np.float64)
+    win = get_window(window, nperseg)
     step = nperseg - noverlap
     n_seg = 1 + (x.size - nperseg) // step
     n_bins = nperseg // 2 + 1

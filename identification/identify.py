@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import signal as sps
 from scipy.fft import next_fast_len
 
+from identification._dsp import peaks_by_prominence
 from identification._models import SpeedLoop
 from identification._signals import as_signal, check_not_saturated, check_period, same_length
 from identification.errors import (
@@ -287,11 +287,11 @@ def _unmodelled_modes(
     freq, ratio_db, index = freq[ok], ratio_db[ok], index[ok]
     if freq.size < 5:
         return []
-    peaks, props = sps.find_peaks(ratio_db, prominence=UNMODELLED_MIN_DB)
+    peaks, prominences = peaks_by_prominence(ratio_db, UNMODELLED_MIN_DB)
     rigid_db = 20.0 * np.log10(np.abs(frf.response[index]) * 2.0 * math.pi * freq * j_total)
     found: list[Mode] = []
     taken = [model.resonance_hz, *(m.frequency_hz for m in known)]
-    for i, prominence in zip(peaks, props["prominences"], strict=True):
+    for i, prominence in zip(peaks, prominences, strict=True):
         f = float(freq[i])
         if any(abs(f / other - 1.0) <= SAME_MODE_TOLERANCE for other in taken):
             continue

@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
-from scipy import signal as sps
 
+from identification._dsp import analytic_signal, peaks_by_prominence
 from identification._models import SpeedLoop, lifted_response, rigid_tf
 from identification._signals import as_signal, check_period
 from identification.errors import InsufficientDataError, NoResonanceError
@@ -116,7 +116,7 @@ def rigid_body_inertia(
     level_db = 20.0 / math.log(10.0) * (log_gain - np.median(log_gain))
     first = math.inf
     for sign in (1.0, -1.0):
-        peaks, _ = sps.find_peaks(sign * level_db, prominence=6.0)
+        peaks, _ = peaks_by_prominence(sign * level_db, 6.0)
         if peaks.size:
             first = min(first, float(freq[peaks[0]]))
     below = freq < 0.35 * first
@@ -240,9 +240,9 @@ def _extrema(
     # Incoherent bins cannot make an extremum, nor a deep base for a neighbour's.
     index = np.flatnonzero(valid)
     freq, lev = frf.freq_hz[index], level[index]
-    peaks, props = sps.find_peaks(sign * lev, prominence=min_prominence_db)
+    peaks, prominences = peaks_by_prominence(sign * lev, min_prominence_db)
     modes = []
-    for i, prominence in zip(peaks, props["prominences"], strict=True):
+    for i, prominence in zip(peaks, prominences, strict=True):
         # Relative to the rigid body: a resonance stands above 1/(J s), a notch below.
         if sign * lev[i] < min_gain_db:
             continue
@@ -442,7 +442,7 @@ def fit_ringdown(
             "at least 3 are needed: record longer after the step"
         )
     # Envelope slope over the first half for the decay guess.
-    analytic = np.abs(sps.hilbert(detrended))
+    analytic = np.abs(analytic_signal(detrended))
     half = slice(x.size // 10, x.size // 2)
     slope = np.polyfit(t[half], np.log(analytic[half] + 1e-12), 1)[0]
     sigma0 = float(np.clip(-slope, 0.05, 0.5 * 2 * math.pi * f0))

@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import optimize, stats
+from scipy import optimize, special
 
 from identification._signals import as_signal
 from identification.twomass import TwoMassFit, _Model, _Powers
@@ -221,7 +221,8 @@ def _local_estimate(
 
 def _t_interval(values: NDArray[np.float64]) -> tuple[float, float]:
     k = values.size
-    half = float(stats.t.ppf(0.975, k - 1)) * float(np.std(values, ddof=1)) / math.sqrt(k)
+    # scipy.stats.t.ppf itself (stdtrit), without scipy.stats's import (half a second).
+    half = float(special.stdtrit(k - 1, 0.975)) * float(np.std(values, ddof=1)) / math.sqrt(k)
     mean = float(np.mean(values))
     return (mean - half, mean + half)
 
