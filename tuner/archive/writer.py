@@ -123,14 +123,9 @@ def _frame_json(msg: can.Message, direction: str, timestamp: float | None = None
         Time stamp, s since the epoch, instead of ``msg.timestamp``.
     """
     stamp = (msg.timestamp or time.time()) if timestamp is None else timestamp
-    flags = (
-        msg.is_extended_id,
-        msg.is_error_frame,
-        msg.is_remote_frame,
-        msg.is_fd,
-        msg.bitrate_switch,
-        msg.error_state_indicator,
-    )
+    ext, err, rtr = msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame
+    fd, brs, esi = msg.is_fd, msg.bitrate_switch, msg.error_state_indicator
+    can_id, dlc = msg.arbitration_id, msg.dlc
     channel = msg.channel
     channel_json: str | None = None
     if channel is None:
@@ -141,24 +136,30 @@ def _frame_json(msg: can.Message, direction: str, timestamp: float | None = None
             channel_json = json.dumps(channel)
             if len(_json_channels) < 64:
                 _json_channels[channel] = channel_json
-    ids = (msg.arbitration_id, msg.dlc)
+    # Spelled out, not any() over tuples: this runs for every frame of a run.
     if (
         channel_json is None
         or type(stamp) is not float
         or not math.isfinite(stamp)
-        or any(type(i) is not int for i in ids)
-        or any(type(f) is not bool for f in flags)
+        or type(can_id) is not int
+        or type(dlc) is not int
+        or type(ext) is not bool
+        or type(err) is not bool
+        or type(rtr) is not bool
+        or type(fd) is not bool
+        or type(brs) is not bool
+        or type(esi) is not bool
     ):
         record = _frame_record(msg, direction)
         record["timestamp"] = stamp
         return encode(record).decode()
     b = _JSON_BOOL
     return (
-        f'{{"timestamp":{stamp!r},"arbitration_id":{ids[0]},'
-        f'"is_extended_id":{b[flags[0]]},"dlc":{ids[1]},"data":"{bytes(msg.data).hex()}",'
-        f'"direction":"{direction}","is_error_frame":{b[flags[1]]},'
-        f'"is_remote_frame":{b[flags[2]]},"is_fd":{b[flags[3]]},'
-        f'"bitrate_switch":{b[flags[4]]},"error_state_indicator":{b[flags[5]]},'
+        f'{{"timestamp":{stamp!r},"arbitration_id":{can_id},'
+        f'"is_extended_id":{b[ext]},"dlc":{dlc},"data":"{bytes(msg.data).hex()}",'
+        f'"direction":"{direction}","is_error_frame":{b[err]},'
+        f'"is_remote_frame":{b[rtr]},"is_fd":{b[fd]},'
+        f'"bitrate_switch":{b[brs]},"error_state_indicator":{b[esi]},'
         f'"channel":{channel_json}}}'
     )
 
