@@ -290,25 +290,59 @@ class InProcessBus(can.BusABC):
         can.CanOperationError
             This end is shut down.
         """
+        remote = msg.is_remote_frame
+        data = b"" if remote else msg.data
+        self._deliver(
+            msg.arbitration_id, msg.is_extended_id, remote, msg.is_error_frame, msg.dlc, data
+        )
+
+    def send_data(self, can_id: int, data: bytes) -> None:
+        """Send the data frame ``can_id`` / ``data``: what ``canopen.Network.send_message``
+        sends through this end, without the :class:`can.Message` it builds to be copied.
+
+        The lockstep's frames (setpoints, SYNC, the drive's TPDOs: six a cycle) take
+        this path; canopen's send lock and notifier check have nothing to guard here
+        (this end serialises deliveries itself, and no notifier thread receives).
+
+        Raises
+        ------
+        can.CanOperationError
+            This end is shut down.
+        """
+        self._deliver(can_id, can_id > 0x7FF, False, False, len(data), data)
+
+    def _deliver(
+        self, can_id: int, extended: bool, remote: bool, error: bool, dlc: int, data: Any
+    ) -> None:
         if self._closed.is_set():
             raise can.CanOperationError(f"{self.channel_info} is shut down")
         peer = self._peer
         with self._lock:
             now = time.time()
             if self._taps:
-                sent = self._copy(msg, now, is_rx=False)
+                sent = self._frame(can_id, extended, remote, error, dlc, data, now, False)
                 for listener in self._taps:
                     listener.on_message_received(sent)
             if peer is None or peer._closed.is_set():
                 return  # nobody on the bus: the frame goes unheard, as on a real one
-            frame = self._copy(msg, now, is_rx=True)
+            frame = self._frame(can_id, extended, remote, error, dlc, data, now, True)
             for receiver in list(peer._receivers):
                 try:
                     receiver(frame)
                 except Exception:  # as a notifier would: one receiver must not stop the rest
                     logger.exception("in-process bus: a receiver failed on a frame")
 
-    def _copy(self, msg: can.Message, timestamp: float, *, is_rx: bool) -> can.Message:
+    def _frame(
+        self,
+        can_id: int,
+        extended: bool,
+        remote: bool,
+        error: bool,
+        dlc: int,
+        data: Any,
+        timestamp: float,
+        is_rx: bool,
+    ) -> can.Message:
         """A new frame with the fields ``can.Message(..., check=False)`` would give it.
 
         Filled in slot by slot: ``Message.__init__``'s argument handling cost several
@@ -316,17 +350,17 @@ class InProcessBus(can.BusABC):
         """
         frame: can.Message = _new_message(can.Message)
         frame.timestamp = timestamp
-        frame.arbitration_id = msg.arbitration_id
-        frame.is_extended_id = msg.is_extended_id
-        frame.is_remote_frame = remote = msg.is_remote_frame
-        frame.is_error_frame = msg.is_error_frame
+        frame.arbitration_id = can_id
+        frame.is_extended_id = extended
+        frame.is_remote_frame = remote
+        frame.is_error_frame = error
         frame.channel = self._channel_name
         frame.is_fd = False
         frame.is_rx = is_rx
         frame.bitrate_switch = False
         frame.error_state_indicator = False
-        frame.data = bytearray() if remote else bytearray(msg.data)
-        frame.dlc = msg.dlc
+        frame.data = bytearray(data)
+        frame.dlc = dlc
         return frame
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

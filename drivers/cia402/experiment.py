@@ -23,7 +23,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import can
 import numpy as np
@@ -53,6 +53,8 @@ from drivers.profile import Parameter
 from drivers.timing import scaled
 
 if TYPE_CHECKING:
+    import canopen
+
     from drivers.cia402.drive import Drive
 
 #: Statusword bits.
@@ -396,7 +398,7 @@ class Experiment:
         Same frames: each value divided by its factor, REAL32 as float, integers
         rounded, packed by the PDO's format, one frame per receive PDO in order.
         """
-        send = self.drive.network.send_message
+        send = _data_sender(self.drive.network)
         layout: list[tuple[int, Callable[..., bytes], list[tuple[float, bool]], int, int]] = []
         pos = 0
         for pdo in self._rx:
@@ -694,7 +696,8 @@ class Experiment:
         self._subscribe(on_tpdo)
         names = self._tx_names()
         start = self._travel_start
-        sync = self.drive.network.sync
+        sync_frame = _data_sender(self.drive.network)
+        sync_cob_id = self.drive.network.sync.cob_id
         step = max(1, n // 100)
         # Per run, not per cycle: the time-outs, and the setpoints as plain floats (the
         # same frames as _send_setpoints(tuple(row)) of numpy floats, built faster).
@@ -707,7 +710,7 @@ class Experiment:
             send_setpoints(setpoint_rows[k])
             frames = {}
             done.clear()
-            sync.transmit()
+            sync_frame(sync_cob_id, b"")  # what network.sync.transmit() sends
             answered = done.wait(timeout_s)
             if not answered:
                 answered = done.wait(late_s if frames else stall_rest_s)
@@ -1475,3 +1478,13 @@ class _SyncSlots:
 
 def _or(value: NDArray[np.float64] | None, default: NDArray[np.float64]) -> NDArray[np.float64]:
     return default if value is None else value
+
+
+def _data_sender(network: canopen.Network) -> Callable[[int, bytes], None]:
+    """``send(cob_id, data)`` of a data frame: ``network.send_message``, or on the
+    in-process link its bus's ``send_data`` (the same frames, without the
+    :class:`can.Message` that canopen builds for the bus to copy; six a lockstep cycle)."""
+    send_data = getattr(network.bus, "send_data", None)
+    if callable(send_data):
+        return cast(Callable[[int, bytes], None], send_data)
+    return network.send_message

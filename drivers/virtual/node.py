@@ -42,6 +42,7 @@ from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from types import TracebackType
+from typing import cast
 
 import can
 import canopen
@@ -371,8 +372,12 @@ class VirtualDrive:
         On SocketCAN straight into the bus's raw socket: python-can's send builds each
         frame in Python, with a logger look-up, and canopen's adds a lock and a check
         around it; in the emulated VM those two TPDOs cost more than the rest of a SYNC.
-        Every other bus goes through canopen.
+        The in-process --sim link takes them as data (its ``send_data``: no
+        :class:`can.Message` built to be copied). Every other bus goes through canopen.
         """
+        send_data = getattr(self.bus, "send_data", None)
+        if callable(send_data):
+            return cast(Callable[[int, bytes], None], send_data)
         sock = getattr(self.bus, "socket", None)
         if type(self.bus).__name__ != "SocketcanBus" or sock is None:
             return network.send_message

@@ -23,9 +23,11 @@ class _Threads(can.Listener):
 
     def __init__(self) -> None:
         self.seen: list[tuple[int, int]] = []
+        self.frames: list[can.Message] = []
 
     def on_message_received(self, msg: can.Message) -> None:
         self.seen.append((msg.arbitration_id, threading.get_ident()))
+        self.frames.append(msg)
 
 
 def test_the_drive_answers_an_sdo_in_the_senders_thread() -> None:
@@ -83,4 +85,45 @@ def test_a_shut_end_refuses_to_send_and_a_lone_end_goes_unheard() -> None:
     assert len(heard) == 1
     with pytest.raises(can.CanOperationError):
         first.send(msg)
+    second.shutdown()
+
+
+def _fields(m: can.Message) -> tuple[object, ...]:
+    return (
+        m.arbitration_id,
+        m.is_extended_id,
+        m.is_remote_frame,
+        m.is_error_frame,
+        m.is_fd,
+        m.bitrate_switch,
+        m.error_state_indicator,
+        m.dlc,
+        bytes(m.data),
+        m.channel,
+        m.is_rx,
+    )
+
+
+@pytest.mark.parametrize(
+    ("can_id", "data"), [(0x201, b"\x01\x02\x03\x04"), (0x80, b""), (0x1234, b"\xff")]
+)
+def test_send_data_delivers_and_taps_what_canopen_would_send(can_id: int, data: bytes) -> None:
+    # The lockstep's path (setpoints, SYNC, TPDOs) must put the same frames on the link
+    # and in the run file as canopen's send_message(can_id, data) through send().
+    first, second = InProcessBus.pair("t")
+    heard: list[can.Message] = []
+    first._receivers = [heard.append]
+    tap = _Threads()  # any listener: the frames it is handed are what the run file records
+    second.tap([tap])
+    canopen_msg = can.Message(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=data)
+    second.send(canopen_msg)
+    second.send_data(can_id, data)
+    tapped = tap.frames
+    assert len(heard) == len(tapped) == 2
+    assert _fields(heard[1]) == _fields(heard[0])
+    assert heard[1].is_rx and not tapped[1].is_rx
+    assert _fields(tapped[1]) == _fields(tapped[0])
+    first.shutdown()
+    with pytest.raises(can.CanOperationError):
+        first.send_data(can_id, data)
     second.shutdown()
