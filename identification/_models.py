@@ -210,3 +210,78 @@ def lifted_response(
         np.asarray(t_du, dtype=np.complex128),
         np.asarray(np.real(np.poly(lam)), dtype=np.float64),
     )
+
+
+def lifted_speed_responses(
+    nums: FloatArray,
+    dens: FloatArray,
+    loop: SpeedLoop,
+    freq_hz: FloatArray,
+    sample_period_s: float,
+) -> tuple[ComplexArray, FloatArray]:
+    """:func:`lifted_response`'s ``t_dy`` and ``den`` for a batch of plants at once.
+
+    For a search that scores hundreds of parameter sets: the small matrix work
+    (exponential, lifting, eigenvalues) of every plant in one stacked call each,
+    where one plant at a time pays numpy's per-call cost hundreds of times. The
+    same formulas; the values agree with :func:`lifted_response` to rounding (not
+    bit for bit: the sums run in another order). No series compensator.
+
+    Parameters
+    ----------
+    nums, dens : ndarray, shape (b, k)
+        Continuous numerators (padded to the denominators' length with leading
+        zeros) and monic denominators, one plant a row.
+    loop : SpeedLoop
+        The speed controller (``loop.has_compensator`` false).
+    freq_hz : ndarray, shape (n,)
+        Frequencies, Hz.
+    sample_period_s : float
+        Capture period, s.
+
+    Returns
+    -------
+    t_dy : ndarray of complex, shape (b, n)
+        Speed per injected offset, (rad/s)/(N m).
+    den : ndarray of float, shape (b, k)
+        Discrete closed-loop denominators (in z).
+    """
+    if loop.has_compensator:
+        raise ValueError("the batched loop response models no series compensator")
+    batch, k = dens.shape
+    n = k - 1
+    h = loop.control_period_s
+    sub = max(1, round(sample_period_s / h))
+    aug = np.zeros((batch, n + 1, n + 1))
+    aug[:, 0, :n] = -dens[:, 1:] * h
+    aug[:, 1:n, : n - 1] = np.eye(n - 1) * h
+    aug[:, 0, n] = h
+    e = expm(aug)
+    ad, bd = e[:, :n, :n], e[:, :n, n]
+    c = nums[:, 1:] - nums[:, :1] * dens[:, 1:]
+    kp, ki_t = loop.kp_nm_s_rad, loop.ki_nm_rad * h
+    kc = (kp + ki_t) * c
+    # State [x, s] as in lifted_response (no compensator: dc = 1).
+    m = np.zeros((batch, n + 1, n + 1))
+    m[:, :n, :n] = ad - bd[:, :, None] * kc[:, None, :]
+    m[:, :n, n] = bd
+    m[:, n, :n] = -ki_t * c
+    m[:, n, n] = 1.0
+    nd = np.concatenate([bd, np.zeros((batch, 1))], axis=1)
+    phi = np.broadcast_to(np.eye(n + 1), m.shape).copy()
+    gamma = np.zeros((batch, n + 1))
+    for _ in range(sub):
+        gamma = np.einsum("bij,bj->bi", m, gamma) + nd
+        phi = m @ phi
+    lam, vec = np.linalg.eig(phi)
+    w = np.linalg.solve(vec, gamma.astype(complex)[:, :, None])[:, :, 0]
+    c_y = np.concatenate([c, np.zeros((batch, 1))], axis=1)
+    residue = np.einsum("bi,bij->bj", c_y.astype(complex), vec) * w
+    z = np.exp(2j * math.pi * freq_hz * sample_period_s)
+    t_dy = np.einsum("bnj,bj->bn", 1.0 / (z[None, :, None] - lam[:, None, :]), residue)
+    # The characteristic polynomial from the eigenvalues, all rows at once.
+    poly = np.zeros((batch, n + 2), dtype=complex)
+    poly[:, 0] = 1.0
+    for j in range(n + 1):
+        poly[:, 1 : j + 2] = poly[:, 1 : j + 2] - lam[:, j : j + 1] * poly[:, : j + 1]
+    return np.asarray(t_dy, dtype=np.complex128), np.asarray(poly.real, dtype=np.float64)

@@ -34,7 +34,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 
-from identification._models import SpeedLoop, direct_response, lifted_response, plant_tf
+from identification._models import (
+    SpeedLoop,
+    direct_response,
+    lifted_response,
+    lifted_speed_responses,
+    plant_tf,
+)
 from identification._signals import as_signal, check_period, same_length
 from identification.errors import FitFailedError, InsufficientDataError, InvalidSignalError
 from identification.frf import Frf
@@ -182,6 +188,8 @@ _GROUP_RHO = 0.1
 _SCAN_RESOLUTION = 0.004
 #: Fewest bins a merged group holds (two fitted moments and a 2x2 Gram per group).
 _MIN_GROUP = 4
+#: Parameter vectors scored in one stacked evaluation by the start search.
+_COST_BATCH = 64
 
 #: Standard deviation floors of the log parameters (model error, not noise).
 _MODEL_FLOOR = {
@@ -531,14 +539,17 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
     def score(
         freqs: NDArray[np.float64], zetas: tuple[float, ...]
     ) -> list[tuple[float, NDArray[np.float64]]]:
-        scored = []
+        thetas = []
         for f in freqs:
             for zeta in zetas:
                 for ratio in ratios(float(f)):
                     guess = ModalGuess(initial.j_total, float(f), zeta, ratio)
-                    theta = model.start(guess, delay0)
-                    scored.append((_cost(fun, theta), theta))
-        return sorted(scored, key=lambda item: item[0])
+                    thetas.append(model.start(guess, delay0))
+        if isinstance(fun, _Grouped):
+            costs = fun.costs(thetas).tolist()
+        else:
+            costs = [_cost(fun, theta) for theta in thetas]
+        return sorted(zip(costs, thetas, strict=True), key=lambda item: item[0])
 
     if initial.search_hz is not None:
         low, high = initial.search_hz
@@ -1048,46 +1059,135 @@ def _group_starts(
     return np.asarray(starts, dtype=np.intp)
 
 
-def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float64]) -> Residual:
-    """Residual of the grouped data: the (g, s) form per group, then the projected moments."""
-    gp = groups
-    mu = gp.multi
-    m = gp.counts.astype(np.float64)
-    span = np.where(mu, gp.f_hi - gp.f_lo, 1.0)
-    edge_f = np.concatenate([gp.f_lo[mu], gp.f_hi[mu]])
-    freqs = np.concatenate([gp.f_c, edge_f])
-    z_inv = np.exp(-2j * np.pi * freqs * dt)
-    powers = _Powers(z_inv)
-    n_g, n_multi = gp.size, int(mu.sum())
-    w_form = weight[mu]
-    # Rows: sqrt(M) (mean error - transient), sqrt(D2) (slope of error - of transient).
-    w_rows = np.concatenate([weight * np.sqrt(m), (weight * np.sqrt(gp.d2))[mu]])
-    w_rows = np.concatenate([w_rows, w_rows])
-    y0, x0, dx0 = gp.y0, gp.x0, gp.x1
-    y1, x1, dx1 = gp.y1[mu], gp.x1[mu], gp.dx1[mu]
-    inv_m, inv_d2 = 1.0 / m[:, None], gp.inv_d2[mu][:, None]
+class _Grouped:
+    """Residual of the grouped data: the (g, s) form per group, then the projected moments.
 
-    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        h, den = model.response(theta, freqs)
+    Called with a parameter vector it gives the residual; :meth:`costs` gives the
+    costs (sums of squares) of many parameter vectors at once, for the start search.
+    """
+
+    def __init__(
+        self, model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float64]
+    ) -> None:
+        gp = groups
+        self.model, self.gp = model, gp
+        mu = self.mu = gp.multi
+        m = gp.counts.astype(np.float64)
+        self.span = np.where(mu, gp.f_hi - gp.f_lo, 1.0)
+        edge_f = np.concatenate([gp.f_lo[mu], gp.f_hi[mu]])
+        self.freqs = np.concatenate([gp.f_c, edge_f])
+        self.z_inv = np.exp(-2j * np.pi * self.freqs * dt)
+        self.powers = _Powers(self.z_inv)
+        self.n_g, self.n_multi = gp.size, int(mu.sum())
+        self.w_form = weight[mu]
+        # Rows: sqrt(M) (mean error - transient), sqrt(D2) (slope of error - of transient).
+        w_rows = np.concatenate([weight * np.sqrt(m), (weight * np.sqrt(gp.d2))[mu]])
+        self.w_rows = np.concatenate([w_rows, w_rows])
+        self.x0, self.dx0 = gp.x0, gp.x1
+        self.y1, self.x1, self.dx1 = gp.y1[mu], gp.x1[mu], gp.dx1[mu]
+        self.inv_m, self.inv_d2 = 1.0 / m[:, None], gp.inv_d2[mu][:, None]
+
+    def __call__(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        gp, mu, span = self.gp, self.mu, self.span
+        n_g, n_multi = self.n_g, self.n_multi
+        h, den = self.model.response(theta, self.freqs)
         g = h[:n_g]
         s = np.zeros(n_g, dtype=np.complex128)
         s[mu] = (h[n_g + n_multi :] - h[n_g : n_g + n_multi]) / span[mu]
         dg, ds = g[mu] - gp.g_hat[mu], s[mu] - gp.s_hat[mu]
+        w_form = self.w_form
         form = np.concatenate(
             [(gp.l11[mu] * dg + np.conj(gp.l21[mu]) * ds) * w_form, gp.l22[mu] * ds * w_form]
         )
-        mean = (y0 - g[:, None] * x0 - s[:, None] * dx0) * inv_m
-        slope = (y1 - g[mu, None] * x1 - s[mu, None] * dx1) * inv_d2
-        basis_all = powers(den.size) / np.polyval(den[::-1], z_inv)[:, None]
+        mean = (gp.y0 - g[:, None] * self.x0 - s[:, None] * self.dx0) * self.inv_m
+        slope = (self.y1 - g[mu, None] * self.x1 - s[mu, None] * self.dx1) * self.inv_d2
+        basis_all = self.powers(den.size) / np.polyval(den[::-1], self.z_inv)[:, None]
         basis_slope = (basis_all[n_g + n_multi :] - basis_all[n_g : n_g + n_multi]) / span[mu, None]
         basis = np.concatenate([basis_all[:n_g], basis_slope])
+        w_rows = self.w_rows
         q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w_rows[:, None])
         err = np.concatenate([mean, slope])
         e = np.concatenate([err.real, err.imag]) * w_rows[:, None]
         out = (e - q @ (q.T @ e)).ravel()
         return np.asarray(np.concatenate([form.real, form.imag, out]), dtype=np.float64)
 
-    return residual
+    def costs(self, thetas: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+        """``r @ r`` of the residual of each of ``thetas`` (inf where the model fails).
+
+        The same sums as :meth:`__call__`, batched (closed loop without a compensator,
+        all plants of one order: the start search's grid; else one by one). Equal to
+        the one-by-one costs to rounding, which is all a ranking of the grid needs.
+        """
+        model = self.model
+        loop = model.loop
+        out = np.full(len(thetas), math.inf)
+        rows: list[int] = []
+        nums: list[NDArray[np.float64]] = []
+        dens: list[NDArray[np.float64]] = []
+        for i, theta in enumerate(thetas):
+            try:
+                p = model.params(theta)
+            except (ValueError, ArithmeticError):
+                continue
+            num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, model.feedback, model.lag, 0.0)
+            rows.append(i)
+            nums.append(np.concatenate([np.zeros(den.size - num.size), num]))
+            dens.append(den)
+        batchable = (
+            loop is not None
+            and not loop.has_compensator
+            and all(model.delay_s(theta) == 0.0 for theta in thetas)
+            and len({d.size for d in dens}) <= 1
+        )
+        if not batchable or loop is None:
+            return np.array([_cost(self, theta) for theta in thetas])
+        for lo in range(0, len(rows), _COST_BATCH):
+            idx = rows[lo : lo + _COST_BATCH]
+            num_b = np.array(nums[lo : lo + _COST_BATCH])
+            den_b = np.array(dens[lo : lo + _COST_BATCH])
+            try:
+                with np.errstate(all="ignore"):
+                    h, den_cl = lifted_speed_responses(num_b, den_b, loop, self.freqs, model.dt)
+                    values = self._batch_costs(h, den_cl)
+            except (ValueError, np.linalg.LinAlgError):
+                values = np.array([_cost(self, thetas[i]) for i in idx])
+            out[idx] = np.where(np.isfinite(values), values, math.inf)
+        return out
+
+    def _batch_costs(
+        self, h: NDArray[np.complex128], den: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        gp, mu, span = self.gp, self.mu, self.span
+        n_g, n_multi = self.n_g, self.n_multi
+        g = h[:, :n_g]
+        s = np.zeros(g.shape, dtype=np.complex128)
+        s[:, mu] = (h[:, n_g + n_multi :] - h[:, n_g : n_g + n_multi]) / span[mu]
+        dg, ds = g[:, mu] - gp.g_hat[mu], s[:, mu] - gp.s_hat[mu]
+        form_a = (gp.l11[mu] * dg + np.conj(gp.l21[mu]) * ds) * self.w_form
+        form_b = gp.l22[mu] * ds * self.w_form
+        form = np.sum(np.abs(form_a) ** 2 + np.abs(form_b) ** 2, axis=1)
+        mean = (gp.y0 - g[:, :, None] * self.x0 - s[:, :, None] * self.dx0) * self.inv_m
+        slope = (self.y1 - g[:, mu, None] * self.x1 - s[:, mu, None] * self.dx1) * self.inv_d2
+        k = den.shape[1]
+        a = np.zeros((den.shape[0], self.z_inv.size), dtype=np.complex128)
+        for j in range(k - 1, -1, -1):  # Horner in z^-1, den[0] the constant term
+            a = a * self.z_inv + den[:, j : j + 1]
+        basis_all = self.powers(k)[None] / a[:, :, None]
+        basis_slope = (basis_all[:, n_g + n_multi :] - basis_all[:, n_g : n_g + n_multi]) / span[
+            mu, None
+        ]
+        basis = np.concatenate([basis_all[:, :n_g], basis_slope], axis=1)
+        w = self.w_rows[None, :, None]
+        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag], axis=1) * w)
+        err = np.concatenate([mean, slope], axis=1)
+        e = np.concatenate([err.real, err.imag], axis=1) * w
+        projected = e - q @ (np.swapaxes(q, 1, 2) @ e)
+        return np.asarray(form + np.sum(projected**2, axis=(1, 2)), dtype=np.float64)
+
+
+def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float64]) -> _Grouped:
+    """Residual of the grouped data (:class:`_Grouped`)."""
+    return _Grouped(model, groups, dt, weight)
 
 
 def _scan_residual(

@@ -131,3 +131,36 @@ def test_the_brute_force_cost_tells_a_good_fit_from_a_detuned_one() -> None:
     )
     worse = replace(case.full, params=detuned)
     assert _full_resolution_cost(case, worse) > 1.5 * _full_resolution_cost(case, case.full)
+
+
+def test_the_start_search_scores_a_grid_in_one_batch_as_one_by_one() -> None:
+    # The start search ranks hundreds of grid points with the batched costs: they must be
+    # the costs of the residual itself (to rounding), and a point the model cannot take
+    # (here an inertia ratio that is not a number) must score inf, not break the batch.
+    from identification import twomass as tm
+
+    truth = plant(150.0, 0.01, 1.5)
+    kp, ki, _ = speed_loop_gains(truth)
+    loop = SpeedLoop(kp, ki)
+    cap = simulate(truth, prbs(0.5, DT, 4.0).samples, gains=(kp, ki), seed=2)
+    x, y = cap.injected_nm[:, 0], cap.speed_rad_s[:, 0]
+    model = tm._Model("motor", DT, 2000.0, math.sqrt(2.0), loop)
+    freq = np.fft.rfftfreq(x.size, DT)
+    keep = (freq > 2.0) & (freq <= 0.45 / DT)
+    xf = np.fft.rfft(x - x.mean())[keep][:, None]
+    yf = np.fft.rfft(y - y.mean())[keep][:, None]
+    guess = ModalGuess(0.0015, 140.0, 0.01, 1.4, search_hz=(100.0, 200.0))
+    scan = tm._scan_residual(model, guess, freq[keep], xf, yf, DT)
+    assert isinstance(scan, tm._Grouped)
+    thetas = [
+        model.start(ModalGuess(0.0015, f, zeta, ratio), 0.0)
+        for f in np.linspace(100.0, 200.0, 40)
+        for zeta in (0.004, 0.05)
+        for ratio in (1.15, 2.5)
+    ]
+    thetas.append(np.array([math.log(0.0015), math.log(150.0), math.nan, math.log(0.01), 0.0]))
+    batched = scan.costs(thetas)
+    single = np.array([tm._cost(scan, theta) for theta in thetas])
+    assert single[-1] == math.inf and batched[-1] == math.inf
+    np.testing.assert_allclose(batched[:-1], single[:-1], rtol=1e-8)
+    assert np.argmin(batched) == np.argmin(single)
