@@ -189,7 +189,7 @@ _SCAN_RESOLUTION = 0.004
 #: Fewest bins a merged group holds (two fitted moments and a 2x2 Gram per group).
 _MIN_GROUP = 4
 #: Parameter vectors scored in one stacked evaluation by the start search.
-_COST_BATCH = 64
+_COST_BATCH = 16
 
 #: Standard deviation floors of the log parameters (model error, not noise).
 _MODEL_FLOOR = {

@@ -196,11 +196,17 @@ def _local_estimate(
         g = g * xf
         a = np.polyval(den[::-1], z_inv)
         transient = powers(den.size) / a[:, None]
-        # Complex gain and tilt, and the real-coefficient transient: all linear.
-        cols = np.concatenate(
-            [np.stack([g, 1j * g, tilt * g, 1j * tilt * g], axis=1), transient], axis=1
-        )
-        basis = np.concatenate([cols.real, cols.imag])
+        # Complex gain and tilt, and the real-coefficient transient: all linear. The real
+        # and imaginary parts of [g, j g, tilt g, j tilt g, transient] written in place
+        # (the same numbers as stacking the complex columns, without their copies).
+        n = freq.size
+        basis = np.empty((2 * n, 4 + den.size))
+        gt = tilt * g
+        basis[:n, 0], basis[n:, 0] = g.real, g.imag
+        basis[:n, 1], basis[n:, 1] = -g.imag, g.real
+        basis[:n, 2], basis[n:, 2] = gt.real, gt.imag
+        basis[:n, 3], basis[n:, 3] = -gt.imag, gt.real
+        basis[:n, 4:], basis[n:, 4:] = transient.real, transient.imag
         coef, *_ = np.linalg.lstsq(basis, target, rcond=None)
         return np.asarray(target - basis @ coef, dtype=np.float64)
 
