@@ -430,6 +430,23 @@ def margins(
     For a closed loop that is unstable the gain margin is the (negative) gain
     change to the stability limit and the phase margin ``nan``.
     """
+    # Cached: design, gain step and verify ask for the same loops (tune: 41 of 369 calls).
+    try:
+        return _margins_cached(model, loop, gains, cast(Hashable, compensator))
+    except TypeError:  # an unhashable compensator (a frozen dataclass with a list field)
+        return _margins(model, loop, gains, compensator)
+
+
+@functools.lru_cache(maxsize=512)
+def _margins_cached(
+    model: TwoMassParams, loop: LoopStructure, gains: SpeedGains, compensator: Hashable
+) -> Margins:
+    return _margins(model, loop, gains, cast("Compensator | None", compensator))
+
+
+def _margins(
+    model: TwoMassParams, loop: LoopStructure, gains: SpeedGains, compensator: Compensator | None
+) -> Margins:
     ol = open_loop(model, loop, gains, compensator)
     phase, gain = _model_crossings(ol)
     A0, A1 = ol.closed_loop_matrices()
@@ -768,7 +785,45 @@ def drift_range(
         Grid of the search, relative shift; edges are refined by bisection to
         ``step / 2**refine_steps``.
     """
+    # Cached: the gain step and verify check the same loop.
+    key = cast(Hashable, compensator)
+    try:
+        return _drift_range_cached(
+            model, loop, gains, key, min_gm_db, min_pm_deg, limit, step, refine_steps
+        )
+    except TypeError:  # an unhashable compensator
+        return _drift_range(
+            model, loop, gains, compensator, min_gm_db, min_pm_deg, limit, step, refine_steps
+        )
 
+
+@functools.lru_cache(maxsize=64)
+def _drift_range_cached(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    compensator: Hashable,
+    min_gm_db: float,
+    min_pm_deg: float,
+    limit: float,
+    step: float,
+    refine_steps: int,
+) -> DriftRange:
+    comp = cast("Compensator | None", compensator)
+    return _drift_range(model, loop, gains, comp, min_gm_db, min_pm_deg, limit, step, refine_steps)
+
+
+def _drift_range(
+    model: TwoMassParams,
+    loop: LoopStructure,
+    gains: SpeedGains,
+    compensator: Compensator | None,
+    min_gm_db: float,
+    min_pm_deg: float,
+    limit: float,
+    step: float,
+    refine_steps: int,
+) -> DriftRange:
     def plant(shift: float) -> TwoMassParams:
         return detuned(model, shift) if shift else model
 
