@@ -610,7 +610,19 @@ def max_stable_gain_multiplier(
     Returns 0 if the loop is unstable even at the smallest scanned gain
     (G = 1e-4) and ``inf`` if it is still stable at G = 1e3.
     """
-    return _max_multiplier(open_loop(model, loop, gains, compensator))
+    # Cached as margins(): detuning tables of apply and verify share loops.
+    try:
+        return _max_stable_cached(model, loop, gains, cast(Hashable, compensator))
+    except TypeError:  # an unhashable compensator
+        return _max_multiplier(open_loop(model, loop, gains, compensator))
+
+
+@functools.lru_cache(maxsize=512)
+def _max_stable_cached(
+    model: TwoMassParams, loop: LoopStructure, gains: SpeedGains, compensator: Hashable
+) -> float:
+    comp = cast("Compensator | None", compensator)
+    return _max_multiplier(open_loop(model, loop, gains, comp))
 
 
 def max_relative_gain_p(
