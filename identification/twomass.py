@@ -588,7 +588,10 @@ def _solve(
     initial: ModalGuess,
     scan: Residual | None = None,
     max_starts: int = 2,
+    jacobian: bool = True,
 ) -> optimize.OptimizeResult:
+    """The best local fit from the scan's starts (``jacobian``: with the covariance
+    Jacobian, for a caller that takes the result's intervals as they are)."""
     low, high = model.bounds(initial)
 
     def guarded(theta: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -625,7 +628,8 @@ def _solve(
             "data (excitation level, sensor side) and the band"
         )
     best.active_mask = np.zeros(low.size, dtype=int)
-    best.jac = _central_jacobian(fun, best.x)
+    if jacobian:
+        best.jac = _central_jacobian(fun, best.x)
     return best
 
 
@@ -946,7 +950,8 @@ def _fit_full(
         scan = _scan_residual(model, initial, freq, xf, yf, dt)
     elif long:
         scan = _projected(model, freq, dt, xf[:, :4], yf[:, :4])
-    result = _solve(residual, model, initial, scan, max_starts=1 if long else 2)
+    # The intervals come from the weighted pass below (its own Jacobian).
+    result = _solve(residual, model, initial, scan, max_starts=1 if long else 2, jacobian=False)
     # Second pass weighted by the local residual level: the loop and the lags colour
     # the noise, and equal weights would misstate the intervals.
     weight = _noise_weight(result.fun, freq.size, xf.shape[1])
@@ -1246,7 +1251,7 @@ def _fit_reduced(
     # whole search range); the final pass below takes every block.
     residual = scan
     # Evaluations are cheap here: every start (and its damping variants) gets a local fit.
-    result = _solve(residual, model, initial, scan, max_starts=2)
+    result = _solve(residual, model, initial, scan, max_starts=2, jacobian=False)
     # Regroup at the fitted mode, then the pass weighted by the local residual level.
     groups = groups_at(result.x)
     # The weights of the full fit, from one full-resolution residual, averaged per group.
