@@ -103,13 +103,16 @@ def _lag_and_delay(
     Pade delay (either left out when ``None`` / 0)."""
     n: NDArray[Any] = np.asarray(num)
     d: NDArray[Any] = np.asarray(den)
+    # np.convolve is np.polymul without its poly1d round trip (most of its cost, paid on
+    # every evaluation of a fit); the leading coefficients here are never zero, which is
+    # all that round trip would trim.
     if lag_pole_rad_s is not None:
         wc = lag_pole_rad_s
         n = n * wc**2
-        d = np.polymul(d, [1.0, 2.0 * wc, wc**2])
+        d = np.convolve(d, [1.0, 2.0 * wc, wc**2])
     if pade_delay_s > 0.0:
-        n = np.polymul(n, [-pade_delay_s / 2.0, 1.0])
-        d = np.polymul(d, [pade_delay_s / 2.0, 1.0])
+        n = np.convolve(n, [-pade_delay_s / 2.0, 1.0])
+        d = np.convolve(d, [pade_delay_s / 2.0, 1.0])
     return np.asarray(n, dtype=np.float64), np.asarray(d, dtype=np.float64)
 
 
@@ -205,10 +208,14 @@ def lifted_response(
     inv = 1.0 / (z[:, None] - lam[None, :])
     t_dy = inv @ ((c_y @ vec) * w)
     t_du = inv @ ((c_u @ vec) * w) + 1.0
+    # np.real(np.poly(lam)): its product of (z - lam_i), without its input checks.
+    poly = np.ones(1, dtype=complex)
+    for root in lam:
+        poly = np.convolve(poly, np.array([1.0, -root]))
     return (
         np.asarray(t_dy, dtype=np.complex128),
         np.asarray(t_du, dtype=np.complex128),
-        np.asarray(np.real(np.poly(lam)), dtype=np.float64),
+        np.asarray(poly.real, dtype=np.float64),
     )
 
 
