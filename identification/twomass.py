@@ -912,7 +912,8 @@ def _projected(
 ) -> Residual:
     """Residual on every bin and block, the transient projected out (weights per bin)."""
     z_inv = np.exp(-2j * np.pi * freq * dt)
-    w = np.ones(2 * freq.size) if weight is None else np.concatenate([weight, weight])
+    # Unweighted (the first pass): no product with ones, which would give the same bits.
+    w = None if weight is None else np.concatenate([weight, weight])[:, None]
     powers = _Powers(z_inv)
 
     def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -921,8 +922,11 @@ def _projected(
         # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
         a = np.polyval(den[::-1], z_inv)
         basis = powers(den.size) / a[:, None]
-        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w[:, None])
-        e = np.concatenate([err.real, err.imag]) * w[:, None]
+        rows = np.concatenate([basis.real, basis.imag])
+        e = np.concatenate([err.real, err.imag])
+        if w is not None:
+            rows, e = rows * w, e * w
+        q, _ = np.linalg.qr(rows)
         return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
 
     return residual
