@@ -18,8 +18,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal as sps
 from scipy.linalg import expm
+
+from identification._dsp import companion, zoh_tf
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
@@ -102,13 +103,16 @@ def _lag_and_delay(
     Pade delay (either left out when ``None`` / 0)."""
     n: NDArray[Any] = np.asarray(num)
     d: NDArray[Any] = np.asarray(den)
+    # np.convolve is np.polymul without its poly1d round trip (most of its cost, paid on
+    # every evaluation of a fit); the leading coefficients here are never zero, which is
+    # all that round trip would trim.
     if lag_pole_rad_s is not None:
         wc = lag_pole_rad_s
         n = n * wc**2
-        d = np.polymul(d, [1.0, 2.0 * wc, wc**2])
+        d = np.convolve(d, [1.0, 2.0 * wc, wc**2])
     if pade_delay_s > 0.0:
-        n = np.polymul(n, [-pade_delay_s / 2.0, 1.0])
-        d = np.polymul(d, [pade_delay_s / 2.0, 1.0])
+        n = np.convolve(n, [-pade_delay_s / 2.0, 1.0])
+        d = np.convolve(d, [pade_delay_s / 2.0, 1.0])
     return np.asarray(n, dtype=np.float64), np.asarray(d, dtype=np.float64)
 
 
@@ -116,8 +120,7 @@ def direct_response(
     num: FloatArray, den: FloatArray, freq_hz: FloatArray, sample_period_s: float, delay_s: float
 ) -> tuple[ComplexArray, FloatArray]:
     """ZOH-discretised response at ``freq_hz`` and its discrete denominator (in z)."""
-    numd, dend, _ = sps.cont2discrete((num, den), sample_period_s, method="zoh")
-    numd = np.ravel(numd)
+    numd, dend = zoh_tf(num, den, sample_period_s)
     omega = 2.0 * math.pi * freq_hz
     z = np.exp(1j * omega * sample_period_s)
     h = np.polyval(numd, z) / np.polyval(dend, z) * np.exp(-1j * omega * delay_s)
@@ -137,22 +140,8 @@ def _compensator_ss(loop: SpeedLoop) -> tuple[FloatArray, FloatArray, FloatArray
     # Coefficients in z^-1, padded to one length, are the same polynomials in z.
     num = np.pad(b, (0, order + 1 - b.size))
     den = np.pad(a, (0, order + 1 - a.size))
-    ac, bc, cc, dc = sps.tf2ss(num, den)
-    return ac, bc[:, 0], cc[0], float(dc[0, 0])
-
-
-def _companion(num: FloatArray, den: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """(A, B, C) of the controllable canonical form of ``num / den`` (``den`` monic, the
-    numerator of no higher degree): what ``scipy.signal.tf2ss`` returns, without its
-    normalisation, which cost a fit a tenth of its time (the model is built per evaluation)."""
-    k = den.size
-    b = np.concatenate([np.zeros(k - num.size), num])
-    a = np.zeros((k - 1, k - 1))
-    a[0] = -den[1:]
-    a[1:, :-1] = np.eye(k - 2)
-    b_in = np.zeros(k - 1)
-    b_in[0] = 1.0
-    return a, b_in, b[1:] - b[0] * den[1:]
+    ac, bc, cc = companion(num, den)
+    return ac, bc, cc, float(num[0])
 
 
 def lifted_response(
@@ -171,7 +160,7 @@ def lifted_response(
     den : ndarray of float
         Discrete closed-loop denominator (in z), for the transient term.
     """
-    a, b_in, c = _companion(num, den)
+    a, b_in, c = companion(num, den)
     n = a.shape[0]
     h = loop.control_period_s
     sub = max(1, round(sample_period_s / h))
@@ -219,8 +208,87 @@ def lifted_response(
     inv = 1.0 / (z[:, None] - lam[None, :])
     t_dy = inv @ ((c_y @ vec) * w)
     t_du = inv @ ((c_u @ vec) * w) + 1.0
+    # np.real(np.poly(lam)): its product of (z - lam_i), without its input checks.
+    poly = np.ones(1, dtype=complex)
+    for root in lam:
+        poly = np.convolve(poly, np.array([1.0, -root]))
     return (
         np.asarray(t_dy, dtype=np.complex128),
         np.asarray(t_du, dtype=np.complex128),
-        np.asarray(np.real(np.poly(lam)), dtype=np.float64),
+        np.asarray(poly.real, dtype=np.float64),
     )
+
+
+def lifted_speed_responses(
+    nums: FloatArray,
+    dens: FloatArray,
+    loop: SpeedLoop,
+    freq_hz: FloatArray,
+    sample_period_s: float,
+) -> tuple[ComplexArray, FloatArray]:
+    """:func:`lifted_response`'s ``t_dy`` and ``den`` for a batch of plants at once.
+
+    For a search that scores hundreds of parameter sets: the small matrix work
+    (exponential, lifting, eigenvalues) of every plant in one stacked call each,
+    where one plant at a time pays numpy's per-call cost hundreds of times. The
+    same formulas; the values agree with :func:`lifted_response` to rounding (not
+    bit for bit: the sums run in another order). No series compensator.
+
+    Parameters
+    ----------
+    nums, dens : ndarray, shape (b, k)
+        Continuous numerators (padded to the denominators' length with leading
+        zeros) and monic denominators, one plant a row.
+    loop : SpeedLoop
+        The speed controller (``loop.has_compensator`` false).
+    freq_hz : ndarray, shape (n,)
+        Frequencies, Hz.
+    sample_period_s : float
+        Capture period, s.
+
+    Returns
+    -------
+    t_dy : ndarray of complex, shape (b, n)
+        Speed per injected offset, (rad/s)/(N m).
+    den : ndarray of float, shape (b, k)
+        Discrete closed-loop denominators (in z).
+    """
+    if loop.has_compensator:
+        raise ValueError("the batched loop response models no series compensator")
+    batch, k = dens.shape
+    n = k - 1
+    h = loop.control_period_s
+    sub = max(1, round(sample_period_s / h))
+    aug = np.zeros((batch, n + 1, n + 1))
+    aug[:, 0, :n] = -dens[:, 1:] * h
+    aug[:, 1:n, : n - 1] = np.eye(n - 1) * h
+    aug[:, 0, n] = h
+    e = expm(aug)
+    ad, bd = e[:, :n, :n], e[:, :n, n]
+    c = nums[:, 1:] - nums[:, :1] * dens[:, 1:]
+    kp, ki_t = loop.kp_nm_s_rad, loop.ki_nm_rad * h
+    kc = (kp + ki_t) * c
+    # State [x, s] as in lifted_response (no compensator: dc = 1).
+    m = np.zeros((batch, n + 1, n + 1))
+    m[:, :n, :n] = ad - bd[:, :, None] * kc[:, None, :]
+    m[:, :n, n] = bd
+    m[:, n, :n] = -ki_t * c
+    m[:, n, n] = 1.0
+    nd = np.concatenate([bd, np.zeros((batch, 1))], axis=1)
+    phi = np.broadcast_to(np.eye(n + 1), m.shape).copy()
+    gamma = np.zeros((batch, n + 1))
+    for _ in range(sub):
+        gamma = np.einsum("bij,bj->bi", m, gamma) + nd
+        phi = m @ phi
+    lam, vec = np.linalg.eig(phi)
+    w = np.linalg.solve(vec, gamma.astype(complex)[:, :, None])[:, :, 0]
+    c_y = np.concatenate([c, np.zeros((batch, 1))], axis=1)
+    residue = np.einsum("bi,bij->bj", c_y.astype(complex), vec) * w
+    z = np.exp(2j * math.pi * freq_hz * sample_period_s)
+    t_dy = np.einsum("bnj,bj->bn", 1.0 / (z[None, :, None] - lam[:, None, :]), residue)
+    # The characteristic polynomial from the eigenvalues, all rows at once.
+    poly = np.zeros((batch, n + 2), dtype=complex)
+    poly[:, 0] = 1.0
+    for j in range(n + 1):
+        poly[:, 1 : j + 2] = poly[:, 1 : j + 2] - lam[:, j : j + 1] * poly[:, : j + 1]
+    return np.asarray(t_dy, dtype=np.complex128), np.asarray(poly.real, dtype=np.float64)

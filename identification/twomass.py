@@ -34,7 +34,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 
-from identification._models import SpeedLoop, direct_response, lifted_response, plant_tf
+from identification._models import (
+    SpeedLoop,
+    direct_response,
+    lifted_response,
+    lifted_speed_responses,
+    plant_tf,
+)
 from identification._signals import as_signal, check_period, same_length
 from identification.errors import FitFailedError, InsufficientDataError, InvalidSignalError
 from identification.frf import Frf
@@ -182,6 +188,8 @@ _GROUP_RHO = 0.1
 _SCAN_RESOLUTION = 0.004
 #: Fewest bins a merged group holds (two fitted moments and a 2x2 Gram per group).
 _MIN_GROUP = 4
+#: Parameter vectors scored in one stacked evaluation by the start search.
+_COST_BATCH = 16
 
 #: Standard deviation floors of the log parameters (model error, not noise).
 _MODEL_FLOOR = {
@@ -531,14 +539,17 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
     def score(
         freqs: NDArray[np.float64], zetas: tuple[float, ...]
     ) -> list[tuple[float, NDArray[np.float64]]]:
-        scored = []
+        thetas = []
         for f in freqs:
             for zeta in zetas:
                 for ratio in ratios(float(f)):
                     guess = ModalGuess(initial.j_total, float(f), zeta, ratio)
-                    theta = model.start(guess, delay0)
-                    scored.append((_cost(fun, theta), theta))
-        return sorted(scored, key=lambda item: item[0])
+                    thetas.append(model.start(guess, delay0))
+        if isinstance(fun, _Grouped):
+            costs = fun.costs(thetas).tolist()
+        else:
+            costs = [_cost(fun, theta) for theta in thetas]
+        return sorted(zip(costs, thetas, strict=True), key=lambda item: item[0])
 
     if initial.search_hz is not None:
         low, high = initial.search_hz
@@ -577,7 +588,10 @@ def _solve(
     initial: ModalGuess,
     scan: Residual | None = None,
     max_starts: int = 2,
+    jacobian: bool = True,
 ) -> optimize.OptimizeResult:
+    """The best local fit from the scan's starts (``jacobian``: with the covariance
+    Jacobian, for a caller that takes the result's intervals as they are)."""
     low, high = model.bounds(initial)
 
     def guarded(theta: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -614,7 +628,8 @@ def _solve(
             "data (excitation level, sensor side) and the band"
         )
     best.active_mask = np.zeros(low.size, dtype=int)
-    best.jac = _central_jacobian(fun, best.x)
+    if jacobian:
+        best.jac = _central_jacobian(fun, best.x)
     return best
 
 
@@ -897,7 +912,8 @@ def _projected(
 ) -> Residual:
     """Residual on every bin and block, the transient projected out (weights per bin)."""
     z_inv = np.exp(-2j * np.pi * freq * dt)
-    w = np.ones(2 * freq.size) if weight is None else np.concatenate([weight, weight])
+    # Unweighted (the first pass): no product with ones, which would give the same bits.
+    w = None if weight is None else np.concatenate([weight, weight])[:, None]
     powers = _Powers(z_inv)
 
     def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -906,8 +922,11 @@ def _projected(
         # Transient I(z^-1)/A(z^-1) with real coefficients: project it out.
         a = np.polyval(den[::-1], z_inv)
         basis = powers(den.size) / a[:, None]
-        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w[:, None])
-        e = np.concatenate([err.real, err.imag]) * w[:, None]
+        rows = np.concatenate([basis.real, basis.imag])
+        e = np.concatenate([err.real, err.imag])
+        if w is not None:
+            rows, e = rows * w, e * w
+        q, _ = np.linalg.qr(rows)
         return np.asarray((e - q @ (q.T @ e)).ravel(), dtype=np.float64)
 
     return residual
@@ -928,8 +947,15 @@ def _fit_full(
     cost (zero here).
     """
     residual = _projected(model, freq, dt, xf, yf)
-    scan = _projected(model, freq, dt, xf[:, :4], yf[:, :4]) if long else None
-    result = _solve(residual, model, initial, scan, max_starts=1 if long else 2)
+    # A search range's scan ranks hundreds of grid points (the local fits then run on
+    # every bin): merged bins rank them as the bins do, at a fraction of the cost.
+    scan = None
+    if initial.search_hz is not None:
+        scan = _scan_residual(model, initial, freq, xf, yf, dt)
+    elif long:
+        scan = _projected(model, freq, dt, xf[:, :4], yf[:, :4])
+    # The intervals come from the weighted pass below (its own Jacobian).
+    result = _solve(residual, model, initial, scan, max_starts=1 if long else 2, jacobian=False)
     # Second pass weighted by the local residual level: the loop and the lags colour
     # the noise, and equal weights would misstate the intervals.
     weight = _noise_weight(result.fun, freq.size, xf.shape[1])
@@ -1042,46 +1068,162 @@ def _group_starts(
     return np.asarray(starts, dtype=np.intp)
 
 
-def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float64]) -> Residual:
-    """Residual of the grouped data: the (g, s) form per group, then the projected moments."""
-    gp = groups
-    mu = gp.multi
-    m = gp.counts.astype(np.float64)
-    span = np.where(mu, gp.f_hi - gp.f_lo, 1.0)
-    edge_f = np.concatenate([gp.f_lo[mu], gp.f_hi[mu]])
-    freqs = np.concatenate([gp.f_c, edge_f])
-    z_inv = np.exp(-2j * np.pi * freqs * dt)
-    powers = _Powers(z_inv)
-    n_g, n_multi = gp.size, int(mu.sum())
-    w_form = weight[mu]
-    # Rows: sqrt(M) (mean error - transient), sqrt(D2) (slope of error - of transient).
-    w_rows = np.concatenate([weight * np.sqrt(m), (weight * np.sqrt(gp.d2))[mu]])
-    w_rows = np.concatenate([w_rows, w_rows])
-    y0, x0, dx0 = gp.y0, gp.x0, gp.x1
-    y1, x1, dx1 = gp.y1[mu], gp.x1[mu], gp.dx1[mu]
-    inv_m, inv_d2 = 1.0 / m[:, None], gp.inv_d2[mu][:, None]
+class _Grouped:
+    """Residual of the grouped data: the (g, s) form per group, then the projected moments.
 
-    def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        h, den = model.response(theta, freqs)
+    Called with a parameter vector it gives the residual; :meth:`costs` gives the
+    costs (sums of squares) of many parameter vectors at once, for the start search.
+    """
+
+    def __init__(
+        self, model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float64]
+    ) -> None:
+        gp = groups
+        self.model, self.gp = model, gp
+        mu = self.mu = gp.multi
+        m = gp.counts.astype(np.float64)
+        self.span = np.where(mu, gp.f_hi - gp.f_lo, 1.0)
+        edge_f = np.concatenate([gp.f_lo[mu], gp.f_hi[mu]])
+        self.freqs = np.concatenate([gp.f_c, edge_f])
+        self.z_inv = np.exp(-2j * np.pi * self.freqs * dt)
+        self.powers = _Powers(self.z_inv)
+        self.n_g, self.n_multi = gp.size, int(mu.sum())
+        self.w_form = weight[mu]
+        # Rows: sqrt(M) (mean error - transient), sqrt(D2) (slope of error - of transient).
+        w_rows = np.concatenate([weight * np.sqrt(m), (weight * np.sqrt(gp.d2))[mu]])
+        self.w_rows = np.concatenate([w_rows, w_rows])
+        self.x0, self.dx0 = gp.x0, gp.x1
+        self.y1, self.x1, self.dx1 = gp.y1[mu], gp.x1[mu], gp.dx1[mu]
+        self.inv_m, self.inv_d2 = 1.0 / m[:, None], gp.inv_d2[mu][:, None]
+
+    def __call__(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        gp, mu, span = self.gp, self.mu, self.span
+        n_g, n_multi = self.n_g, self.n_multi
+        h, den = self.model.response(theta, self.freqs)
         g = h[:n_g]
         s = np.zeros(n_g, dtype=np.complex128)
         s[mu] = (h[n_g + n_multi :] - h[n_g : n_g + n_multi]) / span[mu]
         dg, ds = g[mu] - gp.g_hat[mu], s[mu] - gp.s_hat[mu]
+        w_form = self.w_form
         form = np.concatenate(
             [(gp.l11[mu] * dg + np.conj(gp.l21[mu]) * ds) * w_form, gp.l22[mu] * ds * w_form]
         )
-        mean = (y0 - g[:, None] * x0 - s[:, None] * dx0) * inv_m
-        slope = (y1 - g[mu, None] * x1 - s[mu, None] * dx1) * inv_d2
-        basis_all = powers(den.size) / np.polyval(den[::-1], z_inv)[:, None]
+        mean = (gp.y0 - g[:, None] * self.x0 - s[:, None] * self.dx0) * self.inv_m
+        slope = (self.y1 - g[mu, None] * self.x1 - s[mu, None] * self.dx1) * self.inv_d2
+        basis_all = self.powers(den.size) / np.polyval(den[::-1], self.z_inv)[:, None]
         basis_slope = (basis_all[n_g + n_multi :] - basis_all[n_g : n_g + n_multi]) / span[mu, None]
         basis = np.concatenate([basis_all[:n_g], basis_slope])
+        w_rows = self.w_rows
         q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag]) * w_rows[:, None])
         err = np.concatenate([mean, slope])
         e = np.concatenate([err.real, err.imag]) * w_rows[:, None]
         out = (e - q @ (q.T @ e)).ravel()
         return np.asarray(np.concatenate([form.real, form.imag, out]), dtype=np.float64)
 
-    return residual
+    def costs(self, thetas: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+        """``r @ r`` of the residual of each of ``thetas`` (inf where the model fails).
+
+        The same sums as :meth:`__call__`, batched (closed loop without a compensator,
+        all plants of one order: the start search's grid; else one by one). Equal to
+        the one-by-one costs to rounding, which is all a ranking of the grid needs.
+        """
+        model = self.model
+        loop = model.loop
+        out = np.full(len(thetas), math.inf)
+        rows: list[int] = []
+        nums: list[NDArray[np.float64]] = []
+        dens: list[NDArray[np.float64]] = []
+        for i, theta in enumerate(thetas):
+            try:
+                p = model.params(theta)
+            except (ValueError, ArithmeticError):
+                continue
+            num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, model.feedback, model.lag, 0.0)
+            rows.append(i)
+            nums.append(np.concatenate([np.zeros(den.size - num.size), num]))
+            dens.append(den)
+        batchable = (
+            loop is not None
+            and not loop.has_compensator
+            and all(model.delay_s(theta) == 0.0 for theta in thetas)
+            and len({d.size for d in dens}) <= 1
+        )
+        if not batchable or loop is None:
+            return np.array([_cost(self, theta) for theta in thetas])
+        for lo in range(0, len(rows), _COST_BATCH):
+            idx = rows[lo : lo + _COST_BATCH]
+            num_b = np.array(nums[lo : lo + _COST_BATCH])
+            den_b = np.array(dens[lo : lo + _COST_BATCH])
+            try:
+                with np.errstate(all="ignore"):
+                    h, den_cl = lifted_speed_responses(num_b, den_b, loop, self.freqs, model.dt)
+                    values = self._batch_costs(h, den_cl)
+            except (ValueError, np.linalg.LinAlgError):
+                values = np.array([_cost(self, thetas[i]) for i in idx])
+            out[idx] = np.where(np.isfinite(values), values, math.inf)
+        return out
+
+    def _batch_costs(
+        self, h: NDArray[np.complex128], den: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        gp, mu, span = self.gp, self.mu, self.span
+        n_g, n_multi = self.n_g, self.n_multi
+        g = h[:, :n_g]
+        s = np.zeros(g.shape, dtype=np.complex128)
+        s[:, mu] = (h[:, n_g + n_multi :] - h[:, n_g : n_g + n_multi]) / span[mu]
+        dg, ds = g[:, mu] - gp.g_hat[mu], s[:, mu] - gp.s_hat[mu]
+        form_a = (gp.l11[mu] * dg + np.conj(gp.l21[mu]) * ds) * self.w_form
+        form_b = gp.l22[mu] * ds * self.w_form
+        form = np.sum(np.abs(form_a) ** 2 + np.abs(form_b) ** 2, axis=1)
+        mean = (gp.y0 - g[:, :, None] * self.x0 - s[:, :, None] * self.dx0) * self.inv_m
+        slope = (self.y1 - g[:, mu, None] * self.x1 - s[:, mu, None] * self.dx1) * self.inv_d2
+        k = den.shape[1]
+        a = np.zeros((den.shape[0], self.z_inv.size), dtype=np.complex128)
+        for j in range(k - 1, -1, -1):  # Horner in z^-1, den[0] the constant term
+            a = a * self.z_inv + den[:, j : j + 1]
+        basis_all = self.powers(k)[None] / a[:, :, None]
+        basis_slope = (basis_all[:, n_g + n_multi :] - basis_all[:, n_g : n_g + n_multi]) / span[
+            mu, None
+        ]
+        basis = np.concatenate([basis_all[:, :n_g], basis_slope], axis=1)
+        w = self.w_rows[None, :, None]
+        q, _ = np.linalg.qr(np.concatenate([basis.real, basis.imag], axis=1) * w)
+        err = np.concatenate([mean, slope], axis=1)
+        e = np.concatenate([err.real, err.imag], axis=1) * w
+        projected = e - q @ (np.swapaxes(q, 1, 2) @ e)
+        return np.asarray(form + np.sum(projected**2, axis=(1, 2)), dtype=np.float64)
+
+
+def _grouped(model: _Model, groups: _Groups, dt: float, weight: NDArray[np.float64]) -> _Grouped:
+    """Residual of the grouped data (:class:`_Grouped`)."""
+    return _Grouped(model, groups, dt, weight)
+
+
+def _scan_residual(
+    model: _Model,
+    initial: ModalGuess,
+    freq: NDArray[np.float64],
+    xf: NDArray[np.complex128],
+    yf: NDArray[np.complex128],
+    dt: float,
+) -> Residual:
+    """The start search's residual: the first 4 blocks, bins merged outside the search range.
+
+    Inside the search range (and around the antiresonance) the groups keep a relative
+    resolution of ``_SCAN_RESOLUTION``, finer than the scan's grid steps.
+    """
+    lo, hi = initial.search_hz or (initial.resonance_hz, initial.resonance_hz)
+    features = [(lo, hi, _SCAN_RESOLUTION)]
+    if model.feedback == "motor":
+        if initial.antiresonance_hz is not None:
+            features.append((initial.antiresonance_hz, initial.antiresonance_hz, _SCAN_RESOLUTION))
+        else:
+            features.append((lo / 2.6, hi, _SCAN_RESOLUTION))
+    scan_blocks = min(4, xf.shape[1])
+    scan_groups = _Groups(
+        _group_starts(freq, dt, features), freq, xf[:, :scan_blocks], yf[:, :scan_blocks]
+    )
+    return _grouped(model, scan_groups, dt, np.ones(scan_groups.size))
 
 
 def _fit_reduced(
@@ -1099,19 +1241,8 @@ def _fit_reduced(
     groups around the present resonance (and antiresonance), so the final pass has
     single bins where the mode is. Returns as :func:`_fit_full`.
     """
-    lo, hi = initial.search_hz or (initial.resonance_hz, initial.resonance_hz)
-    features = [(lo, hi, _SCAN_RESOLUTION)]
-    if model.feedback == "motor":
-        if initial.antiresonance_hz is not None:
-            features.append((initial.antiresonance_hz, initial.antiresonance_hz, _SCAN_RESOLUTION))
-        else:
-            features.append((lo / 2.6, hi, _SCAN_RESOLUTION))
     n_blocks = xf.shape[1]
-    scan_blocks = min(4, n_blocks)
-    scan_groups = _Groups(
-        _group_starts(freq, dt, features), freq, xf[:, :scan_blocks], yf[:, :scan_blocks]
-    )
-    scan = _grouped(model, scan_groups, dt, np.ones(scan_groups.size))
+    scan = _scan_residual(model, initial, freq, xf, yf, dt)
 
     def groups_at(theta: NDArray[np.float64]) -> _Groups:
         p = model.params(theta)
@@ -1124,7 +1255,7 @@ def _fit_reduced(
     # whole search range); the final pass below takes every block.
     residual = scan
     # Evaluations are cheap here: every start (and its damping variants) gets a local fit.
-    result = _solve(residual, model, initial, scan, max_starts=2)
+    result = _solve(residual, model, initial, scan, max_starts=2, jacobian=False)
     # Regroup at the fitted mode, then the pass weighted by the local residual level.
     groups = groups_at(result.x)
     # The weights of the full fit, from one full-resolution residual, averaged per group.
