@@ -32,6 +32,15 @@ class GroundedAxisError(NoResonanceError):
     """
 
 
+class UnresolvedModeError(NoResonanceError):
+    """The model search found a compliant mode but the record does not pin it down.
+
+    Its frequency or damping interval is too wide to vouch for it (a closed loop
+    that suppresses the torque at the mode, or a mode ringing longer than the
+    record): a record with more torque at the mode (lower loop gains) may show it.
+    """
+
+
 class ExcitationError(IdentificationError):
     """An excitation request outside the Nyquist band or over a limit."""
 

@@ -41,6 +41,7 @@ from identification.errors import (
     GroundedAxisError,
     NoResonanceError,
     NyquistLimitError,
+    UnresolvedModeError,
 )
 from identification.frf import Frf, closed_loop_frf, estimate_frf
 from identification.resonance import (
@@ -197,6 +198,27 @@ def _convincing(model: TwoMassFit) -> bool:
     damped_like_a_mode = model.zeta_p < 0.4 and model.zeta_p_ci[1] < 2.0 * model.zeta_p
     compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
     return bool(narrow and damped_like_a_mode and compliant)
+
+
+#: A mode seen but not pinned down spans at most this ratio of its interval's edges.
+UNRESOLVED_SPAN_MAX = 1.5
+#: ... and its damping interval ends below this (the fit's ceiling is 0.7).
+UNRESOLVED_ZETA_MAX = 0.7
+
+
+def _seen_unpinned(model: TwoMassFit, band: tuple[float, float], top_hz: float) -> bool:
+    """Whether an unconvincing blind fit still shows a compliant mode inside the band.
+
+    A rigid axis gives Rr indistinguishable from 1 (motor side) or a frequency
+    interval spanning octaves; a mode that a stiff loop masks, or that rings longer
+    than the record, gives a compliant Rr and a frequency known to some percent
+    with its damping bounded, yet not pinned to :func:`_convincing`'s 2 %.
+    """
+    f_low, f_high = model.resonance_ci_hz
+    compliant = model.feedback == "load" or model.resonance_ratio_ci[0] > 1.005
+    inside = band[0] <= model.resonance_hz <= min(band[1], top_hz)
+    bounded = f_high < UNRESOLVED_SPAN_MAX * f_low and model.zeta_p_ci[1] < UNRESOLVED_ZETA_MAX
+    return bool(compliant and inside and bounded)
 
 
 #: Below this share of the band's bins with enough coherence, the data are too thin to show a mode.
@@ -530,6 +552,7 @@ def identify(
     attempts.append((True, blind_search, None))
     model = None
     fitted = False
+    unpinned = False  # some fit saw a compliant mode it could not pin down
     for is_blind, search_hz, anti_hz in attempts:
         try:
             candidate = fit(search_hz, anti_hz)
@@ -540,12 +563,16 @@ def identify(
         if _convincing(candidate):
             model, blind = candidate, is_blind
             break
+        unpinned = unpinned or _seen_unpinned(candidate, band, NYQUIST_FRACTION / dt)
     if model is None:
         if not fitted:
             # One message for every way the data fail to show a mode.
             raise _no_resonance(
                 plant_frf, band, coherence_min, "no two-mass model with damping below 0.7 fits them"
             )
+        if unpinned and type(no_resonance) is NoResonanceError:
+            # The same words; the kind tells a live run that lower gains may show the mode.
+            raise UnresolvedModeError(str(no_resonance))
         raise no_resonance
     if blind:
         notes.append(

@@ -602,9 +602,8 @@ def identify_records(
         raise  # no option of ours makes the model describe it: said as it is
     except NoResonanceError as exc:
         advice = "excite more strongly (--amplitude)" if live else "search another band (--band)"
-        raise NoResonanceError(
-            f"{exc}; a rigid axis there needs no compensator, else {advice}"
-        ) from None
+        # Its kind kept: a live run retries a mode it saw but could not pin down.
+        raise type(exc)(f"{exc}; a rigid axis there needs no compensator, else {advice}") from None
     fit = found.model
     designed, design_mode, others = _designed_mode(found.modes, fit.resonance_hz, fit.zeta_p)
     if band_hz is not None and not band_hz[0] <= fit.resonance_hz <= band_hz[1]:

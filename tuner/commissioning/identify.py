@@ -35,7 +35,7 @@ from drivers.cia402.experiment import brake_to_rest
 from drivers.errors import DriveError, DriveFaultError, RunawayError
 from identification import excitation as exc_mod
 from identification.csvdata import read_capture_meta
-from identification.errors import IdentificationError, NyquistLimitError
+from identification.errors import IdentificationError, NyquistLimitError, UnresolvedModeError
 from identification.identify import NYQUIST_FRACTION
 from identification.resonance import Ringdown as FittedRingdown
 from identification.resonance import fit_ringdown
@@ -140,7 +140,9 @@ def run_identify(
     the travel window); closed loop without ``--loop-gain``, a short probe at
     reduced gains first chooses the experiment's loop gain
     (:func:`choose_loop_gain`), and an excitation that trips a window or grows
-    is retried at lower gains (:data:`MAX_ATTEMPTS` in all).
+    is retried at lower gains (:data:`MAX_ATTEMPTS` in all), as is one whose fit
+    sees a compliant mode it cannot pin down (a stiff loop keeps the torque from
+    it): then at most at the probe's gain (:data:`PROBE_GAIN`).
     """
     loop = loop_structure(drive)
     with sync_period(drive, opts.sync_period_s, loop.control_period_s):
@@ -621,9 +623,22 @@ def _run_identify(
                             plan = plan_experiment(drive, opts)
                             n_settle = plan.settle_samples
                             continue
+                        except UnresolvedModeError as exc:
+                            # A stiff loop suppresses the torque at the mode: lower gains
+                            # let more of it reach the axis (measured: 0.1 x pins modes
+                            # that 0.95 x leaves 2-5 % wide).
+                            if forced or gains is None:
+                                raise
+                            if tries + 1 >= MAX_ATTEMPTS:
+                                attempts.append(Attempt(gain, UNPINNED_OUTCOME, period_s))
+                                _record_attempts(run, choice, attempts, plan)
+                                raise _unpinned_after(exc, attempts, replanned) from None
+                            found = None
+                            problem = UNPINNED_OUTCOME
+                            refusal = f"{problem}; {_what_to_do(opts, gains)}"
                         unstable = (
                             None
-                            if gains is None or opts.open_loop
+                            if found is None or gains is None or opts.open_loop
                             else _unstable_model_limit(found, gains, loop, active, feedback)
                         )
                         if unstable is not None:
@@ -663,6 +678,10 @@ def _run_identify(
                     ) from cause
                 lowered.append(factor)
                 factor /= RETRY_DIVISOR
+                if problem == UNPINNED_OUTCOME:
+                    # Straight to the probe's gain, which ran stably: at a third of a stiff
+                    # loop's gain the mode is pinned but 0.1-0.9 % off (measured).
+                    factor = min(factor, PROBE_GAIN)
         except DriveError:
             # The drive or the bus failed between attempts: those made are evidence.
             if attempts:
@@ -672,7 +691,8 @@ def _run_identify(
         reason = choice.reason
         if lowered:
             reason += (
-                "; the experiment was stopped, grew or gave an unstable model at "
+                "; the experiment was stopped, grew, gave an unstable model or showed a mode "
+                "it could not pin down at "
                 + ", ".join(f"{g:.3g}" for g in lowered)
                 + f" x, so it ran at {factor:.3g} x"
             )
@@ -746,6 +766,25 @@ def _run_identify(
     run.write_result("identify", result.as_dict())
     run.write_parameters("after", snapshot(drive))
     return result
+
+
+#: An attempt's outcome when its fit saw a compliant mode but could not pin it down.
+UNPINNED_OUTCOME = "a mode the record does not pin down (the loop suppresses the torque at it)"
+
+
+def _unpinned_after(
+    exc: UnresolvedModeError, attempts: list[Attempt], replanned: list[str]
+) -> UnresolvedModeError:
+    """The last attempt's message, saying the loop gains every attempt ran at."""
+    tried = ", ".join(
+        f"{a.loop_gain:.3g}"
+        for a in attempts
+        if a.loop_gain is not None and a.outcome not in replanned
+    )
+    head, _, advice = str(exc).partition("; ")
+    return UnresolvedModeError(
+        f"{head} at {tried} x the present speed-loop gains" + (f"; {advice}" if advice else "")
+    )
 
 
 def _identify_live(

@@ -1,0 +1,64 @@
+"""Issue 10: a lightly damped low mode that the delivered speed loop masks is still found.
+
+At the delivered gains the loop holds the speed so stiffly that the injected torque
+hardly reaches the axis at the mode (the open loop is 20-30 dB there), so the record
+fit sees the mode (a compliant Rr, its frequency to a few percent) but cannot pin it
+down, and a plain Welch H1 of the same capture loses the peak's coherence too. The
+identification then runs again at the probe's lower gains, where the torque reaches
+the mode. Plants written for this test (``plants/masked-*.toml``), of the kinds that
+failed in the benchmark: motor-side sensor, 20-30 Hz, damping ratio 0.0015-0.003.
+The truth is computed here from the plant file by the textbook formula.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from drivers.virtual.plant import load_plant
+from tests.commissioning.conftest import CliRunner
+
+PLANTS = Path(__file__).parent / "plants"
+
+
+def true_resonance_hz(plant: Path) -> float:
+    c = load_plant(plant)
+    return math.sqrt(c.ks * (1.0 / c.jm + 1.0 / c.jl)) / (2.0 * math.pi)
+
+
+@pytest.mark.parametrize("name", ["masked-20hz.toml", "masked-30hz.toml"])
+def test_a_mode_the_delivered_loop_masks_is_identified_at_lower_gains(
+    cli: CliRunner, name: str
+) -> None:
+    plant = PLANTS / name
+    truth = true_resonance_hz(plant)
+    result = cli("identify", "--sim", "--sim-plant", str(plant), "--json")
+    assert result.code == 0, result.err
+    found = result.json()
+    assert found["resonance_hz"] == pytest.approx(truth, rel=0.002)
+    lo, hi = found["resonance_ci_hz"]
+    assert lo <= truth <= hi
+    # The summary's record says why the experiment ran below the delivered gains.
+    experiment = found["experiment"]
+    assert experiment["loop_gain"] < 0.5
+    assert "could not pin down" in experiment["reason"]
+    outcomes = [a["outcome"] for a in experiment["attempts"]]
+    assert outcomes[-1] == "ok"
+    assert any("does not pin down" in o for o in outcomes[:-1])
+
+
+def test_a_rigid_axis_is_not_excited_again(cli: CliRunner, tmp_path: Path) -> None:
+    # No compliant mode in the band (Rr indistinguishable from 1): one excitation, and
+    # the no-resonance message names no lower gains.
+    plant = tmp_path / "rigid.toml"
+    plant.write_text(
+        "[plant]\njm = 0.00062\njl = 0.00084\nks = 2.0e6\nkv = 0.004\n"
+        '[sensor]\nfeedback = "motor"\nquantum_rad_s = 0.15\nnoise_rad_s = 0.05\n'
+    )
+    result = cli("identify", "--sim", "--sim-plant", str(plant))
+    assert result.code == 2
+    (line,) = [x for x in result.err.splitlines() if x.startswith("error: ")]
+    assert line.startswith("error: no resonance between")
+    assert "speed-loop gains" not in line
