@@ -496,6 +496,7 @@ def identify(
     # then reads the plant up to a few times low): J from d->y through the known loop,
     # below half the first feature, where the mode does not yet bend the response (when
     # that band holds a few bins).
+    j_plant = j_total  # the plant estimate's, kept for a last blind search
     top_cl = min(0.5 * first, 0.05 / dt)
     if (
         speed_frf is not None
@@ -564,6 +565,19 @@ def identify(
             model, blind = candidate, is_blind
             break
         unpinned = unpinned or _seen_unpinned(candidate, band, NYQUIST_FRACTION / dt)
+    if model is None and not unpinned and j_total != j_plant:
+        # The closed-loop J came from below a notch far above the mode (a spurious one
+        # near the band's top): the band held the mode, J read wrong there, and the grid
+        # landed at a wrong mode (measured: J 0.64x, a 9 Hz mode searched out at 433 Hz).
+        # Once more, blind, with the plant estimate's J.
+        j_total = j_plant
+        with contextlib.suppress(FitFailedError):
+            candidate = fit(blind_search, None)
+            fitted = True
+            if _convincing(candidate):
+                model, blind = candidate, True
+            else:
+                unpinned = _seen_unpinned(candidate, band, NYQUIST_FRACTION / dt)
     if model is None:
         if not fitted:
             # One message for every way the data fail to show a mode.

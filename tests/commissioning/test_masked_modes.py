@@ -6,7 +6,8 @@ fit sees the mode (a compliant Rr, its frequency to a few percent) but cannot pi
 down, and a plain Welch H1 of the same capture loses the peak's coherence too. The
 identification then runs again at the probe's lower gains, where the torque reaches
 the mode. Plants written for this test (``plants/masked-*.toml``), of the kinds that
-failed in the benchmark: motor-side sensor, 20-30 Hz, damping ratio 0.0015-0.003.
+failed in the benchmark: motor-side sensor, 9-30 Hz, damping ratio 0.0015-0.006 (the
+9 Hz one also needs the blind search's J from the plant estimate, see its file).
 The truth is computed here from the plant file by the textbook formula.
 """
 
@@ -28,7 +29,7 @@ def true_resonance_hz(plant: Path) -> float:
     return math.sqrt(c.ks * (1.0 / c.jm + 1.0 / c.jl)) / (2.0 * math.pi)
 
 
-@pytest.mark.parametrize("name", ["masked-20hz.toml", "masked-30hz.toml"])
+@pytest.mark.parametrize("name", ["masked-20hz.toml", "masked-30hz.toml", "masked-9hz.toml"])
 def test_a_mode_the_delivered_loop_masks_is_identified_at_lower_gains(
     cli: CliRunner, name: str
 ) -> None:
