@@ -509,6 +509,13 @@ def _cost(fun: Residual, theta: NDArray[np.float64]) -> float:
     return value if math.isfinite(value) else math.inf
 
 
+#: Damping ratio of the coarse scan for a heavily damped mode (its valley shows from 0.25 to 0.3).
+HEAVY_SCAN_ZETA = 0.25
+#: Damping ratios and factors on the rigid-body J of the starts around that scan's best point.
+HEAVY_START_ZETAS = (0.12, 0.18, 0.25, 0.35)
+HEAVY_START_J_FACTORS = (1.0, 1.25)
+
+
 def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[np.float64]]:
     """Starting points from a coarse-to-fine grid over resonance and damping.
 
@@ -529,26 +536,36 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
     delay0 = 0.0 if model.loop is not None else 0.5
 
     def score(
-        freqs: NDArray[np.float64], zetas: tuple[float, ...]
+        freqs: NDArray[np.float64], zetas: tuple[float, ...], j_factors: tuple[float, ...] = (1.0,)
     ) -> list[tuple[float, NDArray[np.float64]]]:
         scored = []
         for f in freqs:
             for zeta in zetas:
                 for ratio in ratios(float(f)):
-                    guess = ModalGuess(initial.j_total, float(f), zeta, ratio)
-                    theta = model.start(guess, delay0)
-                    scored.append((_cost(fun, theta), theta))
+                    for j_factor in j_factors:
+                        guess = ModalGuess(j_factor * initial.j_total, float(f), zeta, ratio)
+                        theta = model.start(guess, delay0)
+                        scored.append((_cost(fun, theta), theta))
         return sorted(scored, key=lambda item: item[0])
 
     if initial.search_hz is not None:
         low, high = initial.search_hz
-        coarse = score(np.exp(np.arange(math.log(low), math.log(high), 0.01)), (0.02,))
+        freqs = np.exp(np.arange(math.log(low), math.log(high), 0.01))
+        coarse = score(freqs, (0.02,))
         centres = _distinct([theta for _, theta in coarse], 3, 0.015)
         fine: list[tuple[float, NDArray[np.float64]]] = []
         for theta in centres:
             grid = math.exp(theta[1]) * np.exp(np.arange(-0.012, 0.0121, 0.003))
             # 0.15: started at 0.05 at most, the fit lost heavily damped load-side modes.
             fine += score(grid, (0.004, 0.015, 0.05, 0.15))
+        # A heavily damped mode (zeta 0.15-0.3) leaves no valley in the light-damping scan,
+        # and the J read below it comes out 15-25 % low (the mode already lifts the response
+        # there): from such a start the local search sinks into a wrong valley (bench plants
+        # 20, 56, 113, 129). Its own coarse pass, then starts over damping and J around it.
+        heavy = score(freqs, (HEAVY_SCAN_ZETA,))
+        for theta in _distinct([theta for _, theta in heavy], 1, 0.015):
+            grid = math.exp(theta[1]) * np.exp(np.arange(-0.06, 0.061, 0.02))
+            fine += score(grid, HEAVY_START_ZETAS, HEAVY_START_J_FACTORS)
         scored = sorted(fine, key=lambda item: item[0])
     else:
         span = max(0.01, 3.0 * initial.zeta_p)
