@@ -17,18 +17,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.capture import Capture
 from drivers.errors import ExperimentError, SdoError
 from drivers.virtual.plant import load_plant
 from identification.twomass import TwoMassParams
 from tuner.archive import list_runs, read_run
 from tuner.cli.identify import show_identify
+from tuner.commissioning import identify as identify_mod
 from tuner.commissioning.identify import ringdown_pulse_nm, suggested_sync_period, sync_period
+from tuner.commissioning.options import IdentifyOptions
 from tuner.commissioning.results import IdentifyResult, Model
 from tuner.design.loop import LoopStructure, SpeedGains
 from tuner.design.margins import max_stable_gain_multiplier
 
 from .conftest import PLANTS, CliRunner
 
+#: Plant files of these tests.
+PLANTS_HERE = Path(__file__).parent / "plants"
 #: The virtual drive's gains when the plant file sets none (EDS 0x2000 defaults).
 EDS_GAINS = SpeedGains(kp=0.5, ki=5.0)
 
@@ -296,3 +301,39 @@ def test_the_ringdown_pulse_is_planned_inside_the_speed_window() -> None:
     # No usable model: the pulse is left alone.
     broken = Model(jm=math.nan, jl=0.004, ks=4.3, kv=5e-4)
     assert ringdown_pulse_nm(2.4, 9.0, broken, "motor", period_s, 60.0) == 2.4
+
+
+def test_a_capture_that_grew_is_taken_when_its_own_model_keeps_the_loop_stable(
+    cli: CliRunner, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Bench plant #108 of seed 10 (40.7 Hz, zeta 0.0015, load side): its PRBS-driven
+    mode builds up and wanders for seconds, the growth check flagged the capture at
+    0.44x, 0.15x and 0.05x of a limit the probe had measured right, and identify gave
+    up. Here every capture of the experiment is flagged so: the model fitted to it
+    decides, and a loop far inside its limit is identified (a loop above it is still
+    refused: ``test_capture_refusal``)."""
+    plant = PLANTS_HERE / "building-up-load.toml"
+    limit = stability_limit(plant)
+    real = identify_mod._problem
+
+    def grew(
+        captures: list[Capture], n_settle: int, clamp_nm: float, opts: IdentifyOptions
+    ) -> str | None:
+        return real(captures, n_settle, clamp_nm, opts) or (
+            "the speed error grew over the record (RMS 1 rad/s in the first quarter, "
+            "3 rad/s in the last)"
+        )
+
+    monkeypatch.setattr(identify_mod, "_problem", grew)
+    r = cli("identify", "--sim", "--sim-plant", str(plant), "--json")
+    assert r.code == 0, r.err
+    out = r.json()
+    c = load_plant(plant)
+    truth_hz = math.sqrt(c.ks * (1 / c.jm + 1 / c.jl)) / (2 * math.pi)
+    assert out["resonance_hz"] == pytest.approx(truth_hz, rel=0.002)
+    lo, hi = out["resonance_ci_hz"]
+    assert lo <= truth_hz <= hi
+    # Taken from a loop that was stable, and said so.
+    assert out["experiment"]["loop_gain"] < limit / 1.5
+    (note,) = [w for w in out["warnings"] if "grew over the record" in w]
+    assert "not a growing loop" in note

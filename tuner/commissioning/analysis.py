@@ -739,6 +739,8 @@ GROWTH_SEGMENTS = 8
 #: loop exponentially; the margin over 1 is for the scatter of a narrowband response's
 #: segment RMS (a lightly damped mode gives few independent cycles per segment).
 GROWTH_POWER_MAX = 1.5
+#: The words of :func:`capture_problem` for a capture that grew (not saturated).
+GREW = "grew over the record"
 
 
 def capture_problem(
@@ -828,7 +830,7 @@ def capture_problem(
             and power > GROWTH_POWER_MAX
         ):
             return (
-                f"{label} grew over the record (RMS {first:.3g} {unit} in the first "
+                f"{label} {GREW} (RMS {first:.3g} {unit} in the first "
                 f"quarter, {last:.3g} {unit} in the last)"
             )
     return None

@@ -592,10 +592,22 @@ def _run_identify(
                     refusal = f"the experiment was stopped ({stopped}); {_what_to_do(opts, gains)}"
                     cause = exc
                 else:
+                    found = None
+                    grew = problem is not None and analysis.GREW in problem
+                    if grew and gains is not None and not opts.open_loop:
+                        assert problem is not None
+                        # Growth or a lightly damped mode building up: the capture's own
+                        # model tells (bench plant #108: refused at 0.4x, 0.15x, 0.05x
+                        # of a limit the probe had measured right).
+                        found = _stable_despite_growth(
+                            captures, n_settle, feedback, opts, gains, loop, active, problem
+                        )
+                        if found is not None:
+                            problem = None
                     if problem is not None:
                         saturated = problem.startswith("the torque demand was at the clamp")
                         refusal = f"{problem}; {_what_to_do(opts, gains, saturated)}"
-                    else:
+                    elif found is None:
                         try:
                             found = _identify_live(
                                 captures, n_settle, feedback, opts, gains, loop, active
@@ -812,6 +824,23 @@ def _nyquist_message(exc: NyquistLimitError, loop: LoopStructure) -> str:
     return f"{str(exc).split(';')[0]}; {advice}"
 
 
+def _fitted_limit(
+    found: IdentifyResult,
+    gains: SpeedGains,
+    loop: LoopStructure,
+    active: Compensator,
+    feedback: str,
+) -> float | None:
+    """The stability limit (multiplier on ``gains``) of a fitted model, or ``None``."""
+    try:
+        model = found.model.params()
+        structure = replace(loop, feedback="load" if feedback == "load" else "motor")
+        limit = max_stable_gain_multiplier(model, structure, gains, active)
+    except (TuningError, IdentificationError, ValueError, ArithmeticError):
+        return None
+    return limit if math.isfinite(limit) else None
+
+
 def _unstable_model_limit(
     found: IdentifyResult,
     gains: SpeedGains,
@@ -827,13 +856,42 @@ def _unstable_model_limit(
     capture (a linear, time-invariant model of an unstable loop) is to be trusted.
     ``None``: the model's loop is stable at ``gains`` (or its limit cannot be computed).
     """
+    limit = _fitted_limit(found, gains, loop, active, feedback)
+    return limit if limit is not None and limit < 1.0 else None
+
+
+def _stable_despite_growth(
+    captures: list[Capture],
+    skip: int,
+    feedback: str,
+    opts: IdentifyOptions,
+    gains: SpeedGains,
+    loop: LoopStructure,
+    active: Compensator,
+    problem: str,
+) -> IdentifyResult | None:
+    """The identification of a capture that grew, when its own model shows a stable loop.
+
+    A lightly damped mode driven by the excitation builds up and its envelope wanders
+    for seconds (zeta 0.0015 at 40 Hz: a 2.6 s time constant in a 4 s record), which
+    the growth check on the capture's RMS cannot tell from a loop above its limit. The
+    model fitted to the capture (the loop included, the transient exact for an unstable
+    loop too) can: the capture is taken only when that model keeps the experiment's
+    loop :data:`TARGET_MARGIN` (6 dB) from its limit, the margin the safe start aims for.
+    ``None``: no fit, or a model less stable than that (the capture stays refused).
+    """
     try:
-        model = found.model.params()
-        structure = replace(loop, feedback="load" if feedback == "load" else "motor")
-        limit = max_stable_gain_multiplier(model, structure, gains, active)
-    except (TuningError, IdentificationError, ValueError, ArithmeticError):
+        found = _identify_live(captures, skip, feedback, opts, gains, loop, active)
+    except (IdentificationError, InputError):
         return None
-    return limit if math.isfinite(limit) and limit < 1.0 else None
+    limit = _fitted_limit(found, gains, loop, active, feedback)
+    if limit is None or limit < TARGET_MARGIN:
+        return None
+    note = (
+        f"{problem}, but the model fitted to it keeps the loop stable up to {limit:.3g} x "
+        "the experiment's gains: a lightly damped mode building up, not a growing loop"
+    )
+    return replace(found, warnings=(*found.warnings, note))
 
 
 def _record_attempts(
