@@ -140,7 +140,9 @@ def run_identify(
     the travel window); closed loop without ``--loop-gain``, a short probe at
     reduced gains first chooses the experiment's loop gain
     (:func:`choose_loop_gain`), and an excitation that trips a window or grows
-    is retried at lower gains (:data:`MAX_ATTEMPTS` in all).
+    is retried at lower gains (:data:`MAX_ATTEMPTS` in all); one that grew is
+    kept when the model fitted to it shows a stable loop with 6 dB to spare
+    (:func:`_stable_despite_growth`).
     """
     loop = loop_structure(drive)
     with sync_period(drive, opts.sync_period_s, loop.control_period_s):
