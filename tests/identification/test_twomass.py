@@ -86,3 +86,46 @@ def test_closed_loop_fit_through_the_injected_offset_beats_the_direct_one() -> N
 def test_speed_loop_rejects_nonsense_gains() -> None:
     with pytest.raises(ValueError, match="kp"):
         SpeedLoop(-1.0, 0.0)
+
+
+@pytest.mark.parametrize(("resonance_hz", "zeta"), [(26.0, 0.22), (24.0, 0.28), (50.0, 0.15)])
+def test_a_heavily_damped_load_side_mode_is_fitted_from_a_low_inertia_start(
+    resonance_hz: float, zeta: float
+) -> None:
+    """Issue 10, bench plants 20, 113, 56 of seed 10: below such a mode the response is
+    already lifted, so the rigid-body J the fit starts from is 15-25 % low, and the
+    light-damping scan of the start shows no valley at the mode."""
+    params = plant(resonance_hz, zeta, math.sqrt(1.5))
+    kp, ki, _ = speed_loop_gains(params, feedback="load")
+    injected = prbs(0.3, 1e-3, 4.0, seed=2).samples
+    cap = simulate(
+        params,
+        injected,
+        seed=4,
+        feedback="load",
+        gains=(kp, ki),
+        quantum_rad_s=0.02,
+        noise_rad_s=0.01,
+    )
+    guess = ModalGuess(
+        j_total=0.8 * params.j_total,
+        resonance_hz=resonance_hz,
+        zeta_p=0.01,
+        search_hz=(0.7 * resonance_hz, 1.3 * resonance_hz),
+    )
+    fit = fit_two_mass_records(
+        cap.torque_nm[:, 0],
+        cap.speed_rad_s[:, 0],
+        1e-3,
+        initial=guess,
+        feedback="load",
+        injected_nm=cap.injected_nm[:, 0],
+        speed_loop=SpeedLoop(kp, ki),
+        band_hz=(2.0, 450.0),
+        lag_pole_rad_s=2000.0,
+    )
+    assert fit.resonance_hz == pytest.approx(resonance_hz, rel=0.003)
+    lo, hi = fit.resonance_ci_hz
+    assert lo <= resonance_hz <= hi
+    assert fit.zeta_p == pytest.approx(zeta, rel=0.05)
+    assert fit.j_total == pytest.approx(params.j_total, rel=0.03)
