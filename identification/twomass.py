@@ -516,11 +516,15 @@ HEAVY_START_ZETAS = (0.12, 0.18, 0.25, 0.35)
 HEAVY_START_J_FACTORS = (1.0, 1.25)
 
 
-def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[np.float64]]:
+def _starts(
+    fun: Residual, model: _Model, initial: ModalGuess
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
     """Starting points from a coarse-to-fine grid over resonance and damping.
 
     A weakly damped mode makes the cost narrow in frequency: local search
-    alone can lock onto a neighbouring bin.
+    alone can lock onto a neighbouring bin. Returns the best points of the
+    light-damping grid and, apart, the best of the heavily damped one (with a
+    search range; else none): an extra start, never one instead of a light one.
     """
 
     def ratios(f: float) -> list[float]:
@@ -562,18 +566,27 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
         # and the J read below it comes out 15-25 % low (the mode already lifts the response
         # there): from such a start the local search sinks into a wrong valley (bench plants
         # 20, 56, 113, 129). Its own coarse pass, then starts over damping and J around it.
+        # An extra start: the light grid's best stay (motor-side low modes lost them).
         heavy = score(freqs, (HEAVY_SCAN_ZETA,))
+        heavy_fine: list[tuple[float, NDArray[np.float64]]] = []
         for theta in _distinct([theta for _, theta in heavy], 1, 0.015):
             grid = math.exp(theta[1]) * np.exp(np.arange(-0.06, 0.061, 0.02))
-            fine += score(grid, HEAVY_START_ZETAS, HEAVY_START_J_FACTORS)
+            heavy_fine += score(grid, HEAVY_START_ZETAS, HEAVY_START_J_FACTORS)
+        extra = [min(heavy_fine, key=lambda item: item[0])] if heavy_fine else []
+        if extra:
+            # Also from half a capture period of delay: at exactly 0 the closed loop's
+            # |delay| gives the local search no slope (it stayed there, 1 % off).
+            cost, theta = extra[0]
+            extra.append((cost, np.append(theta[:-1], 0.5)))
         scored = sorted(fine, key=lambda item: item[0])
     else:
         span = max(0.01, 3.0 * initial.zeta_p)
         grid = initial.resonance_hz * (1.0 + np.linspace(-span, span, 13))
         scored = score(grid, (0.004, 0.015, 0.05))
+        extra = []
     finite = [theta for cost, theta in scored if math.isfinite(cost)]
     # The best point, and the best one in a different valley.
-    return _distinct(finite, 2, 0.02)
+    return _distinct(finite, 2, 0.02), [theta for cost, theta in extra if math.isfinite(cost)]
 
 
 def _distinct(
@@ -609,7 +622,8 @@ def _solve(
         return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
 
     best: optimize.OptimizeResult | None = None
-    starts = _starts(scan or fun, model, initial)[:max_starts]
+    light, heavy = _starts(scan or fun, model, initial)
+    starts = light[:max_starts]
     if starts and max_starts > 1:
         # The damping valley is shallow where a speed loop masks the mode: also start
         # the best point well below and above its damping.
@@ -618,6 +632,7 @@ def _solve(
             variant = starts[0].copy()
             variant[i_zeta] += math.log(factor)
             starts.append(variant)
+        starts += heavy  # one local fit only on a long record (its scan saw a few blocks)
     for theta in starts:
         size = fun(theta).size
         result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=300)
