@@ -517,11 +517,22 @@ def _cost(fun: Residual, theta: NDArray[np.float64]) -> float:
     return value if math.isfinite(value) else math.inf
 
 
-def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[np.float64]]:
+#: Damping ratio of the coarse scan for a heavily damped mode (its valley shows from 0.25 to 0.3).
+HEAVY_SCAN_ZETA = 0.25
+#: Damping ratios and factors on the rigid-body J of the starts around that scan's best point.
+HEAVY_START_ZETAS = (0.12, 0.18, 0.25, 0.35)
+HEAVY_START_J_FACTORS = (1.0, 1.25)
+
+
+def _starts(
+    fun: Residual, model: _Model, initial: ModalGuess
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
     """Starting points from a coarse-to-fine grid over resonance and damping.
 
     A weakly damped mode makes the cost narrow in frequency: local search
-    alone can lock onto a neighbouring bin.
+    alone can lock onto a neighbouring bin. Returns the best points of the
+    light-damping grid and, apart, the best of the heavily damped one (with a
+    search range; else none): an extra start, never one instead of a light one.
     """
 
     def ratios(f: float) -> list[float]:
@@ -537,14 +548,15 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
     delay0 = 0.0 if model.loop is not None else 0.5
 
     def score(
-        freqs: NDArray[np.float64], zetas: tuple[float, ...]
+        freqs: NDArray[np.float64], zetas: tuple[float, ...], j_factors: tuple[float, ...] = (1.0,)
     ) -> list[tuple[float, NDArray[np.float64]]]:
         thetas = []
         for f in freqs:
             for zeta in zetas:
                 for ratio in ratios(float(f)):
-                    guess = ModalGuess(initial.j_total, float(f), zeta, ratio)
-                    thetas.append(model.start(guess, delay0))
+                    for j_factor in j_factors:
+                        guess = ModalGuess(j_factor * initial.j_total, float(f), zeta, ratio)
+                        thetas.append(model.start(guess, delay0))
         if isinstance(fun, _Grouped):
             costs = fun.costs(thetas).tolist()
         else:
@@ -553,21 +565,39 @@ def _starts(fun: Residual, model: _Model, initial: ModalGuess) -> list[NDArray[n
 
     if initial.search_hz is not None:
         low, high = initial.search_hz
-        coarse = score(np.exp(np.arange(math.log(low), math.log(high), 0.01)), (0.02,))
+        freqs = np.exp(np.arange(math.log(low), math.log(high), 0.01))
+        coarse = score(freqs, (0.02,))
         centres = _distinct([theta for _, theta in coarse], 3, 0.015)
         fine: list[tuple[float, NDArray[np.float64]]] = []
         for theta in centres:
             grid = math.exp(theta[1]) * np.exp(np.arange(-0.012, 0.0121, 0.003))
             # 0.15: started at 0.05 at most, the fit lost heavily damped load-side modes.
             fine += score(grid, (0.004, 0.015, 0.05, 0.15))
+        # A heavily damped mode (zeta 0.15-0.3) leaves no valley in the light-damping scan,
+        # and the J read below it comes out 15-25 % low (the mode already lifts the response
+        # there): from such a start the local search sinks into a wrong valley (bench plants
+        # 20, 56, 113, 129). Its own coarse pass, then starts over damping and J around it.
+        # An extra start: the light grid's best stay (motor-side low modes lost them).
+        heavy = score(freqs, (HEAVY_SCAN_ZETA,))
+        heavy_fine: list[tuple[float, NDArray[np.float64]]] = []
+        for theta in _distinct([theta for _, theta in heavy], 1, 0.015):
+            grid = math.exp(theta[1]) * np.exp(np.arange(-0.06, 0.061, 0.02))
+            heavy_fine += score(grid, HEAVY_START_ZETAS, HEAVY_START_J_FACTORS)
+        extra = [min(heavy_fine, key=lambda item: item[0])] if heavy_fine else []
+        if extra:
+            # Also from half a capture period of delay: at exactly 0 the closed loop's
+            # |delay| gives the local search no slope (it stayed there, 1 % off).
+            cost, theta = extra[0]
+            extra.append((cost, np.append(theta[:-1], 0.5)))
         scored = sorted(fine, key=lambda item: item[0])
     else:
         span = max(0.01, 3.0 * initial.zeta_p)
         grid = initial.resonance_hz * (1.0 + np.linspace(-span, span, 13))
         scored = score(grid, (0.004, 0.015, 0.05))
+        extra = []
     finite = [theta for cost, theta in scored if math.isfinite(cost)]
     # The best point, and the best one in a different valley.
-    return _distinct(finite, 2, 0.02)
+    return _distinct(finite, 2, 0.02), [theta for cost, theta in extra if math.isfinite(cost)]
 
 
 def _distinct(
@@ -606,7 +636,8 @@ def _solve(
         return r if np.all(np.isfinite(r)) else np.full(size, 1e6)
 
     best: optimize.OptimizeResult | None = None
-    starts = _starts(scan or fun, model, initial)[:max_starts]
+    light, heavy = _starts(scan or fun, model, initial)
+    starts = light[:max_starts]
     if starts and max_starts > 1:
         # The damping valley is shallow where a speed loop masks the mode: also start
         # the best point well below and above its damping.
@@ -615,6 +646,7 @@ def _solve(
             variant = starts[0].copy()
             variant[i_zeta] += math.log(factor)
             starts.append(variant)
+        starts += heavy  # one local fit only on a long record (its scan saw a few blocks)
     for theta in starts:
         size = fun(theta).size
         result = optimize.least_squares(guarded, theta, method="lm", x_scale=1.0, max_nfev=300)
