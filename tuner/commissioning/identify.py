@@ -442,12 +442,10 @@ def _model_limit(
             loop=loop,
             compensator=active,
         )
-        model = found.model.params()
-        structure = replace(loop, feedback="load" if feedback == "load" else "motor")
-        k = max_stable_gain_multiplier(model, structure, gains, active)
     except (TuningError, IdentificationError, ValueError, ArithmeticError):
         return None
-    return k if math.isfinite(k) and k > 0.0 else None
+    k = _fitted_limit(found, gains, loop, active, feedback)
+    return k if k is not None and k > 0.0 else None
 
 
 @dataclass(frozen=True)
