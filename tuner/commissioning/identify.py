@@ -547,7 +547,7 @@ def _run_identify(
         found: IdentifyResult | None = None
         tries = 0  # excitations judged on the loop: a SYNC re-plan does not count
         replanned: list[str] = []  # the summary's sentence of each SYNC re-plan
-        lowered: list[float] = []  # the loop gains the safe start retried away from
+        lowered: list[tuple[float, str]] = []  # the loop gains retried away from, and why
         try:
             for number in itertools.count(1):
                 gains = present.scaled(factor) if present is not None else None
@@ -688,7 +688,7 @@ def _run_identify(
                         f"speed-loop gains ({choice.reason}; last: {attempts[-1].outcome}): "
                         f"{advice}"
                     ) from cause
-                lowered.append(factor)
+                lowered.append((factor, _why_lowered(problem)))
                 factor /= RETRY_DIVISOR
                 if problem == UNPINNED_OUTCOME:
                     # Straight to the probe's gain, which ran stably: at a third of a stiff
@@ -703,10 +703,9 @@ def _run_identify(
         reason = choice.reason
         if lowered:
             reason += (
-                "; the experiment was stopped, grew, gave an unstable model or showed a mode "
-                "it could not pin down at "
-                + ", ".join(f"{g:.3g}" for g in lowered)
-                + f" x, so it ran at {factor:.3g} x"
+                "; the experiment "
+                + ", then ".join(f"{why} at {g:.3g} x" for g, why in lowered)
+                + f", so it ran at {factor:.3g} x"
             )
         for sentence in replanned:
             reason += f"; {sentence}"
@@ -782,6 +781,19 @@ def _run_identify(
 
 #: An attempt's outcome when its fit saw a compliant mode but could not pin it down.
 UNPINNED_OUTCOME = "a mode the record does not pin down (the loop suppresses the torque at it)"
+
+
+def _why_lowered(problem: str) -> str:
+    """What an attempt's problem made of it, for the summary's reason (one phrase)."""
+    if problem == UNPINNED_OUTCOME:
+        return "showed a mode it could not pin down"
+    if problem.startswith("the model fitted to it puts the stability limit"):
+        return "gave an unstable model"
+    if problem.startswith("stopped:"):
+        return "was stopped"
+    if analysis.GREW in problem:
+        return "grew"
+    return "was refused"
 
 
 def _unpinned_after(
