@@ -28,6 +28,17 @@ CliRunner = Callable[..., Result]
 
 
 @pytest.fixture
+def rigid_plant(tmp_path: Path) -> Path:
+    """The paper's inertias on a shaft 5,700 times stiffer: no compliant mode in the band."""
+    plant = tmp_path / "rigid.toml"
+    plant.write_text(
+        "[plant]\njm = 0.00062\njl = 0.00084\nks = 2.0e6\nkv = 0.004\n"
+        '[sensor]\nfeedback = "motor"\nquantum_rad_s = 0.15\nnoise_rad_s = 0.05\n'
+    )
+    return plant
+
+
+@pytest.fixture
 def archive(tmp_path: Path) -> Path:
     return tmp_path / "runs"
 

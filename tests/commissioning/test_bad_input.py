@@ -75,13 +75,8 @@ def test_truncated_run_file_is_refused_until_recovered(cli: CliRunner, archive: 
     assert again.json()["damping"] == pytest.approx(first.json()["damping"], rel=1e-9)
 
 
-def test_rigid_plant_reports_no_resonance(cli: CliRunner, tmp_path: Path) -> None:
-    plant = tmp_path / "rigid.toml"
-    plant.write_text(
-        "[plant]\njm = 0.00062\njl = 0.00084\nks = 2.0e6\nkv = 0.004\n"
-        '[sensor]\nfeedback = "motor"\nquantum_rad_s = 0.15\nnoise_rad_s = 0.05\n'
-    )
-    result = cli("identify", "--sim", "--sim-plant", str(plant))
+def test_rigid_plant_reports_no_resonance(cli: CliRunner, rigid_plant: Path) -> None:
+    result = cli("identify", "--sim", "--sim-plant", str(rigid_plant))
     assert result.code == 2
     assert "no resonance" in one_line_error(result.err)
 

@@ -50,15 +50,10 @@ def test_a_mode_the_delivered_loop_masks_is_identified_at_lower_gains(
     assert any("does not pin down" in o for o in outcomes[:-1])
 
 
-def test_a_rigid_axis_is_not_excited_again(cli: CliRunner, tmp_path: Path) -> None:
+def test_a_rigid_axis_is_not_excited_again(cli: CliRunner, rigid_plant: Path) -> None:
     # No compliant mode in the band (Rr indistinguishable from 1): one excitation, and
     # the no-resonance message names no lower gains.
-    plant = tmp_path / "rigid.toml"
-    plant.write_text(
-        "[plant]\njm = 0.00062\njl = 0.00084\nks = 2.0e6\nkv = 0.004\n"
-        '[sensor]\nfeedback = "motor"\nquantum_rad_s = 0.15\nnoise_rad_s = 0.05\n'
-    )
-    result = cli("identify", "--sim", "--sim-plant", str(plant))
+    result = cli("identify", "--sim", "--sim-plant", str(rigid_plant))
     assert result.code == 2
     (line,) = [x for x in result.err.splitlines() if x.startswith("error: ")]
     assert line.startswith("error: no resonance between")

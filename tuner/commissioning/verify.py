@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from typing import TypeVar
 
 import numpy as np
 
@@ -180,22 +181,8 @@ def run_verify(
     scatter = MarginStd(loop_measured.gain_margin_std_db, loop_measured.phase_margin_std_deg)
     if beyond is not None:
         # --model-only: what the band holds is not the margin that limits the loop.
-        gm_nan = math.nan if beyond.gain_margin else None
-        pm_nan = math.nan if beyond.phase_margin else None
-        measured, predicted = (
-            replace(
-                m,
-                gain_margin_db=gm_nan if gm_nan is not None else m.gain_margin_db,
-                gain_margin_hz=gm_nan if gm_nan is not None else m.gain_margin_hz,
-                phase_margin_deg=pm_nan if pm_nan is not None else m.phase_margin_deg,
-                phase_margin_hz=pm_nan if pm_nan is not None else m.phase_margin_hz,
-            )
-            for m in (measured, predicted)
-        )
-        scatter = MarginStd(
-            math.nan if beyond.gain_margin else scatter.gain_margin_db,
-            math.nan if beyond.phase_margin else scatter.phase_margin_deg,
-        )
+        measured, predicted = beyond.blank(measured), beyond.blank(predicted)
+        scatter = beyond.blank(scatter)
         warnings.append(f"not measured: {beyond.why}")
     k_max = max_stable_gain_multiplier(model, loop, gains, comp)
     g_none = max_relative_gain_p(model, loop, NoCompensator())
@@ -325,6 +312,9 @@ def drift_text(drift: DriftRange | Drift) -> str:
     return text + (" (searched limit)" if max(-lo, hi) >= drift.limit - 1e-9 else "")
 
 
+_R = TypeVar("_R", MeasuredMargins, MarginStd)
+
+
 @dataclass(frozen=True)
 class _Beyond:
     """Margins whose crossing lies above what the capture measures, and why."""
@@ -332,6 +322,12 @@ class _Beyond:
     gain_margin: bool
     phase_margin: bool
     why: str
+
+    def blank(self, record: _R) -> _R:
+        """``record`` (margins or their scatter) with the margins beyond the band NaN."""
+        names = ("gain_margin",) * self.gain_margin + ("phase_margin",) * self.phase_margin
+        nan = {f.name: math.nan for f in fields(record) if f.name.startswith(names)}
+        return replace(record, **nan)
 
 
 def _beyond_capture(model_m: Margins, period_s: float, control_period_s: float) -> _Beyond | None:
