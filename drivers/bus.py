@@ -194,7 +194,13 @@ def open_bus(
     if config["interface"] == "socketcan":
         check_socketcan(str(config["channel"]), config.get("bitrate"))
     try:
-        bus = can.Bus(**config)
+        if config["interface"] == "socketcan":
+            # python-can's bus, reading queued frames without a select() each
+            from drivers.interfaces.socketcan import SocketcanBus
+
+            bus: can.BusABC = SocketcanBus(**{k: v for k, v in config.items() if k != "interface"})
+        else:
+            bus = can.Bus(**config)
     except Exception as exc:  # interfaces raise anything from CanError to OSError
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise BusError(f"cannot open CAN bus ({describe(config)}): {reason}") from None

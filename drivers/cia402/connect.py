@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import tempfile
 import time
 import uuid
@@ -24,6 +25,8 @@ from drivers.errors import (
 )
 from drivers.profile import DEFAULT_PROFILE, Profile, load_profile, match_profile
 from drivers.timing import scaled, time_scale
+
+logger = logging.getLogger(__name__)
 
 #: Bus-off bit in an error frame's CAN id (linux/can/error.h CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x40
@@ -66,24 +69,39 @@ def _build_network(
     watch: _BusOffWatch,
 ) -> canopen.Network:
     network = canopen.Network(bus)
-    # canopen drops error frames: without this a bus-off shows only as a silent node.
-    network.listeners.append(watch)  # type: ignore[arg-type]
     # The notifier's receive timeout bounds how long disconnecting takes (default 1 s).
     network.NOTIFIER_CYCLE = 0.05
     if listeners and own_echo:
-        # The bus returns what the host sent: tell the directions apart by COB-ID.
-        network.listeners.append(_DirectionListener(listeners, node_id))  # type: ignore[arg-type]
-    elif listeners:
+        # The bus returns what the host sent: tell the directions apart by COB-ID. One
+        # listener does that, the bus-off watch and canopen's dispatch: a frame costs
+        # a third less than through three (the host must keep up with a real bus:
+        # in the emulated VM of tests/vm a Python call is some 100 times slower).
+        network.listeners = [_DirectionListener(listeners, node_id, watch, network)]  # type: ignore[list-item]
+        return network
+    # canopen drops error frames: without this a bus-off shows only as a silent node.
+    network.listeners.append(watch)  # type: ignore[arg-type]
+    if listeners:
         network.listeners.extend(listeners)  # type: ignore[arg-type]
         _tap_sent_frames(bus, listeners)
     return network
 
 
 class _DirectionListener(can.Listener):
-    """Marks the host's own echoed frames ``is_rx=False`` before handing frames on."""
+    """Marks the host's own echoed frames ``is_rx=False`` and hands frames on to
+    ``listeners``, then to ``network`` (canopen's own listener, which this replaces:
+    the same checks); error frames and receive errors also go to the bus-off
+    ``watch``."""
 
-    def __init__(self, listeners: Sequence[can.Listener], node_id: int) -> None:
+    def __init__(
+        self,
+        listeners: Sequence[can.Listener],
+        node_id: int,
+        watch: _BusOffWatch,
+        network: canopen.Network,
+    ) -> None:
         self._listeners = list(listeners)
+        self._watch = watch
+        self._notify = network.notify
         # What the drive sends: EMCY, TPDO 1-4, SDO response, heartbeat.
         self._from_drive = {0x80 + node_id, 0x580 + node_id, 0x700 + node_id}
         self._from_drive |= {0x180 + 0x100 * i + node_id for i in range(4)}
@@ -92,6 +110,16 @@ class _DirectionListener(can.Listener):
         msg.is_rx = msg.arbitration_id in self._from_drive
         for listener in self._listeners:
             listener.on_message_received(msg)
+        if msg.is_error_frame:
+            self._watch.on_message_received(msg)
+        elif not msg.is_remote_frame:  # canopen's MessageListener drops both kinds
+            try:
+                self._notify(msg.arbitration_id, msg.data, msg.timestamp)
+            except Exception as exc:  # as canopen's: a callback's error must not stop reception
+                logger.error("%s", exc)
+
+    def on_error(self, exc: Exception) -> None:
+        self._watch.on_error(exc)
 
     def stop(self) -> None:
         for listener in self._listeners:

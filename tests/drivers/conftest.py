@@ -60,21 +60,29 @@ def owned_sim(
     node: int = 1,
     host_recv_filter: Callable[[can.Message], bool] | None = None,
     listeners: tuple[can.Listener, ...] = (),
+    own_echo: bool = False,
 ) -> Iterator[tuple[Drive, VirtualDrive]]:
     """A virtual drive and a host drive link on a private channel the test controls.
 
     ``host_recv_filter(msg)`` returning False drops that frame before the host sees it.
+    ``own_echo``: the host's bus returns its own frames, as SocketCAN's and
+    python-can-remote's do (the host then tells the directions apart itself).
     """
     channel = f"test-{uuid.uuid4().hex}"
     node_bus = can.Bus(interface="virtual", channel=channel)
-    host_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=own_echo)
     if host_recv_filter is not None:
         drop_frames(host_bus, host_recv_filter)
     virtual = VirtualDrive(node_bus, node_id=node, state_file=tmp_path / "state.json")
     virtual.start()
     try:
         with connect_drive(
-            host_bus, node=node, profile="virtual", lockstep=True, listeners=listeners
+            host_bus,
+            node=node,
+            profile="virtual",
+            lockstep=True,
+            listeners=listeners,
+            own_echo=own_echo,
         ) as drive:
             yield drive, virtual
     finally:

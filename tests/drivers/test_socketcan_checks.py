@@ -86,10 +86,20 @@ def test_receive_filters_pass_only_this_nodes_link() -> None:
     assert got == [(i, False) for i in kept]
 
 
-def test_bus_off_error_frame_turns_a_silent_drive_into_a_bus_error(tmp_path: Path) -> None:
+@pytest.mark.parametrize("own_echo", [False, True], ids=["plain", "own-echo"])
+def test_bus_off_error_frame_turns_a_silent_drive_into_a_bus_error(
+    tmp_path: Path, own_echo: bool
+) -> None:
+    # own-echo: one listener records the frames, watches for bus-off and feeds canopen
+    # (drivers/cia402/connect.py), as on SocketCAN.
+    recorded: list[can.Message] = []
+    recorder = can.BufferedReader()
     with (
         pytest.raises(BusError, match=r"went bus-off on .*: "),
-        owned_sim(tmp_path, node=3) as (drive, virtual),
+        owned_sim(tmp_path, node=3, own_echo=own_echo, listeners=(recorder,)) as (
+            drive,
+            virtual,
+        ),
     ):
         assert drive.identity.device_type & 0xFFFF == 402
         channel = drive.network.bus.channel_info.removeprefix("Virtual bus channel ")  # type: ignore[union-attr]
@@ -103,6 +113,11 @@ def test_bus_off_error_frame_turns_a_silent_drive_into_a_bus_error(tmp_path: Pat
         finally:
             controller.shutdown()
         virtual.stop()  # nothing answers any more, as after a real bus-off
+        while (msg := recorder.get_message(0.0)) is not None:
+            recorded.append(msg)
+        assert any(m.is_error_frame for m in recorded)
+        assert any(m.arbitration_id == 0x583 and m.is_rx for m in recorded)  # SDO answers
+        assert any(m.arbitration_id == 0x603 and not m.is_rx for m in recorded)  # requests
         drive.read("cycle_period_s")
 
 

@@ -101,17 +101,23 @@ def _frame_record(msg: can.Message, direction: str) -> dict[str, Any]:
 
 
 _JSON_BOOL = {True: "true", False: "false"}
-#: The JSON of the channel names seen so far (one or two per run).
-_json_channels: dict[str, str] = {}
+
+
+#: A frame's JSON around its time stamp and data ("head", "tail"), by everything else
+#: it holds (COB-ID, DLC, flags, direction, channel): a run has a few dozen kinds.
+_frame_templates: dict[tuple[Any, ...], tuple[str, str]] = {}
+_MAX_FRAME_TEMPLATES = 4096
 
 
 def _frame_json(msg: can.Message, direction: str, timestamp: float | None = None) -> str:
     """:func:`_frame_record` of ``msg`` as compact JSON, the text :func:`encode` gives it.
 
     Formatted directly: a --sim run archives some 80,000 frames, and building a dict
-    per frame for ``json.dumps`` was a tenth of the run's CPU time. Anything but the
-    plain field types (bools, ints, a finite float time stamp, a str or None
-    channel) goes through :func:`_frame_record` and :func:`encode`.
+    per frame for ``json.dumps`` was a tenth of the run's CPU time; the text around
+    the time stamp and the data is kept per kind of frame (:data:`_frame_templates`),
+    which halves what is left (the host's receive thread on a slow machine, tests/vm).
+    Anything but the plain field types (bools, ints, a finite float time stamp, a
+    str or None channel) goes through :func:`_frame_record` and :func:`encode`.
 
     Parameters
     ----------
@@ -123,25 +129,49 @@ def _frame_json(msg: can.Message, direction: str, timestamp: float | None = None
         Time stamp, s since the epoch, instead of ``msg.timestamp``.
     """
     stamp = (msg.timestamp or time.time()) if timestamp is None else timestamp
+    key = (
+        msg.arbitration_id,
+        msg.dlc,
+        msg.is_extended_id,
+        msg.is_error_frame,
+        msg.is_remote_frame,
+        msg.is_fd,
+        msg.bitrate_switch,
+        msg.error_state_indicator,
+        direction,
+        msg.channel,
+    )
+    try:
+        parts = _frame_templates.get(key)
+    except TypeError:  # an unhashable channel (python-can allows any object)
+        parts = None
+    if parts is None or type(stamp) is not float or not math.isfinite(stamp):
+        parts = _frame_template(msg, direction)
+        if parts is None or type(stamp) is not float or not math.isfinite(stamp):
+            record = _frame_record(msg, direction)
+            record["timestamp"] = stamp
+            return encode(record).decode()
+        if len(_frame_templates) < _MAX_FRAME_TEMPLATES:
+            _frame_templates[key] = parts
+    return f'{{"timestamp":{stamp!r},{parts[0]}{bytes(msg.data).hex()}{parts[1]}'
+
+
+def _frame_template(msg: can.Message, direction: str) -> tuple[str, str] | None:
+    """The (head, tail) of ``msg``'s JSON (see :func:`_frame_json`); ``None`` for a
+    frame whose fields are not the plain types."""
     ext, err, rtr = msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame
     fd, brs, esi = msg.is_fd, msg.bitrate_switch, msg.error_state_indicator
     can_id, dlc = msg.arbitration_id, msg.dlc
     channel = msg.channel
-    channel_json: str | None = None
     if channel is None:
         channel_json = "null"
     elif type(channel) is str:
-        channel_json = _json_channels.get(channel)
-        if channel_json is None:
-            channel_json = json.dumps(channel)
-            if len(_json_channels) < 64:
-                _json_channels[channel] = channel_json
-    # Spelled out, not any() over tuples: this runs for every frame of a run.
+        channel_json = json.dumps(channel)
+    else:
+        return None
+    # Spelled out, not any() over tuples (once per kind of frame now, but still).
     if (
-        channel_json is None
-        or type(stamp) is not float
-        or not math.isfinite(stamp)
-        or type(can_id) is not int
+        type(can_id) is not int
         or type(dlc) is not int
         or type(ext) is not bool
         or type(err) is not bool
@@ -149,19 +179,18 @@ def _frame_json(msg: can.Message, direction: str, timestamp: float | None = None
         or type(fd) is not bool
         or type(brs) is not bool
         or type(esi) is not bool
+        or direction not in ("rx", "tx")
     ):
-        record = _frame_record(msg, direction)
-        record["timestamp"] = stamp
-        return encode(record).decode()
+        return None
     b = _JSON_BOOL
-    return (
-        f'{{"timestamp":{stamp!r},"arbitration_id":{can_id},'
-        f'"is_extended_id":{b[ext]},"dlc":{dlc},"data":"{bytes(msg.data).hex()}",'
-        f'"direction":"{direction}","is_error_frame":{b[err]},'
+    head = f'"arbitration_id":{can_id},"is_extended_id":{b[ext]},"dlc":{dlc},"data":"'
+    tail = (
+        f'","direction":"{direction}","is_error_frame":{b[err]},'
         f'"is_remote_frame":{b[rtr]},"is_fd":{b[fd]},'
         f'"bitrate_switch":{b[brs]},"error_state_indicator":{b[esi]},'
         f'"channel":{channel_json}}}'
     )
+    return head, tail
 
 
 class ArchiveWriteError(ArchiveError):

@@ -32,11 +32,13 @@ class FrameBuffer(can.Listener):
         self._run: RunWriter | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
-        with self._lock:
-            if self._run is None:
-                self._pending.append(msg)
-                return
-            run = self._run
+        run = self._run
+        if run is None:
+            with self._lock:
+                if self._run is None:
+                    self._pending.append(msg)
+                    return
+                run = self._run
         run.add_frame(msg)
 
     def attach(self, run: RunWriter) -> None:

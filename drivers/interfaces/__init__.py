@@ -1,0 +1,1 @@
+"""python-can buses servotune opens itself (python-can's, changed where a run needs it)."""
