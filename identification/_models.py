@@ -150,13 +150,13 @@ def lifted_response(
     loop: SpeedLoop,
     freq_hz: FloatArray,
     sample_period_s: float,
-) -> tuple[ComplexArray, ComplexArray, FloatArray]:
-    """Closed-loop responses per injected offset: speed T_dy and torque demand T_du.
+) -> tuple[ComplexArray, FloatArray]:
+    """Closed-loop speed per injected offset T_dy.
 
     Returns
     -------
-    t_dy, t_du : ndarray of complex, shape (n,)
-        (rad/s)/(N m) and (N m)/(N m) at ``freq_hz``.
+    t_dy : ndarray of complex, shape (n,)
+        (rad/s)/(N m) at ``freq_hz``.
     den : ndarray of float
         Discrete closed-loop denominator (in z), for the transient term.
     """
@@ -190,7 +190,6 @@ def lifted_response(
         gamma = m @ gamma + nd
         phi = m @ phi
     c_y = np.concatenate([c, np.zeros(q + 1)])
-    c_u = np.concatenate([-dc * kc, cc, [dc]])
     z = np.exp(2j * math.pi * freq_hz * sample_period_s)
     if q:
         # A delay line makes phi defective (nilpotent blocks): solve instead of diagonalising.
@@ -200,23 +199,17 @@ def lifted_response(
         x = x[..., 0]
         return (
             np.asarray(x @ c_y, dtype=np.complex128),
-            np.asarray(x @ c_u + 1.0, dtype=np.complex128),
             np.asarray(np.real(np.poly(phi)), dtype=np.float64),
         )
     lam, vec = np.linalg.eig(phi)
     w = np.linalg.solve(vec, gamma.astype(complex))
     inv = 1.0 / (z[:, None] - lam[None, :])
     t_dy = inv @ ((c_y @ vec) * w)
-    t_du = inv @ ((c_u @ vec) * w) + 1.0
     # np.real(np.poly(lam)): its product of (z - lam_i), without its input checks.
     poly = np.ones(1, dtype=complex)
     for root in lam:
         poly = np.convolve(poly, np.array([1.0, -root]))
-    return (
-        np.asarray(t_dy, dtype=np.complex128),
-        np.asarray(t_du, dtype=np.complex128),
-        np.asarray(poly.real, dtype=np.float64),
-    )
+    return np.asarray(t_dy, dtype=np.complex128), np.asarray(poly.real, dtype=np.float64)
 
 
 def lifted_speed_responses(
@@ -226,7 +219,7 @@ def lifted_speed_responses(
     freq_hz: FloatArray,
     sample_period_s: float,
 ) -> tuple[ComplexArray, FloatArray]:
-    """:func:`lifted_response`'s ``t_dy`` and ``den`` for a batch of plants at once.
+    """:func:`lifted_response` for a batch of plants at once.
 
     For a search that scores hundreds of parameter sets: the small matrix work
     (exponential, lifting, eigenvalues) of every plant in one stacked call each,

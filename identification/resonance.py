@@ -176,7 +176,7 @@ def closed_loop_inertia(
 
     def residual(theta: NDArray[np.float64]) -> NDArray[np.float64]:
         num, den = rigid_tf(math.exp(theta[0]), lag_pole_rad_s)
-        t_dy, _, _ = lifted_response(num, den, speed_loop, freq, frf.sample_period_s)
+        t_dy, _ = lifted_response(num, den, speed_loop, freq, frf.sample_period_s)
         err = (t_dy - measured) * weight
         return np.concatenate([err.real, err.imag])
 

@@ -390,7 +390,7 @@ class _Model:
         # Inside the loop the delay is a first-order Pade section (a state, not a factor).
         # The Pade section needs a non-negative delay: the sign is immaterial there.
         num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, self.feedback, self.lag, abs(delay))
-        t_dy, _, den_cl = lifted_response(num, den, self.loop, freq_hz, self.dt)
+        t_dy, den_cl = lifted_response(num, den, self.loop, freq_hz, self.dt)
         return t_dy, den_cl
 
     def bounds(self, initial: ModalGuess) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

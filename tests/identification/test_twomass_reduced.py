@@ -55,7 +55,7 @@ def _full_resolution_cost(case: _Case, fit: TwoMassFit) -> float:
     yf = np.fft.rfft(y.reshape(shape), axis=1)[:, keep]
     p = fit.params
     num, den = plant_tf(p.jm, p.jl, p.ks, p.kv, "motor", 2000.0, abs(fit.delay_s))
-    t_dy, _, den_cl = lifted_response(num, den, case.loop, freq[keep], DT)
+    t_dy, den_cl = lifted_response(num, den, case.loop, freq[keep], DT)
     z_inv = np.exp(-2j * np.pi * freq[keep] * DT)
     basis = z_inv[:, None] ** np.arange(den_cl.size) / np.polyval(den_cl[::-1], z_inv)[:, None]
     real_basis = np.concatenate([basis.real, basis.imag])
