@@ -533,6 +533,8 @@ def _starts(
     alone can lock onto a neighbouring bin. Returns the best points of the
     light-damping grid and, apart, the best of the heavily damped one (with a
     search range; else none): an extra start, never one instead of a light one.
+    Motor side without a measured antiresonance, each resonance ratio Rr is scored
+    at ``initial.j_total`` and at ``initial.j_total * Rr**2`` (that J read as Jm).
     """
 
     def ratios(f: float) -> list[float]:
@@ -541,6 +543,15 @@ def _starts(
         if initial.antiresonance_hz is not None:
             return [max(f / initial.antiresonance_hz, 1.02)]
         return [initial.resonance_ratio, 1.15, 1.6, 2.5]
+
+    def j_reads(ratio: float) -> tuple[float, ...]:
+        # Motor side, no notch: the J read below the first feature may be the motor's
+        # alone (a mode inside that band, or its antiresonance below it; a heavy load's
+        # then lies 2-3x below the mode). Also the total that makes it Jm, J Rr^2: from
+        # J alone the scan never reached the mode (bench plants 79, 87, 102, 116).
+        if model.feedback == "load" or initial.antiresonance_hz is not None:
+            return (initial.j_total,)
+        return (initial.j_total, initial.j_total * ratio**2)
 
     # Closed loop: the delay sits inside the loop, and half a capture period there can
     # make a loop near its stability limit unstable at every grid point (measured: the
@@ -555,8 +566,9 @@ def _starts(
             for zeta in zetas:
                 for ratio in ratios(float(f)):
                     for j_factor in j_factors:
-                        guess = ModalGuess(j_factor * initial.j_total, float(f), zeta, ratio)
-                        thetas.append(model.start(guess, delay0))
+                        for j_read in j_reads(ratio):
+                            guess = ModalGuess(j_factor * j_read, float(f), zeta, ratio)
+                            thetas.append(model.start(guess, delay0))
         if isinstance(fun, _Grouped):
             costs = fun.costs(thetas).tolist()
         else:
