@@ -221,6 +221,12 @@ def _seen_unpinned(model: TwoMassFit, band: tuple[float, float], top_hz: float) 
     return bool(compliant and inside and bounded)
 
 
+#: Factors on the rigid-body J of the last blind searches (a light load's mode below the
+#: band the J was read in), and the Rr they start from.
+LIGHT_LOAD_J_FACTORS = (1.0, 1.35, 1.7)
+LIGHT_LOAD_RATIO = 1.1
+
+
 #: Below this share of the band's bins with enough coherence, the data are too thin to show a mode.
 THIN_COHERENT_FRACTION = 0.1
 #: The lowest coherent bins of a free axis lag the torque by about 90 deg (an integrator);
@@ -515,12 +521,17 @@ def identify(
                 coherence_min=coherence_min,
             )
 
-    def fit(search_hz: tuple[float, float], antiresonance_hz: float | None) -> TwoMassFit:
+    def fit(
+        search_hz: tuple[float, float],
+        antiresonance_hz: float | None,
+        j_factor: float = 1.0,
+        ratio_start: float | None = None,
+    ) -> TwoMassFit:
         guess = ModalGuess(
-            j_total=j_total,
+            j_total=j_factor * j_total,
             resonance_hz=math.sqrt(search_hz[0] * search_hz[1]),
             zeta_p=0.01,
-            resonance_ratio=resonance_ratio or math.sqrt(2.0),
+            resonance_ratio=ratio_start or resonance_ratio or math.sqrt(2.0),
             search_hz=search_hz,
             antiresonance_hz=antiresonance_hz,
         )
@@ -578,6 +589,20 @@ def identify(
                 model, blind = candidate, True
             else:
                 unpinned = _seen_unpinned(candidate, band, NYQUIST_FRACTION / dt)
+    if model is None and feedback == "motor":
+        # A light load's weak mode low in the band: the rigid-body J, read mostly above
+        # it, is nearer Jm than Jm + Jl (measured 0.58-0.86 x at Jl/Jm 0.2-0.8, bench
+        # plants 72, 190, 199), and from there the scan (Rr 1.15 and up) lands at a
+        # spurious mode near the band's top. Once more, blind, from the J such a load
+        # gives and its Rr (about 1.1).
+        for j_factor in LIGHT_LOAD_J_FACTORS:
+            with contextlib.suppress(FitFailedError):
+                candidate = fit(blind_search, None, j_factor, LIGHT_LOAD_RATIO)
+                fitted = True
+                if _convincing(candidate):
+                    model, blind = candidate, True
+                    break
+                unpinned = unpinned or _seen_unpinned(candidate, band, NYQUIST_FRACTION / dt)
     if model is None:
         if not fitted:
             # One message for every way the data fail to show a mode.

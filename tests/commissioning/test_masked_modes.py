@@ -50,6 +50,23 @@ def test_a_mode_the_delivered_loop_masks_is_identified_at_lower_gains(
     assert any("does not pin down" in o for o in outcomes[:-1])
 
 
+@pytest.mark.parametrize("name", ["light-load-8hz.toml", "light-load-6hz.toml"])
+def test_a_light_loads_weak_low_mode_is_found_from_the_total_inertia(
+    cli: CliRunner, name: str
+) -> None:
+    # Jl/Jm 0.25-0.8, motor side: no Welch peak, and the rigid-body J the blind search
+    # starts from is read mostly above the mode (about Jm); from there the scan found
+    # only a spurious mode near the band's top, and identify said "no resonance".
+    plant = PLANTS / name
+    truth = true_resonance_hz(plant)
+    result = cli("identify", "--sim", "--sim-plant", str(plant), "--json")
+    assert result.code == 0, result.err
+    found = result.json()
+    assert found["resonance_hz"] == pytest.approx(truth, rel=0.01)
+    lo, hi = found["resonance_ci_hz"]
+    assert lo <= truth <= hi
+
+
 def test_a_rigid_axis_is_not_excited_again(cli: CliRunner, rigid_plant: Path) -> None:
     # No compliant mode in the band (Rr indistinguishable from 1): one excitation, and
     # the no-resonance message names no lower gains.
