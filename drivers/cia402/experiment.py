@@ -813,17 +813,22 @@ class Experiment:
                 raise self._fell_behind(max(k, 0), *slots.behind)
             if slot <= k:
                 continue
-            lost[k + 1 : min(slot, n)] = True  # cycles that never showed up at all
+            newly_lost = min(slot, n) - (k + 1)
+            if newly_lost > 0:
+                lost[k + 1 : min(slot, n)] = True  # cycles that never showed up at all
             k = slot
             if k >= n:
+                if newly_lost > 0:
+                    self._check_lost(lost, final=False)
                 break
             values = self._decode(frames) if frames and set(frames) == tx_cobs else None
             if values is None:
                 lost[k] = True
+                newly_lost += 1
             else:
                 rows[k] = values
                 self._check(k, values, names, start)
-            if lost[: k + 1].any():
+            if newly_lost > 0:  # counted only when it grew (numpy calls are dear in the VM)
                 self._check_lost(lost, final=False)
             blocks.advance(k + 1)  # later TPDOs of slots <= k are ignored: these are final
             if progress is not None and k % step == 0:
