@@ -83,6 +83,13 @@ BEHIND_FRACTION = 0.8
 #: longer than a period per SYNC: the emulated one up to about 8).
 BACKLOG_PERIODS = 5
 BACKLOG_DRAIN_FACTOR = 10.0
+#: Fixed period with SYNC echo: the host handles the bus's frames at most this much later
+#: than they came, s (each SYNC echo's time stamp against this machine's clock, measured
+#: from the smallest such delay of the run: the bus's clock need not agree). Later, its
+#: safety checks are as late: the run stops (a host too slow or too busy for the SYNC
+#: period, as the emulated one of tests/vm can be), and the stop handles that backlog as
+#: a drive's.
+HOST_BEHIND_S = 1.0
 #: A drive behind the SYNC has worked through its queue when every SYNC is answered and
 #: no frame came for this long after SYNC stopped, s.
 DRAINED_QUIET_S = 0.05
@@ -242,6 +249,8 @@ class Experiment:
         #: Fixed period: how late the drive answered when it fell behind the SYNC, s (0: it
         #: kept up).
         self._behind_s = 0.0
+        #: Fixed period: how far the host was behind the bus when its last run ended, s.
+        self._host_lag_s = 0.0
         #: Fixed period with SYNC echo: the matcher of every run while SYNC runs.
         self._echo_slots: _SyncSlots | None = None
         self._echo_subscribed: list[tuple[int, Callable[..., None]]] = []
@@ -811,6 +820,9 @@ class Experiment:
             if slots.behind is not None:
                 self._behind_s = slots.behind[1]
                 raise self._fell_behind(max(k, 0), *slots.behind)
+            if slots.host_behind is not None:
+                self._behind_s = slots.host_lag_s
+                raise self._host_fell_behind(max(k, 0), slots.host_behind)
             if slot <= k:
                 continue
             newly_lost = min(slot, n) - (k + 1)
@@ -835,8 +847,10 @@ class Experiment:
                 progress(k + 1, n)
         if progress is not None:
             progress(n, n)
-        # Kept up: the stop keeps SYNC running (the virtual drive brakes only on SYNC).
+        # Kept up: the stop keeps SYNC running (the virtual drive brakes only on SYNC); its
+        # SDO answers may still wait behind what the host has not read yet.
         self._behind_s = 0.0
+        self._host_lag_s = slots.host_lag_s
         self._check_lost(lost)
 
     def _fell_behind(self, k: int, cycles: int, lateness_s: float) -> ExperimentError:
@@ -846,6 +860,15 @@ class Experiment:
             f"cycle {k}: it answered a SYNC {lateness_s:.3g} s late, {cycles} SYNC cycles of "
             f"{period_ms:g} ms behind; it cannot keep up with this cycle period (0x1006); "
             "quick stop"
+        )
+
+    def _host_fell_behind(self, k: int, lag_s: float) -> ExperimentError:
+        period_ms = self.sample_period_s * 1e3
+        return ExperimentError(
+            f"this machine handled the frames of node {self.drive.node_id} on "
+            f"{self.drive.channel_label} {lag_s:.3g} s after they came, at cycle {k}: it "
+            f"cannot keep up with a SYNC every {period_ms:g} ms, and its safety checks were "
+            "as late; quick stop; give a longer --sync-period (or run on a less busy machine)"
         )
 
     def _stop_sync(self) -> None:
@@ -968,7 +991,11 @@ class Experiment:
         normal_timeout_s = sdo.RESPONSE_TIMEOUT
         # A drive that is behind on SYNCs answers late; still better than giving up.
         backlog_s = self._behind_s if not self.lockstep else 0.0
-        drain_s = scaled(SHUTDOWN_SDO_TIMEOUT_S) + BACKLOG_DRAIN_FACTOR * backlog_s
+        # The host's own lag at the end of a run that kept up: its SDO answers queue
+        # behind the frames it has not read yet (SYNC keeps running for the quick stop).
+        host_lag_s = self._host_lag_s if not self.lockstep else 0.0
+        self._host_lag_s = 0.0
+        drain_s = scaled(SHUTDOWN_SDO_TIMEOUT_S) + BACKLOG_DRAIN_FACTOR * max(backlog_s, host_lag_s)
         sdo.RESPONSE_TIMEOUT = max(normal_timeout_s, drain_s)
         behind = backlog_s > BACKLOG_PERIODS * self.sample_period_s
         if behind:
@@ -1378,6 +1405,11 @@ class _SyncSlots:
         self.stale = 0
         #: When the last SYNC echo or TPDO came, s (time.monotonic).
         self.last_frame_s = time.monotonic()
+        self.host_late_s = scaled(HOST_BEHIND_S)
+        #: The smallest delay from a SYNC echo's time stamp to its handling here, s.
+        self.min_delay_s = math.inf
+        #: How much later than that the last SYNC echo was handled, s: the host's lag.
+        self.host_lag_s = 0.0
         self.begin(put, send_next, from_sync=0)
 
     def begin(
@@ -1397,6 +1429,8 @@ class _SyncSlots:
         self.max_lateness_s = 0.0
         #: (SYNC cycles, seconds) behind, once the drive fell too far behind in this run.
         self.behind: tuple[int, float] | None = None
+        #: Seconds the host was behind the bus, once it fell too far behind in this run.
+        self.host_behind: float | None = None
         self.run_from = from_sync
         self.active = True
 
@@ -1416,6 +1450,12 @@ class _SyncSlots:
 
     def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.last_frame_s = time.monotonic()
+        delay_s = time.time() - timestamp
+        if delay_s < self.min_delay_s:
+            self.min_delay_s = delay_s
+        self.host_lag_s = delay_s - self.min_delay_s
+        if self.active and self.host_lag_s > self.host_late_s and self.host_behind is None:
+            self.host_behind = self.host_lag_s
         if self.run_from is None:
             self.run_from = self.syncs
         self.open.append((self.syncs, timestamp))

@@ -18,7 +18,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.cia402 import SafetyLimits, connect_drive, open_drive
+from drivers.cia402 import SafetyLimits, connect_drive, experiment, open_drive
 from drivers.errors import ExperimentError
 from tests.processes import free_port, start_remote_server, start_sim, stop
 
@@ -59,6 +59,53 @@ def test_connect_and_parameter_access(remote_url: str) -> None:
     requests, responses = recorder.sent(0x600 + NODE), recorder.received(0x580 + NODE)
     assert requests and len(requests) == len(responses)
     assert not recorder.received(0x600 + NODE) and recorder.sent(0x77F)
+
+
+class _SlowHost(can.Listener):
+    """Takes ``sleep_s`` over each of the first ``frames`` frames it is given once armed:
+    a host too slow for the bus for a while (as the emulated one of tests/vm)."""
+
+    def __init__(self, frames: int, sleep_s: float) -> None:
+        self.left = 0
+        self.frames, self.sleep_s = frames, sleep_s
+
+    def arm(self) -> None:
+        self.left = self.frames
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.left > 0:
+            self.left -= 1
+            time.sleep(self.sleep_s)
+
+
+def test_a_host_that_falls_behind_the_bus_stops_the_run(
+    remote_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Its safety checks would be as late as its reading: the run stops with the advice, and
+    # the stop (its SDO answers behind the unread frames) still ends with the drive disabled.
+    monkeypatch.setattr(experiment, "HOST_BEHIND_S", 0.2)
+    slow = _SlowHost(frames=300, sleep_s=0.002)
+    bus = can.Bus(interface="remote", channel=remote_url, receive_own_messages=True)
+    try:
+        with connect_drive(
+            bus,
+            node=NODE,
+            profile="virtual",
+            request_heartbeat=False,
+            own_echo=True,
+            listeners=[slow],
+        ) as drive:
+            if drive.cia402_state == "FAULT":
+                drive.fault_reset()
+            with (
+                pytest.raises(ExperimentError, match=r"cannot keep up with a SYNC every 1 ms"),
+                drive.experiment("velocity", max_lost_fraction=0.5) as ex,
+            ):
+                slow.arm()
+                ex.run(target_velocity_rad_s=1.0, n_cycles=5000)
+            assert drive.cia402_state == "SWITCH ON DISABLED"
+    finally:
+        bus.shutdown()
 
 
 @pytest.mark.parametrize("own_echo", [True, False], ids=["sync-echo", "tpdo-timing"])
