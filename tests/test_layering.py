@@ -23,6 +23,8 @@ RULES: dict[str, set[str]] = {
     # error tree with the host side, nothing of the host's drive link or profiles; and
     # the biquad formulas (drivers.filters, pure maths) its emulated Ingenia firmware runs.
     "drivers.virtual": {"drivers.errors", "drivers.cia402.states", "drivers.filters"},
+    # The buses servotune opens itself are python-can's, changed: nothing of the drive link.
+    "drivers.interfaces": set(),
     "tuner": {"tuner", "drivers", "identification"},
     # Pure control maths: no bus, no archive, no command line.
     "tuner.design": {"identification", "tuner.errors", "drivers.filters"},
