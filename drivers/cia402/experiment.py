@@ -17,7 +17,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import math
-import queue
 import struct
 import threading
 import time
@@ -641,48 +640,68 @@ class Experiment:
         self, k: int, values: list[float], names: list[str], start: dict[str, float]
     ) -> None:
         """Safety checks on one received cycle (main thread)."""
-        if self._faults:
-            raise DriveFaultError(
-                f"drive node {self.drive.node_id} reported a fault at cycle {k}: "
-                f"{self._faults[-1].text}; quick stop"
-            )
-        sample = dict(zip(names, values, strict=False))
-        sw = int(sample["statusword"])
-        if sw & SW_FAULT:
-            raise DriveFaultError(
-                f"drive node {self.drive.node_id} went to FAULT at cycle {k}: "
-                f"{self.drive.fault_text()}"
-            )
-        if sw & SW_OPERATION_ENABLED_MASK != SW_OPERATION_ENABLED:
-            raise DriveError(
-                f"drive node {self.drive.node_id} left OPERATION ENABLED at cycle {k} "
-                f"(now {state_from_statusword(sw)})"
-            )
-        demand = sample["torque_demand_nm"]
-        if abs(demand) > self.torque_check_nm:
-            raise RunawayError(
-                f"torque demand {demand:.3g} N m above the experiment's clamp of "
-                f"{self.torque_limit_nm:.3g} N m at cycle {k} (the drive does not hold its max "
-                "torque 0x6072); quick stop"
-            )
-        speed = sample["speed_rad_s"]
-        if abs(speed) > self.limits.speed_rad_s:
-            raise RunawayError(
-                f"speed {speed:.1f} rad/s left the window of +-{self.limits.speed_rad_s:g} rad/s "
-                f"at cycle {k}; quick stop"
-            )
+        self._checker(names, start)(k, values)
+
+    def _checker(
+        self, names: list[str], start: dict[str, float]
+    ) -> Callable[[int, list[float]], None]:
+        """:meth:`_check` for cycles laid out as ``names``, their positions found once
+        (a run's main thread checks every cycle: in the emulated VM a dict a cycle told)."""
+        i_sw = names.index("statusword")
+        i_demand = names.index("torque_demand_nm") if "torque_demand_nm" in names else None
+        i_speed = names.index("speed_rad_s") if "speed_rad_s" in names else None
+        i_pos = names.index("position_rad") if "position_rad" in names else None
+        node = self.drive.node_id
+        faults = self._faults
+        speed_window = self.limits.speed_rad_s
         travel = self.limits.travel_rad
-        if travel is not None:
-            if "position_rad" in sample:
-                moved = sample["position_rad"] - start.setdefault("pos", sample["position_rad"])
-            else:
-                start["pos"] = start.get("pos", 0.0) + speed * self.sample_period_s
-                moved = start["pos"]
-            if abs(moved) > travel:
-                raise SafetyAbortError(
-                    f"the axis moved {moved:.1f} rad, outside the travel window of "
-                    f"+-{travel:g} rad, at cycle {k}; quick stop"
+        period = self.sample_period_s
+
+        def check(k: int, values: list[float]) -> None:
+            if faults:
+                raise DriveFaultError(
+                    f"drive node {node} reported a fault at cycle {k}: "
+                    f"{faults[-1].text}; quick stop"
                 )
+            sw = int(values[i_sw])
+            if sw & SW_FAULT:
+                raise DriveFaultError(
+                    f"drive node {node} went to FAULT at cycle {k}: {self.drive.fault_text()}"
+                )
+            if sw & SW_OPERATION_ENABLED_MASK != SW_OPERATION_ENABLED:
+                raise DriveError(
+                    f"drive node {node} left OPERATION ENABLED at cycle {k} "
+                    f"(now {state_from_statusword(sw)})"
+                )
+            if i_demand is None or i_speed is None:
+                return  # a statusword alone (a fault seen without a cycle)
+            demand = values[i_demand]
+            if abs(demand) > self.torque_check_nm:
+                raise RunawayError(
+                    f"torque demand {demand:.3g} N m above the experiment's clamp of "
+                    f"{self.torque_limit_nm:.3g} N m at cycle {k} (the drive does not hold "
+                    "its max torque 0x6072); quick stop"
+                )
+            speed = values[i_speed]
+            if abs(speed) > speed_window:
+                raise RunawayError(
+                    f"speed {speed:.1f} rad/s left the window of +-{speed_window:g} rad/s "
+                    f"at cycle {k}; quick stop"
+                )
+            if travel is not None:
+                if i_pos is not None:
+                    pos = values[i_pos]
+                    moved = pos - start.setdefault("pos", pos)
+                else:
+                    start["pos"] = start.get("pos", 0.0) + speed * period
+                    moved = start["pos"]
+                if abs(moved) > travel:
+                    raise SafetyAbortError(
+                        f"the axis moved {moved:.1f} rad, outside the travel window of "
+                        f"+-{travel:g} rad, at cycle {k}; quick stop"
+                    )
+
+        return check
 
     def _run_lockstep(
         self,
@@ -715,6 +734,7 @@ class Experiment:
         stall_rest_s = scaled(LOCKSTEP_STALL_S - LOCKSTEP_TIMEOUT_S)
         send_setpoints = self._setpoint_sender()
         setpoint_rows = setpoints.tolist()
+        check = self._checker(names, start)
         for k in range(n):
             send_setpoints(setpoint_rows[k])
             frames = {}
@@ -735,7 +755,7 @@ class Experiment:
                 self._check_lost(lost, final=False)
             else:
                 rows[k] = values
-                self._check(k, values, names, start)
+                check(k, values)
             blocks.advance(k + 1)
             if progress is not None and (k % step == 0 or k == n - 1):
                 progress(k + 1, n)
@@ -753,7 +773,7 @@ class Experiment:
         period = self.sample_period_s
         setpoint_rows = [tuple(row) for row in setpoints]
         # (slot, frames) per SYNC cycle, from the receive thread; frames None = nothing came.
-        completed: queue.Queue[tuple[int, dict[int, bytes] | None]] = queue.Queue()
+        completed = _Handoff()
 
         def send_next(j: int) -> None:
             self._send_setpoints(setpoint_rows[min(j, n - 1)])
@@ -790,7 +810,7 @@ class Experiment:
     def _receive_fixed(
         self,
         slots: _SyncSlots,
-        completed: queue.Queue[tuple[int, dict[int, bytes] | None]],
+        completed: _Handoff,
         setpoints: NDArray[np.float64],
         progress: Callable[[int, int], None] | None,
         rows: list[list[float] | None],
@@ -810,41 +830,50 @@ class Experiment:
             self._sync_running = True
         # SYNC keeps running after the run: the quick stop in shutdown() needs it, and
         # restarting it would only queue more work for a drive that is behind.
+        wait_s = scaled(STALL_TIMEOUT_S) + 10 * period
+        n_tx = len(tx_cobs)
+        check = self._checker(names, start)
         while k < n - 1:
-            try:
-                slot, frames = completed.get(timeout=scaled(STALL_TIMEOUT_S) + 10 * period)
-            except queue.Empty:
+            # Every cycle that came since the last look: one wake-up for a batch when the
+            # host is behind (a queue.Queue's lock, condition and wake-up per cycle were
+            # most of the main thread in the emulated VM).
+            batch = completed.take(wait_s)
+            if not batch:
                 if self._faults:
-                    self._check(max(k, 0), [0.0], ["statusword"], start)
+                    check(max(k, 0), [0.0] * len(names))
                 raise self._stalled(k + 1) from None
-            if slots.behind is not None:
-                self._behind_s = slots.behind[1]
-                raise self._fell_behind(max(k, 0), *slots.behind)
-            if slots.host_behind is not None:
-                self._behind_s = slots.host_lag_s
-                raise self._host_fell_behind(max(k, 0), slots.host_behind)
-            if slot <= k:
-                continue
-            newly_lost = min(slot, n) - (k + 1)
-            if newly_lost > 0:
-                lost[k + 1 : min(slot, n)] = True  # cycles that never showed up at all
-            k = slot
-            if k >= n:
+            for slot, frames in batch:
+                if slots.behind is not None:
+                    self._behind_s = slots.behind[1]
+                    raise self._fell_behind(max(k, 0), *slots.behind)
+                if slots.host_behind is not None:
+                    self._behind_s = slots.host_lag_s
+                    raise self._host_fell_behind(max(k, 0), slots.host_behind)
+                if slot <= k:
+                    continue
+                newly_lost = min(slot, n) - (k + 1)
                 if newly_lost > 0:
+                    lost[k + 1 : min(slot, n)] = True  # cycles that never showed up at all
+                k = slot
+                if k >= n:
+                    if newly_lost > 0:
+                        self._check_lost(lost, final=False)
+                    break
+                # The matcher keeps only this run's TPDOs: all of them is a complete cycle.
+                values = self._decode(frames) if frames and len(frames) == n_tx else None
+                if values is None:
+                    lost[k] = True
+                    newly_lost += 1
+                else:
+                    rows[k] = values
+                    check(k, values)
+                if newly_lost > 0:  # counted only when it grew (numpy calls are dear in the VM)
                     self._check_lost(lost, final=False)
-                break
-            values = self._decode(frames) if frames and set(frames) == tx_cobs else None
-            if values is None:
-                lost[k] = True
-                newly_lost += 1
-            else:
-                rows[k] = values
-                self._check(k, values, names, start)
-            if newly_lost > 0:  # counted only when it grew (numpy calls are dear in the VM)
-                self._check_lost(lost, final=False)
-            blocks.advance(k + 1)  # later TPDOs of slots <= k are ignored: these are final
-            if progress is not None and k % step == 0:
-                progress(k + 1, n)
+                blocks.advance(k + 1)  # later TPDOs of slots <= k are ignored: these are final
+                if progress is not None and k % step == 0:
+                    progress(k + 1, n)
+                if k >= n - 1:
+                    break
         if progress is not None:
             progress(n, n)
         # Kept up: the stop keeps SYNC running (the virtual drive brakes only on SYNC); its
@@ -1352,6 +1381,43 @@ class _Blocks:
         except BaseException:
             self.failed = True
             raise
+
+
+class _Handoff:
+    """The cycles the receive thread completed, to the main thread in batches.
+
+    :meth:`put` (receive thread) appends; :meth:`take` (main thread) returns
+    everything put since its last call, waiting only when nothing is there.
+    """
+
+    def __init__(self) -> None:
+        self._items: collections.deque[tuple[int, dict[int, bytes] | None]] = collections.deque()
+        self._ready = threading.Event()
+
+    def put(self, item: tuple[int, dict[int, bytes] | None]) -> None:
+        self._items.append(item)
+        if not self._ready.is_set():
+            self._ready.set()
+
+    def take(self, timeout_s: float) -> list[tuple[int, dict[int, bytes] | None]]:
+        """Every item put since the last call, oldest first; ``[]`` when none came
+        within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        items = self._items
+        while True:
+            # Cleared before looking: an item put after the look sets it again.
+            self._ready.clear()
+            if items:
+                break
+            left = deadline - time.monotonic()
+            if left <= 0 or not self._ready.wait(left):
+                if not items:
+                    return []
+                break
+        out = []
+        while items:
+            out.append(items.popleft())
+        return out
 
 
 class _SyncSlots:
