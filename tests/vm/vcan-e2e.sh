@@ -74,7 +74,8 @@ wait "$sim_pid"
 sim_rc=$?
 echo "== sim: exit $sim_rc; its output:"
 cat "$work/sim.log"
-if [ "$sim_rc" -ne 0 ] && [ "$rc" -eq 0 ]; then rc=$sim_rc; fi
+# Stopped by Ctrl-C (SIGINT): 130, "interrupted", is how it ends.
+if [ "$sim_rc" -ne 0 ] && [ "$sim_rc" -ne 130 ] && [ "$rc" -eq 0 ]; then rc=$sim_rc; fi
 sleep 0.2 # candump's last frames
 kill -INT "$candump_pid"
 wait "$candump_pid"
