@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,27 @@ class Result:
 
 
 CliRunner = Callable[..., Result]
+
+
+def true_resonance_hz(plant: Path) -> float:
+    """The two-mass resonance of a plant file, Hz (what identify must find)."""
+    from drivers.virtual.plant import load_plant  # the test knows the truth, the host never
+
+    c = load_plant(plant)
+    return math.sqrt(c.ks * (1.0 / c.jm + 1.0 / c.jl)) / (2.0 * math.pi)
+
+
+def identified(cli: CliRunner, plant: Path, rel: float) -> dict:
+    """``identify --sim --sim-plant PLANT --json`` at its defaults: exit 0, the resonance
+    within ``rel`` of the truth and inside its 95 % interval; returns the JSON."""
+    truth = true_resonance_hz(plant)
+    result = cli("identify", "--sim", "--sim-plant", str(plant), "--json")
+    assert result.code == 0, result.err
+    found: dict = result.json()
+    assert found["resonance_hz"] == pytest.approx(truth, rel=rel)
+    lo, hi = found["resonance_ci_hz"]
+    assert lo <= truth <= hi
+    return found
 
 
 @pytest.fixture

@@ -14,32 +14,20 @@ The truth is computed here from the plant file by the textbook formula.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
 
 from drivers.virtual.plant import load_plant
-from tests.commissioning.conftest import CliRunner
+from tests.commissioning.conftest import CliRunner, identified
 
 PLANTS = Path(__file__).parent / "plants"
-
-
-def true_resonance_hz(plant: Path) -> float:
-    c = load_plant(plant)
-    return math.sqrt(c.ks * (1.0 / c.jm + 1.0 / c.jl)) / (2.0 * math.pi)
 
 
 @pytest.mark.parametrize("name", ["heavy-15hz.toml", "heavy-6hz.toml"])
 def test_a_heavy_load_mode_without_a_welch_peak_is_identified(cli: CliRunner, name: str) -> None:
     plant = PLANTS / name
-    truth = true_resonance_hz(plant)
-    result = cli("identify", "--sim", "--sim-plant", str(plant), "--json")
-    assert result.code == 0, result.err
-    found = result.json()
-    assert found["resonance_hz"] == pytest.approx(truth, rel=0.003)
-    lo, hi = found["resonance_ci_hz"]
-    assert lo <= truth <= hi
+    found = identified(cli, plant, rel=0.003)
     # The heavy load: the fitted inertia ratio Rr^2 - 1 is that of the plant.
     c = load_plant(plant)
     assert found["resonance_ratio"] ** 2 - 1.0 == pytest.approx(c.jl / c.jm, rel=0.1)

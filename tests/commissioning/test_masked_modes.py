@@ -13,34 +13,20 @@ The truth is computed here from the plant file by the textbook formula.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
 
-from drivers.virtual.plant import load_plant
-from tests.commissioning.conftest import CliRunner
+from tests.commissioning.conftest import CliRunner, identified
 
 PLANTS = Path(__file__).parent / "plants"
-
-
-def true_resonance_hz(plant: Path) -> float:
-    c = load_plant(plant)
-    return math.sqrt(c.ks * (1.0 / c.jm + 1.0 / c.jl)) / (2.0 * math.pi)
 
 
 @pytest.mark.parametrize("name", ["masked-20hz.toml", "masked-30hz.toml", "masked-9hz.toml"])
 def test_a_mode_the_delivered_loop_masks_is_identified_at_lower_gains(
     cli: CliRunner, name: str
 ) -> None:
-    plant = PLANTS / name
-    truth = true_resonance_hz(plant)
-    result = cli("identify", "--sim", "--sim-plant", str(plant), "--json")
-    assert result.code == 0, result.err
-    found = result.json()
-    assert found["resonance_hz"] == pytest.approx(truth, rel=0.002)
-    lo, hi = found["resonance_ci_hz"]
-    assert lo <= truth <= hi
+    found = identified(cli, PLANTS / name, rel=0.002)
     # The summary's record says why the experiment ran below the delivered gains.
     experiment = found["experiment"]
     assert experiment["loop_gain"] < 0.5
@@ -57,14 +43,7 @@ def test_a_light_loads_weak_low_mode_is_found_from_the_total_inertia(
     # Jl/Jm 0.25-0.8, motor side: no Welch peak, and the rigid-body J the blind search
     # starts from is read mostly above the mode (about Jm); from there the scan found
     # only a spurious mode near the band's top, and identify said "no resonance".
-    plant = PLANTS / name
-    truth = true_resonance_hz(plant)
-    result = cli("identify", "--sim", "--sim-plant", str(plant), "--json")
-    assert result.code == 0, result.err
-    found = result.json()
-    assert found["resonance_hz"] == pytest.approx(truth, rel=0.01)
-    lo, hi = found["resonance_ci_hz"]
-    assert lo <= truth <= hi
+    identified(cli, PLANTS / name, rel=0.01)
 
 
 def test_a_rigid_axis_is_not_excited_again(cli: CliRunner, rigid_plant: Path) -> None:
