@@ -636,20 +636,21 @@ class Experiment:
             self._echo_subscribed.clear()
             self._echo_slots = None
 
-    def _check(
-        self, k: int, values: list[float], names: list[str], start: dict[str, float]
-    ) -> None:
-        """Safety checks on one received cycle (main thread)."""
-        self._checker(names, start)(k, values)
+    def _fault_error(self, k: int) -> DriveFaultError:
+        """The EMCY the drive reported (``self._faults`` not empty), at cycle ``k``."""
+        return DriveFaultError(
+            f"drive node {self.drive.node_id} reported a fault at cycle {k}: "
+            f"{self._faults[-1].text}; quick stop"
+        )
 
     def _checker(
         self, names: list[str], start: dict[str, float]
     ) -> Callable[[int, list[float]], None]:
-        """:meth:`_check` for cycles laid out as ``names``, their positions found once
-        (a run's main thread checks every cycle: in the emulated VM a dict a cycle told)."""
+        """The safety checks of one received cycle laid out as ``names`` (main thread),
+        the signals' positions found once (a dict a cycle told in the emulated VM)."""
         i_sw = names.index("statusword")
-        i_demand = names.index("torque_demand_nm") if "torque_demand_nm" in names else None
-        i_speed = names.index("speed_rad_s") if "speed_rad_s" in names else None
+        i_demand = names.index("torque_demand_nm")
+        i_speed = names.index("speed_rad_s")
         i_pos = names.index("position_rad") if "position_rad" in names else None
         node = self.drive.node_id
         faults = self._faults
@@ -659,10 +660,7 @@ class Experiment:
 
         def check(k: int, values: list[float]) -> None:
             if faults:
-                raise DriveFaultError(
-                    f"drive node {node} reported a fault at cycle {k}: "
-                    f"{faults[-1].text}; quick stop"
-                )
+                raise self._fault_error(k)
             sw = int(values[i_sw])
             if sw & SW_FAULT:
                 raise DriveFaultError(
@@ -673,8 +671,6 @@ class Experiment:
                     f"drive node {node} left OPERATION ENABLED at cycle {k} "
                     f"(now {state_from_statusword(sw)})"
                 )
-            if i_demand is None or i_speed is None:
-                return  # a statusword alone (a fault seen without a cycle)
             demand = values[i_demand]
             if abs(demand) > self.torque_check_nm:
                 raise RunawayError(
@@ -745,13 +741,13 @@ class Experiment:
                 answered = done.wait(late_s if frames else stall_rest_s)
                 if not answered and not frames:
                     if self._faults:
-                        self._check(k, [0.0], ["statusword"], start)
+                        raise self._fault_error(k)
                     raise self._stalled(k, scaled(LOCKSTEP_STALL_S))
             values = self._decode(frames) if answered else None
             if values is None:
                 lost[k] = True
                 if self._faults:
-                    self._check(k, [0.0], ["statusword"], start)
+                    raise self._fault_error(k)
                 self._check_lost(lost, final=False)
             else:
                 rows[k] = values
@@ -840,7 +836,7 @@ class Experiment:
             batch = completed.take(wait_s)
             if not batch:
                 if self._faults:
-                    check(max(k, 0), [0.0] * len(names))
+                    raise self._fault_error(max(k, 0)) from None
                 raise self._stalled(k + 1) from None
             for slot, frames in batch:
                 if slots.behind is not None:
